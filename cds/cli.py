@@ -1,0 +1,114 @@
+"""The ``cds`` command line: argument parsing only; every command calls a plain function."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+
+import click
+
+from . import __version__
+from .errors import CdsInputError
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split("\n")).strip()
+
+
+def handle_errors(fn):
+    """Bad input -> one line on stderr and exit code 2; nothing else is caught."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except CdsInputError as exc:
+            click.echo(f"error: {_one_line(exc)}", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+def echo_json(obj) -> None:
+    from .io import _json_default
+
+    click.echo(json.dumps(obj, indent=2, default=_json_default))
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="cds")
+def cli() -> None:
+    """Explainable offline reinforcement learning for clinical decision support."""
+
+
+# ----------------------------------------------------------------------------- cohort
+@cli.group()
+def cohort() -> None:
+    """Generate, import, inspect and validate cohorts."""
+
+
+@cohort.command("generate")
+@click.argument("name")
+@click.option("--patients", type=click.IntRange(min=1), default=None, help="Number of patients (default: from NAME, synth_<N>).")
+@click.option("--seed", type=int, default=None, help="Random seed (default 42).")
+@click.option("--out", "home", type=click.Path(file_okay=False), default=None, help="Cohort home folder (default: cohorts/).")
+@handle_errors
+def cohort_generate(name: str, patients: int | None, seed: int | None, home: str | None) -> None:
+    """Generate the synthetic MIMIC-style sepsis cohort NAME (e.g. synth_8000)."""
+    from .cohort.generate import generate_cohort
+
+    path = generate_cohort(name, patients=patients, seed=seed, home=home)
+    click.echo(f"cohort: {path}")
+
+
+@cohort.command("info")
+@click.argument("name")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
+@handle_errors
+def cohort_info(name: str, as_json: bool) -> None:
+    """Patients, stays, transitions, mortality, actions, missingness and group sizes."""
+    from .cohort.info import cohort_summary, format_summary
+
+    summary = cohort_summary(name)
+    if as_json:
+        echo_json(summary)
+    else:
+        click.echo(format_summary(summary))
+
+
+@cohort.command("import")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--name", required=True, help="Name of the new cohort.")
+@click.option("--format", "fmt", type=click.Choice(["transitions", "aiclinician"]), required=True)
+@click.option("--descriptor", type=click.Path(dir_okay=False), default=None,
+              help="TOML or JSON descriptor (required for --format transitions).")
+@click.option("--out", "home", type=click.Path(file_okay=False), default=None, help="Cohort home folder (default: cohorts/).")
+@handle_errors
+def cohort_import(file: str, name: str, fmt: str, descriptor: str | None, home: str | None) -> None:
+    """Import logged transitions or an AI Clinician MIMICtable as cohort NAME."""
+    from .cohort.importers import import_cohort
+
+    path = import_cohort(file, name=name, fmt=fmt, descriptor=descriptor, home=home)
+    click.echo(f"cohort: {path}")
+
+
+@cohort.command("validate")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["transitions", "aiclinician"]), required=True)
+@click.option("--descriptor", type=click.Path(dir_okay=False), default=None)
+@handle_errors
+def cohort_validate(file: str, fmt: str, descriptor: str | None) -> None:
+    """Check a file as `cohort import` would, writing nothing."""
+    from .cohort.importers import validate_file
+
+    report = validate_file(file, fmt=fmt, descriptor=descriptor)
+    click.echo(f"ok: {file}: {report['stays']} stays, {report['rows']} rows, {report['features']} features, {report['n_actions']} actions")
+
+
+def main() -> None:  # console-script entry point
+    cli()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,335 @@
+"""Reading and checking the files that ``cds cohort import`` accepts.
+
+Every check either passes or raises :class:`~cds.errors.CdsInputError` with one line
+that names the file, the column and the first offending rows. Rows are 0-based data
+rows: the first row after the header is row 0, so in a CSV file row ``r`` sits on
+line ``r + 2``. At most :data:`MAX_ROWS_SHOWN` rows are listed.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import CdsInputError
+
+MAX_ROWS_SHOWN = 5
+TABLE_SUFFIXES = (".csv", ".parquet", ".pq")
+TRUE_TEXT = frozenset({"true", "t", "1", "1.0", "yes"})
+FALSE_TEXT = frozenset({"false", "f", "0", "0.0", "no"})
+
+ERR_NOT_FOUND = "{file}: no such file"
+ERR_NOT_A_FILE = "{file}: is a directory, not a file"
+ERR_EXTENSION = "{file}: unsupported file type {ext!r}; expected .csv, .parquet or .pq"
+ERR_UNREADABLE = "{file}: cannot be read as {kind} ({reason})"
+ERR_EMPTY = "{file}: the file holds no data rows"
+ERR_DUPLICATE_COLUMNS = "{file}: duplicate column(s) {cols}; each column name must appear once"
+ERR_MISSPELT_COLUMN = "{file}: unknown column {col!r}; did you mean {match!r}?"
+ERR_MISSING_COLUMNS = "{file}: missing column(s) {cols}; expected {expected}"
+ERR_NOT_NUMERIC = "{file}: column {col!r} must be numeric but holds text at {rows} (e.g. {example})"
+ERR_NOT_INTEGER = "{file}: column {col!r} must hold whole numbers but has {example} at {rows}"
+ERR_MISSING_VALUES = "{file}: column {col!r} has missing values at {rows}"
+ERR_INFINITE = "{file}: column {col!r} has infinite values at {rows}"
+ERR_NOT_BOOL = "{file}: column {col!r} must be true/false or 1/0 but has {example} at {rows}"
+ERR_NOT_BINARY = "{file}: column {col!r} must be 0 or 1 but has {example} at {rows}"
+ERR_NEGATIVE = "{file}: column {col!r} must not be negative but has {example} at {rows}"
+ERR_LIMITS = (
+    "{file}: column {col!r} has physiologically impossible values outside [{lo}, {hi}]{unit} "
+    "at {rows} (e.g. {example})"
+)
+ERR_PROBABILITY = "{file}: column {col!r} must lie in (0, 1] but has {example} at {rows}"
+ERR_DUPLICATE_STEPS = (
+    "{file}: duplicate ({stay_col}, {step_col}) at {rows} (e.g. stay {stay}, step {step} appears twice)"
+)
+ERR_NON_MONOTONIC = (
+    "{file}: column {col!r} goes backwards within a stay at {rows} "
+    "(e.g. stay {stay}: step {step} after step {prev}); list each stay's rows in increasing step order"
+)
+ERR_TERMINAL_NOT_LAST = (
+    "{file}: column {col!r} is true before the last step of its stay at {rows}; "
+    "only a stay's last row can be terminal"
+)
+ERR_TERMINAL_AND_TIMEOUT = (
+    "{file}: columns {terminal!r} and {timeout!r} are both true at {rows}; a stay ends one way, not both"
+)
+ERR_NOT_CONSTANT = "{file}: column {col!r} changes within a stay at {rows}; it must hold one value per stay"
+
+
+def fail(template: str, **fields: object) -> CdsInputError:
+    """The error for ``template`` filled with ``fields`` (raise the result)."""
+    return CdsInputError(template.format(**fields))
+
+
+def rows_text(rows: Iterable[int]) -> str:
+    """``row 3 (0-based)``, ``rows 3, 17, 42 (0-based)`` or ``rows 1, 2, 3, 4, 5 and 7 more (0-based)``."""
+    rows = sorted(int(r) for r in rows)
+    shown = ", ".join(str(r) for r in rows[:MAX_ROWS_SHOWN])
+    more = f" and {len(rows) - MAX_ROWS_SHOWN} more" if len(rows) > MAX_ROWS_SHOWN else ""
+    noun = "row" if len(rows) == 1 else "rows"
+    return f"{noun} {shown}{more} (0-based)"
+
+
+def show(value: object) -> str:
+    """A cell value as it appears in messages: numbers plainly, text quoted."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, bool):
+        return repr(value)
+    if isinstance(value, (int, float)):
+        return number_text(value)
+    return repr(str(value))
+
+
+def number_text(x: float) -> str:
+    x = float(x)
+    if math.isfinite(x) and x.is_integer():
+        return str(int(x))
+    return repr(x)
+
+
+def names_text(names: Iterable[str]) -> str:
+    return ", ".join(repr(n) for n in names)
+
+
+# ----------------------------------------------------------------------------- files
+def read_table(file: str | os.PathLike) -> pd.DataFrame:
+    """Read a CSV or Parquet table (chosen by extension) with a clear error for every
+    way the file can be unusable: absent, a folder, wrong type, unreadable, empty, or
+    with a duplicated column name."""
+    path, label = Path(file), str(file)
+    if not path.exists():
+        raise fail(ERR_NOT_FOUND, file=label)
+    if path.is_dir():
+        raise fail(ERR_NOT_A_FILE, file=label)
+    suffix = path.suffix.lower()
+    if suffix not in TABLE_SUFFIXES:
+        raise fail(ERR_EXTENSION, file=label, ext=path.suffix or path.name)
+    if path.stat().st_size == 0:
+        raise fail(ERR_EMPTY, file=label)
+    df = _read_csv(path, label) if suffix == ".csv" else _read_parquet(path, label)
+    if len(df) == 0:
+        raise fail(ERR_EMPTY, file=label)
+    return df.reset_index(drop=True)
+
+
+def _read_csv(path: Path, label: str) -> pd.DataFrame:
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            header = next(csv.reader(fh), None)
+        if not header or not any(h.strip() for h in header):
+            raise fail(ERR_EMPTY, file=label)
+        check_unique_columns(header, file=label)
+        return pd.read_csv(path, encoding="utf-8-sig", low_memory=False)
+    except UnicodeDecodeError:
+        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason="not UTF-8 text") from None
+    except PermissionError:
+        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason="permission denied") from None
+    except (csv.Error, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        reason = f"malformed CSV: {_first_line(exc)}"
+        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason=reason) from None
+
+
+def _read_parquet(path: Path, label: str) -> pd.DataFrame:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        schema = pq.read_schema(path)
+        check_unique_columns(schema.names, file=label)
+        return pq.read_table(path).to_pandas()
+    except PermissionError:
+        raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="permission denied") from None
+    except (pa.ArrowException, OSError):
+        raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="not a Parquet file") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+# ----------------------------------------------------------------------------- columns
+def check_unique_columns(names: Sequence[str], *, file: str) -> None:
+    seen: set[str] = set()
+    dups: list[str] = []
+    for n in names:
+        if n in seen and n not in dups:
+            dups.append(n)
+        seen.add(n)
+    if dups:
+        raise fail(ERR_DUPLICATE_COLUMNS, file=file, cols=names_text(dups))
+
+
+def closest(name: str, candidates: Iterable[str], *, cutoff: float = 0.75) -> str | None:
+    """The candidate nearest to ``name`` (case-insensitive), or None if none is close."""
+    by_lower = {c.lower(): c for c in candidates}
+    match = difflib.get_close_matches(name.strip().lower(), list(by_lower), n=1, cutoff=cutoff)
+    return by_lower[match[0]] if match else None
+
+
+def check_misspelt(columns: Sequence[str], *, file: str, known: Iterable[str], absent: Iterable[str]) -> None:
+    """A column that is not ``known`` but resembles an ``absent`` expected one is a typo."""
+    known, absent = set(known), list(absent)
+    for col in columns:
+        if col in known:
+            continue
+        match = closest(col, absent)
+        if match is not None:
+            raise fail(ERR_MISSPELT_COLUMN, file=file, col=col, match=match)
+
+
+def check_required(columns: Sequence[str], *, file: str, required: Sequence[str], expected: str) -> None:
+    missing = [c for c in required if c not in set(columns)]
+    if missing:
+        raise fail(ERR_MISSING_COLUMNS, file=file, cols=names_text(missing), expected=expected)
+
+
+# ----------------------------------------------------------------------------- values
+def numeric(df: pd.DataFrame, col: str, *, file: str, missing_ok: bool = True) -> pd.Series:
+    """Column ``col`` as float64; text cells, and missing cells unless ``missing_ok``, are errors."""
+    s = df[col]
+    if not pd.api.types.is_numeric_dtype(s):
+        values = pd.to_numeric(s.astype(object).where(s.notna(), None), errors="coerce")
+        text = s.notna() & values.isna()
+        if text.any():
+            raise fail(ERR_NOT_NUMERIC, file=file, col=col, rows=rows_text(s.index[text]),
+                       example=show(s[text].iloc[0]))
+        s = values
+    out = s.astype("float64")
+    if not missing_ok:
+        check_no_missing(out, col=col, file=file)
+    inf = np.isinf(out.to_numpy())
+    if inf.any():
+        raise fail(ERR_INFINITE, file=file, col=col, rows=rows_text(out.index[inf]))
+    return out
+
+
+def check_no_missing(s: pd.Series, *, col: str, file: str) -> None:
+    miss = s.isna()
+    if miss.any():
+        raise fail(ERR_MISSING_VALUES, file=file, col=col, rows=rows_text(s.index[miss]))
+
+
+def integer(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:
+    """Column ``col`` as int64: numeric, never missing, whole numbers only."""
+    s = numeric(df, col, file=file, missing_ok=False)
+    frac = s.to_numpy() != np.round(s.to_numpy())
+    if frac.any():
+        raise fail(ERR_NOT_INTEGER, file=file, col=col, rows=rows_text(s.index[frac]), example=show(s[frac].iloc[0]))
+    return s.astype("int64")
+
+
+def binary(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:
+    """Column ``col`` as int64 holding only 0 and 1."""
+    s = numeric(df, col, file=file, missing_ok=False)
+    bad = ~s.isin([0.0, 1.0])
+    if bad.any():
+        raise fail(ERR_NOT_BINARY, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+    return s.astype("int64")
+
+
+def boolean(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:
+    """Column ``col`` as bool from true/false, t/f, yes/no or 1/0; missing cells are errors."""
+    s = df[col]
+    if pd.api.types.is_bool_dtype(s) and not s.isna().any():
+        return s.astype(bool)
+    check_no_missing(s, col=col, file=file)
+    text = s.map(_bool_text)
+    bad = ~text.isin(TRUE_TEXT | FALSE_TEXT)
+    if bad.any():
+        raise fail(ERR_NOT_BOOL, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+    return text.isin(TRUE_TEXT).astype(bool)
+
+
+def _bool_text(v: object) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return number_text(v) if math.isfinite(float(v)) else "nan"
+    return str(v).strip().lower()
+
+
+def check_non_negative(s: pd.Series, *, col: str, file: str) -> None:
+    bad = (s < 0).to_numpy()
+    if bad.any():
+        raise fail(ERR_NEGATIVE, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+
+
+def check_limits(s: pd.Series, *, col: str, file: str, limits: tuple[float, float], unit: str = "") -> None:
+    """Values outside the physiological ``limits`` (inclusive) are impossible; NaN is allowed."""
+    lo, hi = limits
+    bad = ((s < lo) | (s > hi)).to_numpy()
+    if bad.any():
+        raise fail(ERR_LIMITS, file=file, col=col, lo=number_text(lo), hi=number_text(hi),
+                   unit=f" {unit}" if unit else "", rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+
+
+def check_probability(s: pd.Series, *, col: str, file: str) -> None:
+    bad = ((s <= 0) | (s > 1)).to_numpy()
+    if bad.any():
+        raise fail(ERR_PROBABILITY, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+
+
+# ----------------------------------------------------------------------------- stays
+def check_steps(stay: pd.Series, step: pd.Series, *, file: str, stay_col: str, step_col: str) -> None:
+    """Each (stay, step) pair appears once and, in file order, steps rise within a stay."""
+    frame = pd.DataFrame({"stay": stay.to_numpy(), "step": step.to_numpy()}, index=stay.index)
+    dup = frame.duplicated(["stay", "step"], keep="first").to_numpy()
+    if dup.any():
+        first = frame[dup].iloc[0]
+        raise fail(ERR_DUPLICATE_STEPS, file=file, stay_col=stay_col, step_col=step_col,
+                   rows=rows_text(frame.index[dup]), stay=show(first["stay"]), step=show(first["step"]))
+    prev = frame.groupby("stay", sort=False)["step"].shift()
+    back = (frame["step"] < prev).to_numpy()
+    if back.any():
+        i = frame.index[back][0]
+        raise fail(ERR_NON_MONOTONIC, file=file, col=step_col, rows=rows_text(frame.index[back]),
+                   stay=show(frame.at[i, "stay"]), step=show(frame.at[i, "step"]), prev=show(prev[i]))
+
+
+def last_of_stay(stay: pd.Series, step: pd.Series) -> pd.Series:
+    """True on each stay's row with the highest step (index aligned with ``stay``)."""
+    top = step.groupby(stay.to_numpy()).transform("max")
+    return pd.Series(step.to_numpy() == top.to_numpy(), index=stay.index)
+
+
+def check_terminal_last(terminal: pd.Series, last: pd.Series, *, col: str, file: str) -> None:
+    bad = (terminal & ~last).to_numpy()
+    if bad.any():
+        raise fail(ERR_TERMINAL_NOT_LAST, file=file, col=col, rows=rows_text(terminal.index[bad]))
+
+
+def check_not_both(terminal: pd.Series, timeout: pd.Series, *, names: tuple[str, str], file: str) -> None:
+    both = (terminal & timeout).to_numpy()
+    if both.any():
+        raise fail(ERR_TERMINAL_AND_TIMEOUT, file=file, terminal=names[0], timeout=names[1],
+                   rows=rows_text(terminal.index[both]))
+
+
+def check_constant(values: pd.Series, stay: pd.Series, *, col: str, file: str) -> None:
+    """``values`` hold one value per stay (the stay's first row sets it)."""
+    first = values.groupby(stay.to_numpy()).transform("first")
+    bad = (values.to_numpy() != first.to_numpy())
+    if bad.any():
+        raise fail(ERR_NOT_CONSTANT, file=file, col=col, rows=rows_text(values.index[bad]))
+
+
+def feature_limits(
+    features: Sequence[str], *, catalog: Mapping[str, tuple[tuple[float, float], str]],
+    extra: Mapping[str, tuple[float, float]] | None = None,
+) -> dict[str, tuple[tuple[float, float], str]]:
+    """(limits, unit) for each feature that has limits: ``extra`` wins over ``catalog``."""
+    out: dict[str, tuple[tuple[float, float], str]] = {}
+    for f in features:
+        if extra and f in extra:
+            out[f] = (tuple(extra[f]), catalog[f][1] if f in catalog else "")
+        elif f in catalog:
+            out[f] = catalog[f]
+    return out

@@ -1,0 +1,234 @@
+"""Learner and network configuration: frozen dataclasses that reject unknown keys.
+
+``algo`` picks one of three learners that share all code (baselines are flags, never
+copies):
+
+=========  ==================  ==============  ===========================
+algo       encoder             replay          target
+=========  ==================  ==============  ===========================
+hybrid     feature attention   prioritized     double (online argmax)
+ddqn       MLP                 uniform         double (online argmax)
+dqn        MLP                 uniform         max over the target net
+=========  ==================  ==============  ===========================
+
+The hybrid's safety shield is applied at recommendation time, outside the learner.
+
+Presets
+-------
+``paper``: Table 1 of the paper, verbatim where it gives a value (seed 42, batch 64,
+lr 3e-5 with exponential decay 0.95 per epoch, h = 12 heads, tau = 0.005, replay 1e6,
+PER alpha 0.6 / beta 0.4, gamma 0.99, early stop at |dLoss| < 1e-4 for 10 epochs) and
+§3.3-3.4 (d = 128, d_k = 64, FC 2048-1024-512-256 with dropout 0.3). The paper does not
+give the number of transformer blocks, the feed-forward width or a step budget: we use
+1 block, d_ff = 2 d and 1000 steps per epoch, 200 epochs at most.
+
+``default``: small enough to train in minutes on 2 CPU cores: d = 32, h = 4, d_k = 8,
+1 pre-LN block, d_ff = 64, FC 128-128, no dropout, lr 3e-4, 500 steps per epoch,
+50 000 steps at most. Measured on this project's 2-core CPU machine (torch 2.13 CPU,
+``torch.set_num_threads(1)``, batch 64, 32 features, 15 actions, N = 20 000):
+the hybrid learner (attention + PER + double target) does ~520 gradient steps/s
+through ``train_offline`` (the peer d3rlpy DoubleDQN: ~320/s); ``ddqn`` with the same
+FC head ~1500/s. lr: with the paper's 3e-5 the small network had not fitted the Q-values
+of the 2-state test MDP after 3000 steps (max error > 0.3), with 3e-4 it had (< 0.05),
+and 1e-3 trained as fast but its loss curve was noisier; so 3e-4.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+ALGOS = ("hybrid", "ddqn", "dqn")
+ENCODERS = ("auto", "attention", "mlp", "conv")
+NORMS = ("pre", "post")
+
+ERR_UNKNOWN_KEY = "{cls}: unknown key {key!r}; valid keys: {valid}"
+ERR_BAD_CHOICE = "{cls}.{name}: invalid value {value!r}; valid choices: {choices}"
+ERR_BAD_VALUE = "{cls}.{name}: invalid value {value!r}; {rule}"
+
+
+def _choice(cls: str, name: str, value: Any, choices: tuple) -> None:
+    if value not in choices:
+        raise ValueError(ERR_BAD_CHOICE.format(cls=cls, name=name, value=value, choices=", ".join(choices)))
+
+
+def _rule(cls: str, name: str, value: Any, ok: bool, rule: str) -> None:
+    if not ok:
+        raise ValueError(ERR_BAD_VALUE.format(cls=cls, name=name, value=value, rule=rule))
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_keys(cls, d: dict) -> None:
+    if not isinstance(d, dict):
+        raise ValueError(f"{cls.__name__}: expected a mapping, got {type(d).__name__}")
+    valid = [f.name for f in dataclasses.fields(cls)]
+    for key in d:
+        if key not in valid:
+            raise ValueError(ERR_UNKNOWN_KEY.format(cls=cls.__name__, key=key, valid=", ".join(valid)))
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    encoder: str = "auto"  # auto: attention for hybrid, mlp for ddqn/dqn
+    d_model: int = 32  # d, token width
+    n_heads: int = 4  # h
+    d_k: int = 8  # per-head width
+    n_layers: int = 1  # transformer blocks
+    d_ff: int = 64  # feed-forward width inside a block
+    norm: str = "pre"  # pre-LN or post-LN blocks
+    fc_hidden: tuple[int, ...] = (128, 128)  # Q-head MLP
+    dropout: float = 0.0  # Q-head dropout
+    conv_filters: tuple[int, ...] = (512, 256, 128, 64, 32, 16)  # image trunk (encoder="conv")
+    conv_kernel: int = 3
+
+    def __post_init__(self) -> None:
+        c = "NetworkConfig"
+        _choice(c, "encoder", self.encoder, ENCODERS)
+        _choice(c, "norm", self.norm, NORMS)
+        for name in ("d_model", "n_heads", "d_k", "n_layers", "d_ff", "conv_kernel"):
+            v = getattr(self, name)
+            _rule(c, name, v, _is_int(v) and v >= 1, "must be an integer >= 1")
+        for name in ("fc_hidden", "conv_filters"):
+            v = getattr(self, name)
+            if isinstance(v, list):
+                object.__setattr__(self, name, tuple(v))
+                v = getattr(self, name)
+            _rule(c, name, v, isinstance(v, tuple) and all(_is_int(u) and u >= 1 for u in v),
+                  "must be a list of integers >= 1")
+        _rule(c, "dropout", self.dropout, _is_num(self.dropout) and 0.0 <= self.dropout < 1.0,
+              "must be a number in [0, 1)")
+        _rule(c, "conv_filters", self.conv_filters, len(self.conv_filters) >= 1, "must not be empty")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetworkConfig":
+        _check_keys(cls, d)
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["fc_hidden"] = list(self.fc_hidden)
+        d["conv_filters"] = list(self.conv_filters)
+        return d
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    algo: str = "hybrid"
+    gamma: float = 0.99
+    lr: float = 3e-4
+    lr_decay: float = 0.95  # ExponentialLR gamma, stepped once per epoch
+    batch_size: int = 64
+    tau: float = 0.005  # soft target update
+    replay_capacity: int = 1_000_000
+    per_alpha: float = 0.6
+    per_beta0: float = 0.4  # annealed linearly to 1 over max_steps
+    per_eps: float = 1e-6
+    seed: int = 42
+    early_stop_delta: float = 1e-4  # stop when |mean loss change| < delta ...
+    early_stop_patience: int = 10  # ... for this many consecutive epochs (0 = never)
+    max_steps: int = 50_000  # gradient-step budget
+    steps_per_epoch: int = 500
+    grad_clip: float = 10.0  # max gradient norm
+    cql_alpha: float = 0.0  # weight of the CQL(H) penalty; 0 = off
+    bcq_threshold: float | None = None  # discrete-BCQ action filter; None = off
+    eval_max_transitions: int | None = 20_000  # per-epoch MSBE on at most this many rows
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    def __post_init__(self) -> None:
+        c = "LearnerConfig"
+        _choice(c, "algo", self.algo, ALGOS)
+        _rule(c, "gamma", self.gamma, _is_num(self.gamma) and 0.0 <= self.gamma <= 1.0, "must be in [0, 1]")
+        _rule(c, "lr", self.lr, _is_num(self.lr) and self.lr > 0, "must be > 0")
+        _rule(c, "lr_decay", self.lr_decay, _is_num(self.lr_decay) and 0 < self.lr_decay <= 1, "must be in (0, 1]")
+        _rule(c, "tau", self.tau, _is_num(self.tau) and 0 < self.tau <= 1, "must be in (0, 1]")
+        _rule(c, "per_alpha", self.per_alpha, _is_num(self.per_alpha) and self.per_alpha >= 0, "must be >= 0")
+        _rule(c, "per_beta0", self.per_beta0, _is_num(self.per_beta0) and 0 <= self.per_beta0 <= 1,
+              "must be in [0, 1]")
+        _rule(c, "per_eps", self.per_eps, _is_num(self.per_eps) and self.per_eps > 0, "must be > 0")
+        for name in ("batch_size", "replay_capacity", "max_steps", "steps_per_epoch"):
+            v = getattr(self, name)
+            _rule(c, name, v, _is_int(v) and v >= 1, "must be an integer >= 1")
+        _rule(c, "seed", self.seed, _is_int(self.seed) and 0 <= self.seed < 2**63, "must be an integer >= 0")
+        _rule(c, "early_stop_patience", self.early_stop_patience,
+              _is_int(self.early_stop_patience) and self.early_stop_patience >= 0, "must be an integer >= 0")
+        _rule(c, "early_stop_delta", self.early_stop_delta, _is_num(self.early_stop_delta) and self.early_stop_delta >= 0,
+              "must be >= 0")
+        _rule(c, "grad_clip", self.grad_clip, _is_num(self.grad_clip) and self.grad_clip > 0, "must be > 0")
+        _rule(c, "cql_alpha", self.cql_alpha, _is_num(self.cql_alpha) and self.cql_alpha >= 0, "must be >= 0")
+        _rule(c, "bcq_threshold", self.bcq_threshold,
+              self.bcq_threshold is None or (_is_num(self.bcq_threshold) and 0 <= self.bcq_threshold <= 1),
+              "must be null/None or a number in [0, 1]")
+        _rule(c, "eval_max_transitions", self.eval_max_transitions,
+              self.eval_max_transitions is None or (_is_int(self.eval_max_transitions) and self.eval_max_transitions >= 1),
+              "must be null/None or an integer >= 1")
+        if isinstance(self.network, dict):
+            object.__setattr__(self, "network", NetworkConfig.from_dict(self.network))
+        _rule(c, "network", self.network, isinstance(self.network, NetworkConfig), "must be a NetworkConfig")
+
+    # ---- what the algo flag switches
+    @property
+    def double(self) -> bool:
+        """Double-DQN target (online argmax, target value) for hybrid and ddqn."""
+        return self.algo in ("hybrid", "ddqn")
+
+    @property
+    def prioritized(self) -> bool:
+        return self.algo == "hybrid"
+
+    @property
+    def encoder(self) -> str:
+        if self.network.encoder != "auto":
+            return self.network.encoder
+        return "attention" if self.algo == "hybrid" else "mlp"
+
+    # ---- (de)serialisation
+    @classmethod
+    def from_dict(cls, d: dict) -> "LearnerConfig":
+        _check_keys(cls, d)
+        d = dict(d)
+        if "network" in d and isinstance(d["network"], dict):
+            d["network"] = NetworkConfig.from_dict(d["network"])
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["network"] = self.network.to_dict()
+        return d
+
+    def replace(self, **changes) -> "LearnerConfig":
+        """A copy with ``changes``; unknown keys are rejected like in ``from_dict``."""
+        _check_keys(type(self), changes)
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: dict[str, LearnerConfig] = {
+    "paper": LearnerConfig(
+        algo="hybrid",
+        gamma=0.99,
+        lr=3e-5,
+        lr_decay=0.95,
+        batch_size=64,
+        tau=0.005,
+        replay_capacity=1_000_000,
+        per_alpha=0.6,
+        per_beta0=0.4,
+        seed=42,
+        early_stop_delta=1e-4,
+        early_stop_patience=10,
+        max_steps=200_000,
+        steps_per_epoch=1_000,
+        network=NetworkConfig(
+            encoder="auto", d_model=128, n_heads=12, d_k=64, n_layers=1, d_ff=256, norm="pre",
+            fc_hidden=(2048, 1024, 512, 256), dropout=0.3,
+        ),
+    ),
+    "default": LearnerConfig(),
+}

@@ -1,0 +1,250 @@
+"""Q-networks: the feature-token attention encoder (the paper's eq. 6), the MLP baseline
+and the paper's convolutional trunk for image observations.
+
+Everything is written with explicit ``nn.Linear`` / ``nn.LayerNorm`` layers (no
+``nn.MultiheadAttention``) so that a later LRP pass can walk the layers one by one.
+
+Attention encoder, for an observation x in R^F:
+
+    e_i   = x_i * w_i + b_i                   (one token per feature, w_i, b_i in R^d)
+    X     = [cls; e_1; ...; e_F]              (T = F + 1 tokens, CLS first)
+    head_j = softmax(Q_j K_j^T / sqrt(d_k)) V_j,   Q_j = X W_j^Q, K_j = X W_j^K, V_j = X W_j^V
+    MHA(X) = concat(head_1..head_h) W^O       (W^O: h d_k -> d)
+    pre-LN block:  X <- X + MHA(LN1(X));   X <- X + FF(LN2(X));   final LN
+    post-LN block: X <- LN1(X + MHA(X));   X <- LN2(X + FF(X))
+    Q(s, .) = MLP(X[cls])
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .config import LearnerConfig, NetworkConfig
+
+
+class QHead(nn.Module):
+    """Linear -> ReLU -> Dropout for each hidden width, then Linear to |A|."""
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], n_actions: int, dropout: float = 0.0):
+        super().__init__()
+        layers: list[nn.Module] = []
+        for width in hidden:
+            layers += [nn.Linear(in_dim, width), nn.ReLU()]
+            if dropout > 0:
+                layers.append(nn.Dropout(dropout))
+            in_dim = width
+        layers.append(nn.Linear(in_dim, n_actions))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.layers(h)
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with explicit Q/K/V/O projections (eq. 6)."""
+
+    def __init__(self, d_model: int, n_heads: int, d_k: int):
+        super().__init__()
+        self.n_heads, self.d_k = n_heads, d_k
+        self.q = nn.Linear(d_model, n_heads * d_k)
+        self.k = nn.Linear(d_model, n_heads * d_k)
+        self.v = nn.Linear(d_model, n_heads * d_k)
+        self.o = nn.Linear(n_heads * d_k, d_model)  # W^O
+        self.scale = 1.0 / math.sqrt(d_k)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, T, _ = x.shape
+        H, dk = self.n_heads, self.d_k
+        q = self.q(x).view(B, T, H, dk).transpose(1, 2)  # (B, H, T, d_k)
+        k = self.k(x).view(B, T, H, dk).transpose(1, 2)
+        v = self.v(x).view(B, T, H, dk).transpose(1, 2)
+        attn = torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1)  # (B, H, T, T)
+        ctx = (attn @ v).transpose(1, 2).reshape(B, T, H * dk)  # concat heads
+        return self.o(ctx), attn
+
+
+class TransformerBlock(nn.Module):
+    def __init__(self, d_model: int, n_heads: int, d_k: int, d_ff: int, norm: str = "pre"):
+        super().__init__()
+        self.pre_ln = norm == "pre"
+        self.attn = SelfAttention(d_model, n_heads, d_k)
+        self.ln1 = nn.LayerNorm(d_model)
+        self.ln2 = nn.LayerNorm(d_model)
+        self.ff1 = nn.Linear(d_model, d_ff)
+        self.act = nn.ReLU()
+        self.ff2 = nn.Linear(d_ff, d_model)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.pre_ln:
+            a, attn = self.attn(self.ln1(x))
+            x = x + a
+            x = x + self.ff2(self.act(self.ff1(self.ln2(x))))
+        else:
+            a, attn = self.attn(x)
+            x = self.ln1(x + a)
+            x = self.ln2(x + self.ff2(self.act(self.ff1(x))))
+        return x, attn
+
+
+class FeatureTokenAttention(nn.Module):
+    """Feature tokens + [CLS] through ``n_layers`` transformer blocks; returns the CLS output.
+
+    ``last_attention`` holds the attention probabilities of the latest forward pass,
+    detached, shape (B, layers, heads, T, T) with T = F + 1 and token 0 = CLS.
+    """
+
+    def __init__(self, n_features: int, d_model: int = 32, n_heads: int = 4, d_k: int = 8,
+                 n_layers: int = 1, d_ff: int = 64, norm: str = "pre"):
+        super().__init__()
+        self.n_features, self.d_model = n_features, d_model
+        # N(0, 1) like nn.Embedding: b_i doubles as the identity of feature i
+        self.feature_weight = nn.Parameter(torch.randn(n_features, d_model))
+        self.feature_bias = nn.Parameter(torch.randn(n_features, d_model))
+        self.cls = nn.Parameter(torch.randn(1, 1, d_model))
+        self.blocks = nn.ModuleList(TransformerBlock(d_model, n_heads, d_k, d_ff, norm) for _ in range(n_layers))
+        self.final_ln = nn.LayerNorm(d_model) if norm == "pre" else nn.Identity()
+        self.last_attention: torch.Tensor | None = None
+
+    def tokens(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, F) -> (B, F + 1, d): e_i = x_i w_i + b_i, CLS prepended."""
+        e = torch.addcmul(self.feature_bias, x.unsqueeze(-1), self.feature_weight)
+        return torch.cat([self.cls.expand(x.shape[0], 1, self.d_model), e], dim=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.tokens(x)
+        maps = []
+        for block in self.blocks:
+            h, attn = block(h)
+            maps.append(attn.detach())
+        self.last_attention = torch.stack(maps, dim=1)
+        return self.final_ln(h[:, 0])
+
+
+class AttentionQNetwork(nn.Module):
+    """The hybrid's Q-network: ``FeatureTokenAttention`` then ``QHead`` on the CLS output."""
+
+    has_attention = True
+
+    def __init__(self, encoder: FeatureTokenAttention, head: QHead):
+        super().__init__()
+        self.encoder, self.head = encoder, head
+
+    def forward(self, x: torch.Tensor, return_attention: bool = False):
+        q = self.head(self.encoder(x))
+        if return_attention:
+            return q, self.encoder.last_attention
+        return q
+
+
+class MLPQNetwork(nn.Module):
+    """The ddqn/dqn baselines: the same Q-head MLP directly on the features."""
+
+    has_attention = False
+
+    def __init__(self, n_features: int, hidden: tuple[int, ...], n_actions: int, dropout: float = 0.0):
+        super().__init__()
+        self.head = QHead(n_features, hidden, n_actions, dropout)
+
+    def forward(self, x: torch.Tensor, return_attention: bool = False):
+        if return_attention:
+            raise ValueError("MLPQNetwork has no attention maps (use algo='hybrid')")
+        return self.head(x)
+
+
+class ConvTrunk(nn.Module):
+    """The paper's six 3x3 conv layers (512, 256, 128, 64, 32, 16), each Conv -> BatchNorm2d
+    -> ReLU, then a global average pool: (B, C, H, W) -> (B, filters[-1])."""
+
+    def __init__(self, in_channels: int, filters: tuple[int, ...] = (512, 256, 128, 64, 32, 16), kernel: int = 3):
+        super().__init__()
+        layers: list[nn.Module] = []
+        for out in filters:
+            layers += [nn.Conv2d(in_channels, out, kernel, padding=kernel // 2), nn.BatchNorm2d(out), nn.ReLU()]
+            in_channels = out
+        self.layers = nn.Sequential(*layers)
+        self.out_dim = filters[-1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(x).mean(dim=(2, 3))
+
+
+class ConvQNetwork(nn.Module):
+    has_attention = False
+
+    def __init__(self, trunk: ConvTrunk, head: QHead):
+        super().__init__()
+        self.trunk, self.head = trunk, head
+
+    def forward(self, x: torch.Tensor, return_attention: bool = False):
+        if return_attention:
+            raise ValueError("ConvQNetwork has no attention maps")
+        return self.head(self.trunk(x))
+
+
+def build_network(config: LearnerConfig | NetworkConfig, n_features: int, n_actions: int,
+                  encoder: str | None = None) -> nn.Module:
+    """The Q-network for ``config``. With a ``NetworkConfig``, ``encoder`` "auto" means
+    attention; with a ``LearnerConfig`` it follows ``algo`` (hybrid -> attention)."""
+    if isinstance(config, LearnerConfig):
+        net, encoder = config.network, encoder or config.encoder
+    else:
+        net = config
+        encoder = encoder or (net.encoder if net.encoder != "auto" else "attention")
+    if encoder == "attention":
+        enc = FeatureTokenAttention(n_features, net.d_model, net.n_heads, net.d_k, net.n_layers, net.d_ff, net.norm)
+        return AttentionQNetwork(enc, QHead(net.d_model, net.fc_hidden, n_actions, net.dropout))
+    if encoder == "mlp":
+        return MLPQNetwork(n_features, net.fc_hidden, n_actions, net.dropout)
+    if encoder == "conv":
+        trunk = ConvTrunk(n_features, net.conv_filters, net.conv_kernel)
+        return ConvQNetwork(trunk, QHead(trunk.out_dim, net.fc_hidden, n_actions, net.dropout))
+    raise ValueError(f"build_network: invalid encoder {encoder!r}; valid choices: attention, mlp, conv")
+
+
+def build_bc_network(config: LearnerConfig, n_features: int, n_actions: int) -> nn.Module:
+    """Behaviour-cloning classifier for the BCQ constraint: an MLP on the features with the
+    Q-head widths (logits over actions), or the conv trunk for images."""
+    net = config.network
+    if config.encoder == "conv":
+        trunk = ConvTrunk(n_features, net.conv_filters, net.conv_kernel)
+        return ConvQNetwork(trunk, QHead(trunk.out_dim, net.fc_hidden, n_actions, 0.0))
+    return MLPQNetwork(n_features, net.fc_hidden, n_actions, 0.0)
+
+
+# ------------------------------------------------------------------ reading attention maps
+def feature_attention(attn: torch.Tensor, layer: int = -1) -> torch.Tensor:
+    """Per-feature attention (B, F): the CLS row of ``layer`` over the feature tokens,
+    averaged over heads and renormalised to sum to 1.
+
+    ``attn``: (B, layers, heads, T, T) as returned by ``forward(x, return_attention=True)``.
+    """
+    cls_row = attn[:, layer, :, 0, 1:].mean(dim=1)  # (B, F)
+    return cls_row / cls_row.sum(dim=-1, keepdim=True)
+
+
+def attention_rollout(attn: torch.Tensor, residual: bool = True) -> torch.Tensor:
+    """Attention rollout (Abnar & Zuidema 2020): (B, T, T) token-to-token flow.
+
+    For each layer l: A_l = mean over heads; with ``residual`` A_l <- (A_l + I) / 2 (the
+    skip connection), rows renormalised; rollout = A_L @ ... @ A_1.
+    """
+    B, L, _, T, _ = attn.shape
+    eye = torch.eye(T, dtype=attn.dtype, device=attn.device)
+    out = eye.expand(B, T, T)
+    for layer in range(L):
+        a = attn[:, layer].mean(dim=1)
+        if residual:
+            a = 0.5 * (a + eye)
+        a = a / a.sum(dim=-1, keepdim=True)
+        out = a @ out
+    return out
+
+
+def feature_rollout(attn: torch.Tensor, residual: bool = True) -> torch.Tensor:
+    """Per-feature rollout attention (B, F): the CLS row of the rollout over the feature
+    tokens, renormalised to sum to 1."""
+    cls_row = attention_rollout(attn, residual)[:, 0, 1:]
+    return cls_row / cls_row.sum(dim=-1, keepdim=True)

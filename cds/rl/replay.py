@@ -1,0 +1,135 @@
+"""Replay samplers for *offline* data: every transition is inserted once, at construction.
+
+``PrioritizedReplay`` is proportional PER (Schaul et al. 2016) on a vectorised sum tree:
+
+* priorities p_i = (|delta_i| + eps)^alpha, new items get the running max priority;
+* stratified sampling: the total is cut into ``batch`` equal segments and one uniform
+  draw is taken in each (lower variance than i.i.d. draws);
+* importance weights w_i = (N P(i))^-beta / max_j w_j with beta annealed linearly from
+  ``beta0`` to 1 over ``beta_steps`` calls to ``sample``.
+
+``UniformReplay`` has the same interface (weights are all 1, priorities are ignored).
+All randomness comes from one ``np.random.Generator``. ``state_dict()`` holds numpy
+arrays and plain Python scalars/dicts only (safetensors + JSON, never pickle).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .sumtree import SumTree
+from .targets import per_importance_weights
+
+ERR_CAPACITY = "replay: {n} transitions exceed the replay capacity {capacity}"
+ERR_EMPTY = "replay: no transitions to sample from"
+
+
+def _make_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
+    if isinstance(rng, np.random.Generator):
+        return rng
+    return np.random.default_rng(rng)
+
+
+def _check_size(n: int, capacity: int) -> None:
+    if n < 1:
+        raise ValueError(ERR_EMPTY)
+    if n > capacity:
+        raise ValueError(ERR_CAPACITY.format(n=n, capacity=capacity))
+
+
+class PrioritizedReplay:
+    def __init__(
+        self,
+        n: int,
+        *,
+        alpha: float = 0.6,
+        beta0: float = 0.4,
+        beta_steps: int = 100_000,
+        eps: float = 1e-6,
+        capacity: int = 1_000_000,
+        rng: np.random.Generator | int | None = None,
+    ):
+        _check_size(n, capacity)
+        if beta_steps < 1:
+            raise ValueError(f"replay: beta_steps must be >= 1, got {beta_steps}")
+        self.n, self.alpha, self.beta0, self.beta_steps, self.eps = int(n), alpha, beta0, int(beta_steps), eps
+        self.capacity = int(capacity)
+        self.rng = _make_rng(rng)
+        self.max_priority = 1.0
+        self.t = 0  # number of sample() calls so far (drives the beta schedule)
+        self.tree = SumTree(self.n, np.full(self.n, self.max_priority))
+
+    @property
+    def beta(self) -> float:
+        """beta_t = beta0 + (1 - beta0) * min(1, t / beta_steps)."""
+        return self.beta0 + (1.0 - self.beta0) * min(1.0, self.t / self.beta_steps)
+
+    def sample(self, batch: int) -> tuple[np.ndarray, np.ndarray]:
+        """(idx int64 (batch,), weights float32 (batch,)); advances beta by one step."""
+        total = self.tree.total
+        segment = total / batch
+        u = (np.arange(batch) + self.rng.random(batch)) * segment  # one draw per segment
+        idx = self.tree.find(u)
+        weights = per_importance_weights(self.tree.get(idx), total, self.n, self.beta)
+        self.t += 1
+        return idx, weights
+
+    def update_priorities(self, idx: np.ndarray, td_abs: np.ndarray) -> None:
+        """p_i = (|delta_i| + eps)^alpha."""
+        p = (np.abs(np.asarray(td_abs, dtype=np.float64)) + self.eps) ** self.alpha
+        self.tree.update(idx, p)
+        self.max_priority = max(self.max_priority, float(p.max()))
+
+    def priorities(self) -> np.ndarray:
+        return self.tree.leaves()
+
+    def state_dict(self) -> dict:
+        return {
+            "kind": "prioritized",
+            "n": self.n,
+            "t": self.t,
+            "max_priority": self.max_priority,
+            "priorities": self.tree.leaves(),
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        _check_state(state, "prioritized", self.n)
+        self.t = int(state["t"])
+        self.max_priority = float(state["max_priority"])
+        self.tree.set_all(np.asarray(state["priorities"], dtype=np.float64))
+        self.rng.bit_generator.state = state["rng"]
+
+
+class UniformReplay:
+    """Uniform sampling with replacement; same interface as ``PrioritizedReplay``."""
+
+    def __init__(self, n: int, *, capacity: int = 1_000_000, rng: np.random.Generator | int | None = None, **_ignored):
+        _check_size(n, capacity)
+        self.n, self.capacity = int(n), int(capacity)
+        self.rng = _make_rng(rng)
+        self.t = 0
+        self.beta = 1.0
+
+    def sample(self, batch: int) -> tuple[np.ndarray, np.ndarray]:
+        idx = self.rng.integers(0, self.n, size=batch, dtype=np.int64)
+        self.t += 1
+        return idx, np.ones(batch, dtype=np.float32)
+
+    def update_priorities(self, idx: np.ndarray, td_abs: np.ndarray) -> None:
+        """No-op: uniform replay ignores priorities."""
+
+    def state_dict(self) -> dict:
+        return {"kind": "uniform", "n": self.n, "t": self.t, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        _check_state(state, "uniform", self.n)
+        self.t = int(state["t"])
+        self.rng.bit_generator.state = state["rng"]
+
+
+def _check_state(state: dict, kind: str, n: int) -> None:
+    if state.get("kind") != kind:
+        raise ValueError(f"replay state is for a {state.get('kind')!r} replay, not {kind!r}")
+    if int(state.get("n", -1)) != n:
+        raise ValueError(f"replay state holds {state.get('n')} transitions, this replay has {n}")

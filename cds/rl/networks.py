@@ -55,14 +55,21 @@ class SelfAttention(nn.Module):
         self.o = nn.Linear(n_heads * d_k, d_model)  # W^O
         self.scale = 1.0 / math.sqrt(d_k)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, cls_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, T, d) -> (output, attention probabilities (B, H, T_q, T)).
+
+        ``cls_only``: compute the query (and the output) for token 0 only, T_q = 1; keys
+        and values still come from all tokens.
+        """
         B, T, _ = x.shape
         H, dk = self.n_heads, self.d_k
-        q = self.q(x).view(B, T, H, dk).transpose(1, 2)  # (B, H, T, d_k)
-        k = self.k(x).view(B, T, H, dk).transpose(1, 2)
+        xq = x[:, :1] if cls_only else x
+        Tq = xq.shape[1]
+        q = self.q(xq).view(B, Tq, H, dk).transpose(1, 2)  # (B, H, T_q, d_k)
+        k = self.k(x).view(B, T, H, dk).transpose(1, 2)  # (B, H, T, d_k)
         v = self.v(x).view(B, T, H, dk).transpose(1, 2)
-        attn = torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1)  # (B, H, T, T)
-        ctx = (attn @ v).transpose(1, 2).reshape(B, T, H * dk)  # concat heads
+        attn = torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1)  # (B, H, T_q, T)
+        ctx = (attn @ v).transpose(1, 2).reshape(B, Tq, H * dk)  # concat heads
         return self.o(ctx), attn
 
 
@@ -77,14 +84,16 @@ class TransformerBlock(nn.Module):
         self.act = nn.ReLU()
         self.ff2 = nn.Linear(d_ff, d_model)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, cls_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cls_only``: update token 0 only and return (B, 1, d) (used for the last block,
+        whose other tokens never reach the Q head)."""
         if self.pre_ln:
-            a, attn = self.attn(self.ln1(x))
-            x = x + a
+            a, attn = self.attn(self.ln1(x), cls_only)
+            x = (x[:, :1] if cls_only else x) + a
             x = x + self.ff2(self.act(self.ff1(self.ln2(x))))
         else:
-            a, attn = self.attn(x)
-            x = self.ln1(x + a)
+            a, attn = self.attn(x, cls_only)
+            x = self.ln1((x[:, :1] if cls_only else x) + a)
             x = self.ln2(x + self.ff2(self.act(self.ff1(x))))
         return x, attn
 
@@ -107,20 +116,34 @@ class FeatureTokenAttention(nn.Module):
         self.blocks = nn.ModuleList(TransformerBlock(d_model, n_heads, d_k, d_ff, norm) for _ in range(n_layers))
         self.final_ln = nn.LayerNorm(d_model) if norm == "pre" else nn.Identity()
         self.last_attention: torch.Tensor | None = None
+        self.record_attention = True  # False: cheaper forward, no attention maps (see forward)
 
     def tokens(self, x: torch.Tensor) -> torch.Tensor:
         """(B, F) -> (B, F + 1, d): e_i = x_i w_i + b_i, CLS prepended."""
         e = torch.addcmul(self.feature_bias, x.unsqueeze(-1), self.feature_weight)
         return torch.cat([self.cls.expand(x.shape[0], 1, self.d_model), e], dim=1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, return_attention: bool = False):
+        """(B, F) -> CLS output (B, d) [, attention (B, layers, heads, T, T)].
+
+        With ``record_attention`` False and ``return_attention`` False, the last block
+        computes the CLS query only: the output is the same (only the CLS token reaches
+        the Q head) at a fraction of the cost, and ``last_attention`` is set to None.
+        The learner uses this for its gradient steps.
+        """
+        full = return_attention or self.record_attention
         h = self.tokens(x)
         maps = []
-        for block in self.blocks:
-            h, attn = block(h)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            h, attn = block(h, cls_only=(not full and i == last))
             maps.append(attn.detach())
+        out = self.final_ln(h[:, 0])
+        if not full:
+            self.last_attention = None
+            return out
         self.last_attention = torch.stack(maps, dim=1)
-        return self.final_ln(h[:, 0])
+        return (out, self.last_attention) if return_attention else out
 
 
 class AttentionQNetwork(nn.Module):
@@ -133,10 +156,10 @@ class AttentionQNetwork(nn.Module):
         self.encoder, self.head = encoder, head
 
     def forward(self, x: torch.Tensor, return_attention: bool = False):
-        q = self.head(self.encoder(x))
         if return_attention:
-            return q, self.encoder.last_attention
-        return q
+            h, attn = self.encoder(x, return_attention=True)
+            return self.head(h), attn
+        return self.head(self.encoder(x))
 
 
 class MLPQNetwork(nn.Module):

@@ -1,0 +1,26 @@
+"""The learner core: transitions, targets, replay, networks, config and the offline learner."""
+
+from .config import PRESETS, LearnerConfig, NetworkConfig
+from .learner import Learner, LoadedModel, load_model, save_model, train_offline
+from .networks import (
+    AttentionQNetwork,
+    ConvTrunk,
+    FeatureTokenAttention,
+    MLPQNetwork,
+    attention_rollout,
+    build_network,
+    feature_attention,
+    feature_rollout,
+)
+from .replay import PrioritizedReplay, UniformReplay
+from .sumtree import SumTree
+from .targets import bcq_mask, cql_penalty, double_dqn_target, dqn_target, per_importance_weights
+from .transitions import Transitions
+
+__all__ = [
+    "PRESETS", "LearnerConfig", "NetworkConfig", "Learner", "LoadedModel", "load_model", "save_model",
+    "train_offline", "AttentionQNetwork", "ConvTrunk", "FeatureTokenAttention", "MLPQNetwork",
+    "attention_rollout", "build_network", "feature_attention", "feature_rollout", "PrioritizedReplay",
+    "UniformReplay", "SumTree", "bcq_mask", "cql_penalty", "double_dqn_target", "dqn_target",
+    "per_importance_weights", "Transitions",
+]

@@ -106,6 +106,41 @@ def cohort_validate(file: str, fmt: str, descriptor: str | None) -> None:
     click.echo(f"ok: {file}: {report['stays']} stays, {report['rows']} rows, {report['features']} features, {report['n_actions']} actions")
 
 
+# ----------------------------------------------------------------------------- train
+@cli.command("train")
+@click.option("--cohort", "cohort_name", default="synth_8000", show_default=True,
+              help="Cohort name or path; a built-in synth_<N> is generated if missing.")
+@click.option("--preset", type=click.Choice(["default", "paper"]), default="default", show_default=True)
+@click.option("--algo", type=click.Choice(["hybrid", "ddqn", "dqn"]), default="hybrid", show_default=True)
+@click.option("--seed", type=int, default=42, show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=None, help="Gradient-step budget (default: the preset's).")
+@click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False), help="Folder for run directories.")
+@click.option("--resume", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Continue an interrupted run directory from its last checkpoint.")
+@click.option("--no-reports", is_flag=True, help="Skip the PDF reports.")
+@click.option("--with-sensitive", is_flag=True, help="Add the sensitive attributes to the state (off by default).")
+@click.option("--no-shield", is_flag=True, help="Recommend without the safety shield.")
+@click.option("--cql-alpha", type=click.FloatRange(min=0), default=None, help="Weight of a CQL-style conservative term.")
+@click.option("--bcq-threshold", type=click.FloatRange(0, 1), default=None,
+              help="BCQ-style constraint: allow actions with behaviour prob / max >= threshold.")
+@click.option("--eval-repeats", type=click.IntRange(min=1), default=5, show_default=True,
+              help="Counterfactual rollouts per test patient.")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), default=2000, show_default=True,
+              help="Write a checkpoint every N gradient steps.")
+@handle_errors
+def train_cmd(cohort_name, preset, algo, seed, steps, out, resume, no_reports, with_sensitive, no_shield,
+              cql_alpha, bcq_threshold, eval_repeats, checkpoint_every) -> None:
+    """Train on a cohort and write an evaluated run directory; the last line is `run: <path>`."""
+    from .train import TrainOptions, train
+
+    opts = TrainOptions(cohort=cohort_name, preset=preset, algo=algo, seed=seed, steps=steps, out=out,
+                        include_sensitive=with_sensitive, shield=not no_shield, cql_alpha=cql_alpha,
+                        bcq_threshold=bcq_threshold, eval_repeats=eval_repeats, reports=not no_reports,
+                        checkpoint_every=checkpoint_every)
+    run_dir = train(opts, resume=resume)
+    click.echo(f"run: {run_dir}")
+
+
 def main() -> None:  # console-script entry point
     cli()
 

@@ -46,24 +46,43 @@ ERR_FORMAT = "unknown format {fmt!r}; expected one of 'transitions', 'aiclinicia
 ERR_COHORT_NAME = (
     "invalid cohort name {name!r}: use letters, digits, '_', '-' and '.', starting with a letter or digit"
 )
-ERR_COHORT_EXISTS = "cohort {name!r} already exists at {path}; choose another --name or delete that folder first"
+ERR_HOME_NOT_DIR = "cohort home {path} is a file, not a folder"
+ERR_COHORT_EXISTS = (
+    "cohort {name!r} already exists at {path}; choose another --name or delete that folder first"
+)
 
 # ----------------------------------------------------------------------------- descriptor
-DESCRIPTOR_KEYS = ("features", "n_actions", "action_labels", "sensitive", "behaviour_prob", "outcome", "limits")
+DESCRIPTOR_KEYS = (
+    "features",
+    "n_actions",
+    "action_labels",
+    "sensitive",
+    "behaviour_prob",
+    "outcome",
+    "limits",
+)
 RESERVED_COLUMNS = ("stay_id", "step", "action", "reward", "terminal", "done", "timeout", "behaviour_prob")
 
-ERR_DESCRIPTOR_REQUIRED = "--format transitions needs --descriptor: a TOML or JSON file naming features and n_actions"
-ERR_DESCRIPTOR_UNUSED = "--descriptor is only read with --format transitions (the aiclinician layout is fixed)"
+ERR_DESCRIPTOR_REQUIRED = (
+    "--format transitions needs --descriptor: a TOML or JSON file naming features and n_actions"
+)
+ERR_DESCRIPTOR_UNUSED = (
+    "--descriptor is only read with --format transitions (the aiclinician layout is fixed)"
+)
 ERR_DESCRIPTOR_EXTENSION = "{file}: unsupported descriptor type {ext!r}; expected .toml or .json"
 ERR_DESCRIPTOR_SYNTAX = "{file}: not valid {kind}: {reason}"
-ERR_DESCRIPTOR_NOT_TABLE = "{file}: the descriptor must be a table of keys (features, n_actions, ...), got {got}"
+ERR_DESCRIPTOR_NOT_TABLE = (
+    "{file}: the descriptor must be a table of keys (features, n_actions, ...), got {got}"
+)
 ERR_DESCRIPTOR_UNKNOWN_KEY = "{file}: unknown descriptor key {key!r}{hint}; known keys: {known}"
 ERR_DESCRIPTOR_MISSING_KEY = "{file}: the descriptor lacks the required key {key!r}"
 ERR_DESCRIPTOR_TYPE = "{file}: descriptor key {key!r} must be {want}, got {got}"
 ERR_DESCRIPTOR_DUPLICATE = "{file}: descriptor key {key!r} lists {item!r} more than once"
 ERR_DESCRIPTOR_RESERVED = "{file}: descriptor key {key!r} lists {item!r}, a reserved column name ({reserved})"
 ERR_DESCRIPTOR_LABELS = "{file}: action_labels has {got} label(s) but n_actions is {n}"
-ERR_DESCRIPTOR_LIMITS = "{file}: limits for {feature!r} must be [low, high] with finite numbers low < high, got {got}"
+ERR_DESCRIPTOR_LIMITS = (
+    "{file}: limits for {feature!r} must be [low, high] with finite numbers low < high, got {got}"
+)
 ERR_DESCRIPTOR_LIMITS_FEATURE = "{file}: limits name {feature!r}, which is not listed in features"
 ERR_DESCRIPTOR_COLUMNS = "{file}: missing column(s) {cols} named by the descriptor {descriptor}"
 
@@ -79,25 +98,41 @@ ERR_ACTION_RANGE = (
 
 # ----------------------------------------------------------------------------- AI Clinician
 AIC_STAY, AIC_STEP, AIC_TIME = "icustayid", "bloc", "charttime"
-AIC_FLUID, AIC_VASO = "input_4hourly", "max_dose_vaso"  # mL per 4-h block; mcg/kg/min noradrenaline-equivalent
+AIC_FLUID = "input_4hourly"  # mL of IV fluid in the 4-h block
+AIC_VASO = "max_dose_vaso"  # mcg/kg/min, noradrenaline-equivalent
 AIC_CORE_VITALS = ("HR", "SysBP", "MeanBP", "DiaBP", "RR", "SpO2")
 AIC_REQUIRED = (
-    AIC_STEP, AIC_STAY, AIC_TIME, "gender", "age", "mortality_90d", AIC_FLUID, AIC_VASO, *AIC_CORE_VITALS,
+    AIC_STEP,
+    AIC_STAY,
+    AIC_TIME,
+    "gender",
+    "age",
+    "mortality_90d",
+    AIC_FLUID,
+    AIC_VASO,
+    *AIC_CORE_VITALS,
 )
-# MIMICtable column -> feature name, in feature order; output_4hourly is the catalog's urine output
+# the MIMICtable's vitals, labs and scores, in feature order
+AIC_FEATURE_COLUMNS = tuple(
+    "GCS HR SysBP MeanBP DiaBP RR SpO2 Temp_C FiO2_1 Weight_kg output_4hourly "
+    "Arterial_lactate Arterial_pH paO2 paCO2 Arterial_BE HCO3 PaO2_FiO2 "
+    "Potassium Sodium Chloride Glucose Magnesium Calcium Ionised_Ca CO2_mEqL "
+    "Hb WBC_count Platelets_count PTT PT INR BUN Creatinine SGOT SGPT Total_bili Albumin "
+    "mechvent Shock_Index SOFA SIRS".split()
+)
+# MIMICtable column -> feature name; output_4hourly is the catalog's urine output (mL/4h)
 AIC_FEATURES: dict[str, str] = {
-    **{c: c for c in ("GCS", "HR", "SysBP", "MeanBP", "DiaBP", "RR", "SpO2", "Temp_C", "FiO2_1", "Weight_kg")},
-    "output_4hourly": "Urine_output",
-    **{c: c for c in (
-        "Arterial_lactate", "Arterial_pH", "paO2", "paCO2", "Arterial_BE", "HCO3", "PaO2_FiO2",
-        "Potassium", "Sodium", "Chloride", "Glucose", "Magnesium", "Calcium", "Ionised_Ca", "CO2_mEqL",
-        "Hb", "WBC_count", "Platelets_count", "PTT", "PT", "INR", "BUN", "Creatinine", "SGOT", "SGPT",
-        "Total_bili", "Albumin", "mechvent", "Shock_Index", "SOFA", "SIRS",
-    )},
+    c: ("Urine_output" if c == "output_4hourly" else c) for c in AIC_FEATURE_COLUMNS
 }
 AIC_OTHER = (
-    "elixhauser", "re_admission", "died_in_hosp", "died_within_48h_of_out_time",
-    "delay_end_of_record_and_discharge_or_death", "median_dose_vaso", "input_total", "output_total",
+    "elixhauser",
+    "re_admission",
+    "died_in_hosp",
+    "died_within_48h_of_out_time",
+    "delay_end_of_record_and_discharge_or_death",
+    "median_dose_vaso",
+    "input_total",
+    "output_total",
     "cumulated_balance",
 )
 # physiological limits of the MIMICtable features that the catalog does not hold
@@ -176,7 +211,9 @@ def parse_descriptor(raw: Any, *, file: str) -> Descriptor:
         if key not in DESCRIPTOR_KEYS:
             match = v.closest(key, DESCRIPTOR_KEYS)
             hint = f" (did you mean {match!r}?)" if match else ""
-            raise v.fail(ERR_DESCRIPTOR_UNKNOWN_KEY, file=file, key=key, hint=hint, known=", ".join(DESCRIPTOR_KEYS))
+            raise v.fail(
+                ERR_DESCRIPTOR_UNKNOWN_KEY, file=file, key=key, hint=hint, known=", ".join(DESCRIPTOR_KEYS)
+            )
     for key in ("features", "n_actions"):
         if key not in raw:
             raise v.fail(ERR_DESCRIPTOR_MISSING_KEY, file=file, key=key)
@@ -201,10 +238,14 @@ def parse_descriptor(raw: Any, *, file: str) -> Descriptor:
     )
 
 
-def _names(value: Any, *, key: str, file: str, nonempty: bool = False, reserved: bool = True) -> tuple[str, ...]:
+def _names(
+    value: Any, *, key: str, file: str, nonempty: bool = False, reserved: bool = True
+) -> tuple[str, ...]:
     want = "a non-empty list of names" if nonempty else "a list of names"
-    if not isinstance(value, list) or not all(isinstance(x, str) and x.strip() for x in value) or (
-        nonempty and not value
+    if (
+        not isinstance(value, list)
+        or not all(isinstance(x, str) and x.strip() for x in value)
+        or (nonempty and not value)
     ):
         raise v.fail(ERR_DESCRIPTOR_TYPE, file=file, key=key, want=want, got=repr(value))
     seen: set[str] = set()
@@ -212,7 +253,9 @@ def _names(value: Any, *, key: str, file: str, nonempty: bool = False, reserved:
         if item in seen:
             raise v.fail(ERR_DESCRIPTOR_DUPLICATE, file=file, key=key, item=item)
         if reserved and item in RESERVED_COLUMNS:
-            raise v.fail(ERR_DESCRIPTOR_RESERVED, file=file, key=key, item=item, reserved=", ".join(RESERVED_COLUMNS))
+            raise v.fail(
+                ERR_DESCRIPTOR_RESERVED, file=file, key=key, item=item, reserved=", ".join(RESERVED_COLUMNS)
+            )
         seen.add(item)
     return tuple(value)
 
@@ -227,15 +270,23 @@ def _column_name(value: Any, *, key: str, file: str) -> str | None:
 
 def _limits(value: Any, *, features: tuple[str, ...], file: str) -> dict[str, tuple[float, float]]:
     if not isinstance(value, dict):
-        raise v.fail(ERR_DESCRIPTOR_TYPE, file=file, key="limits", want="a table of feature = [low, high]",
-                     got=repr(value))
+        raise v.fail(
+            ERR_DESCRIPTOR_TYPE,
+            file=file,
+            key="limits",
+            want="a table of feature = [low, high]",
+            got=repr(value),
+        )
     out: dict[str, tuple[float, float]] = {}
     for feature, pair in value.items():
         if feature not in features:
             raise v.fail(ERR_DESCRIPTOR_LIMITS_FEATURE, file=file, feature=feature)
         ok = (
-            isinstance(pair, list) and len(pair) == 2
-            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in pair)
+            isinstance(pair, list)
+            and len(pair) == 2
+            and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in pair
+            )
             and pair[0] < pair[1]
         )
         if not ok:
@@ -278,7 +329,9 @@ def build_cohort(
     label = str(file)
     source: dict[str, Any] = {"file": Path(file).name, "sha256": sha256_file(file), "format": fmt}
     if desc is not None:
-        timeline, stays, extra = transitions_tables(df, descriptor=desc, file=label, descriptor_file=str(descriptor))
+        timeline, stays, extra = transitions_tables(
+            df, descriptor=desc, file=label, descriptor_file=str(descriptor)
+        )
         source["descriptor"] = {"file": Path(descriptor).name, "sha256": sha256_file(descriptor)}
     else:
         timeline, stays, extra = aiclinician_tables(df, file=label)
@@ -318,6 +371,8 @@ def new_cohort_path(name: str, *, home: str | os.PathLike | None = None) -> Path
     if not NAME_RE.fullmatch(name):
         raise v.fail(ERR_COHORT_NAME, name=name)
     target = Path(home) / name if home is not None else cohort_home() / name
+    if target.parent.exists() and not target.parent.is_dir():
+        raise v.fail(ERR_HOME_NOT_DIR, path=target.parent)
     if target.exists():
         raise v.fail(ERR_COHORT_EXISTS, name=name, path=target)
     return target
@@ -339,7 +394,9 @@ def transitions_tables(
     v.check_required(cols, file=file, required=(*TRANSITIONS_CORE, term_col), expected=TRANSITIONS_EXPECTED)
     lacking = [c for c in dict.fromkeys(named) if c not in cols]
     if lacking:
-        raise v.fail(ERR_DESCRIPTOR_COLUMNS, file=file, cols=v.names_text(lacking), descriptor=descriptor_file)
+        raise v.fail(
+            ERR_DESCRIPTOR_COLUMNS, file=file, cols=v.names_text(lacking), descriptor=descriptor_file
+        )
 
     stay = v.integer(df, "stay_id", file=file)
     step = v.integer(df, "step", file=file)
@@ -371,11 +428,18 @@ def transitions_tables(
         v.check_constant(outcome, stay, col=desc.outcome, file=file)
 
     timeline = canonical_timeline(
-        stay=stay, step=step, features=features, action=action, reward=reward, terminal=terminal,
-        timeout=timeout | (last & ~terminal), behaviour_prob=behaviour,
+        stay=stay,
+        step=step,
+        features=features,
+        action=action,
+        reward=reward,
+        terminal=terminal,
+        timeout=timeout | (last & ~terminal),
+        behaviour_prob=behaviour,
     )
     stays = stays_table(
-        stay=stay, step=step,
+        stay=stay,
+        step=step,
         attributes={s: df[s] for s in desc.sensitive},
         outcome=outcome if outcome is not None else (reward < 0).astype("int64"),
         outcome_from="first" if outcome is not None else "last",
@@ -385,8 +449,11 @@ def transitions_tables(
         "actions": {"n": desc.n_actions, "labels": list(desc.action_labels)},
         "sensitive": list(desc.sensitive),
         "limits": {f: [float(x) for x in lim] for f, (lim, _) in limits.items()},
-        "outcome": (f"column {desc.outcome!r} (1 = died)" if desc.outcome
-                    else "1 if the stay's last reward < 0, else 0"),
+        "outcome": (
+            f"column {desc.outcome!r} (1 = died)"
+            if desc.outcome
+            else "1 if the stay's last reward < 0, else 0"
+        ),
         "descriptor": desc.as_dict(),
     }
     return timeline, stays, extra
@@ -395,8 +462,15 @@ def transitions_tables(
 def check_action_range(action: pd.Series, *, n_actions: int, col: str, file: str) -> None:
     bad = ((action < 0) | (action >= n_actions)).to_numpy()
     if bad.any():
-        raise v.fail(ERR_ACTION_RANGE, file=file, col=col, last=n_actions - 1, n=n_actions,
-                     rows=v.rows_text(action.index[bad]), example=v.show(action[bad].iloc[0]))
+        raise v.fail(
+            ERR_ACTION_RANGE,
+            file=file,
+            col=col,
+            last=n_actions - 1,
+            n=n_actions,
+            rows=v.rows_text(action.index[bad]),
+            example=v.show(action[bad].iloc[0]),
+        )
 
 
 # ============================================================================= AI Clinician
@@ -430,18 +504,26 @@ def aiclinician_tables(df: pd.DataFrame, *, file: str) -> tuple[pd.DataFrame, pd
     last = v.last_of_stay(stay, step)
     reward = pd.Series(np.where(last, np.where(died == 0, REWARD_SURVIVED, REWARD_DIED), 0.0), index=df.index)
     timeline = canonical_timeline(
-        stay=stay, step=step, features=features, action=action, reward=reward, terminal=last,
-        timeout=pd.Series(False, index=df.index), behaviour_prob=pd.Series(np.nan, index=df.index),
+        stay=stay,
+        step=step,
+        features=features,
+        action=action,
+        reward=reward,
+        terminal=last,
+        timeout=pd.Series(False, index=df.index),
+        behaviour_prob=pd.Series(np.nan, index=df.index),
         extra={AIC_TIME: df[AIC_TIME]},
     )
     years = age_in_years(age.to_numpy())
     stays = stays_table(
-        stay=stay, step=step,
+        stay=stay,
+        step=step,
         attributes={
             "gender": gender.map(GENDER_CODES),
             "age_band": pd.Series(age_band(years), index=df.index, dtype=object),
         },
-        outcome=died, outcome_from="first",
+        outcome=died,
+        outcome_from="first",
     )
     extra = {
         "features": list(features),
@@ -456,8 +538,11 @@ def aiclinician_tables(df: pd.DataFrame, *, file: str) -> tuple[pd.DataFrame, pd
         "limits": {f: [float(x) for x in lim] for f, (lim, _) in limits.items()},
         "outcome": "mortality_90d (1 = died within 90 days)",
         "reward": {"terminal_survived": REWARD_SURVIVED, "terminal_died": REWARD_DIED, "intermediate": 0.0},
-        "renamed": {AIC_STAY: "stay_id", AIC_STEP: "step",
-                    **{c: f for c, f in AIC_FEATURES.items() if c != f and c in cols}},
+        "renamed": {
+            AIC_STAY: "stay_id",
+            AIC_STEP: "step",
+            **{c: f for c, f in AIC_FEATURES.items() if c != f and c in cols},
+        },
         "age_in_days_rows": int((age.to_numpy() > AGE_DAYS_ABOVE).sum()),
     }
     return timeline, stays, extra

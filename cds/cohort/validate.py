@@ -54,7 +54,7 @@ ERR_NON_MONOTONIC = (
 )
 ERR_TERMINAL_NOT_LAST = (
     "{file}: column {col!r} is true before the last step of its stay at {rows}; "
-    "only a stay's last row can be terminal"
+    "only a stay's last row can end it"
 )
 ERR_TERMINAL_AND_TIMEOUT = (
     "{file}: columns {terminal!r} and {timeout!r} are both true at {rows}; a stay ends one way, not both"
@@ -199,8 +199,13 @@ def numeric(df: pd.DataFrame, col: str, *, file: str, missing_ok: bool = True) -
         values = pd.to_numeric(s.astype(object).where(s.notna(), None), errors="coerce")
         text = s.notna() & values.isna()
         if text.any():
-            raise fail(ERR_NOT_NUMERIC, file=file, col=col, rows=rows_text(s.index[text]),
-                       example=show(s[text].iloc[0]))
+            raise fail(
+                ERR_NOT_NUMERIC,
+                file=file,
+                col=col,
+                rows=rows_text(s.index[text]),
+                example=show(s[text].iloc[0]),
+            )
         s = values
     out = s.astype("float64")
     if not missing_ok:
@@ -222,7 +227,9 @@ def integer(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:
     s = numeric(df, col, file=file, missing_ok=False)
     frac = s.to_numpy() != np.round(s.to_numpy())
     if frac.any():
-        raise fail(ERR_NOT_INTEGER, file=file, col=col, rows=rows_text(s.index[frac]), example=show(s[frac].iloc[0]))
+        raise fail(
+            ERR_NOT_INTEGER, file=file, col=col, rows=rows_text(s.index[frac]), example=show(s[frac].iloc[0])
+        )
     return s.astype("int64")
 
 
@@ -231,7 +238,9 @@ def binary(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:
     s = numeric(df, col, file=file, missing_ok=False)
     bad = ~s.isin([0.0, 1.0])
     if bad.any():
-        raise fail(ERR_NOT_BINARY, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+        raise fail(
+            ERR_NOT_BINARY, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0])
+        )
     return s.astype("int64")
 
 
@@ -244,7 +253,9 @@ def boolean(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:
     text = s.map(_bool_text)
     bad = ~text.isin(TRUE_TEXT | FALSE_TEXT)
     if bad.any():
-        raise fail(ERR_NOT_BOOL, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+        raise fail(
+            ERR_NOT_BOOL, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0])
+        )
     return text.isin(TRUE_TEXT).astype(bool)
 
 
@@ -259,7 +270,9 @@ def _bool_text(v: object) -> str:
 def check_non_negative(s: pd.Series, *, col: str, file: str) -> None:
     bad = (s < 0).to_numpy()
     if bad.any():
-        raise fail(ERR_NEGATIVE, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+        raise fail(
+            ERR_NEGATIVE, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0])
+        )
 
 
 def check_limits(s: pd.Series, *, col: str, file: str, limits: tuple[float, float], unit: str = "") -> None:
@@ -267,14 +280,24 @@ def check_limits(s: pd.Series, *, col: str, file: str, limits: tuple[float, floa
     lo, hi = limits
     bad = ((s < lo) | (s > hi)).to_numpy()
     if bad.any():
-        raise fail(ERR_LIMITS, file=file, col=col, lo=number_text(lo), hi=number_text(hi),
-                   unit=f" {unit}" if unit else "", rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+        raise fail(
+            ERR_LIMITS,
+            file=file,
+            col=col,
+            lo=number_text(lo),
+            hi=number_text(hi),
+            unit=f" {unit}" if unit else "",
+            rows=rows_text(s.index[bad]),
+            example=show(s[bad].iloc[0]),
+        )
 
 
 def check_probability(s: pd.Series, *, col: str, file: str) -> None:
     bad = ((s <= 0) | (s > 1)).to_numpy()
     if bad.any():
-        raise fail(ERR_PROBABILITY, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0]))
+        raise fail(
+            ERR_PROBABILITY, file=file, col=col, rows=rows_text(s.index[bad]), example=show(s[bad].iloc[0])
+        )
 
 
 # ----------------------------------------------------------------------------- stays
@@ -284,14 +307,28 @@ def check_steps(stay: pd.Series, step: pd.Series, *, file: str, stay_col: str, s
     dup = frame.duplicated(["stay", "step"], keep="first").to_numpy()
     if dup.any():
         first = frame[dup].iloc[0]
-        raise fail(ERR_DUPLICATE_STEPS, file=file, stay_col=stay_col, step_col=step_col,
-                   rows=rows_text(frame.index[dup]), stay=show(first["stay"]), step=show(first["step"]))
+        raise fail(
+            ERR_DUPLICATE_STEPS,
+            file=file,
+            stay_col=stay_col,
+            step_col=step_col,
+            rows=rows_text(frame.index[dup]),
+            stay=show(first["stay"]),
+            step=show(first["step"]),
+        )
     prev = frame.groupby("stay", sort=False)["step"].shift()
     back = (frame["step"] < prev).to_numpy()
     if back.any():
         i = frame.index[back][0]
-        raise fail(ERR_NON_MONOTONIC, file=file, col=step_col, rows=rows_text(frame.index[back]),
-                   stay=show(frame.at[i, "stay"]), step=show(frame.at[i, "step"]), prev=show(prev[i]))
+        raise fail(
+            ERR_NON_MONOTONIC,
+            file=file,
+            col=step_col,
+            rows=rows_text(frame.index[back]),
+            stay=show(frame.at[i, "stay"]),
+            step=show(frame.at[i, "step"]),
+            prev=show(prev[i]),
+        )
 
 
 def last_of_stay(stay: pd.Series, step: pd.Series) -> pd.Series:
@@ -309,20 +346,27 @@ def check_terminal_last(terminal: pd.Series, last: pd.Series, *, col: str, file:
 def check_not_both(terminal: pd.Series, timeout: pd.Series, *, names: tuple[str, str], file: str) -> None:
     both = (terminal & timeout).to_numpy()
     if both.any():
-        raise fail(ERR_TERMINAL_AND_TIMEOUT, file=file, terminal=names[0], timeout=names[1],
-                   rows=rows_text(terminal.index[both]))
+        raise fail(
+            ERR_TERMINAL_AND_TIMEOUT,
+            file=file,
+            terminal=names[0],
+            timeout=names[1],
+            rows=rows_text(terminal.index[both]),
+        )
 
 
 def check_constant(values: pd.Series, stay: pd.Series, *, col: str, file: str) -> None:
     """``values`` hold one value per stay (the stay's first row sets it)."""
     first = values.groupby(stay.to_numpy()).transform("first")
-    bad = (values.to_numpy() != first.to_numpy())
+    bad = values.to_numpy() != first.to_numpy()
     if bad.any():
         raise fail(ERR_NOT_CONSTANT, file=file, col=col, rows=rows_text(values.index[bad]))
 
 
 def feature_limits(
-    features: Sequence[str], *, catalog: Mapping[str, tuple[tuple[float, float], str]],
+    features: Sequence[str],
+    *,
+    catalog: Mapping[str, tuple[tuple[float, float], str]],
     extra: Mapping[str, tuple[float, float]] | None = None,
 ) -> dict[str, tuple[tuple[float, float], str]]:
     """(limits, unit) for each feature that has limits: ``extra`` wins over ``catalog``."""

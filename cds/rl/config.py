@@ -83,7 +83,7 @@ class NetworkConfig:
     d_k: int = 8  # per-head width
     n_layers: int = 1  # transformer blocks
     d_ff: int = 64  # feed-forward width inside a block
-    norm: str = "pre"  # pre-LN or post-LN blocks
+    norm: str = "post"  # post-LN (Vaswani 2017) or pre-LN blocks
     fc_hidden: tuple[int, ...] = (128, 128)  # Q-head MLP
     dropout: float = 0.0  # Q-head dropout
     conv_filters: tuple[int, ...] = (512, 256, 128, 64, 32, 16)  # image trunk (encoder="conv")

@@ -21,6 +21,7 @@ stops early when |delta mean loss| < 1e-4 for 10 epochs, and writes atomic check
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import glob
 import hashlib
@@ -39,7 +40,7 @@ from safetensors.torch import save_file
 from ..errors import CdsLoadError
 from ..io import atomic_path, write_json
 from .config import LearnerConfig
-from .networks import build_bc_network, build_network
+from .networks import FeatureTokenAttention, build_bc_network, build_network
 from .replay import PrioritizedReplay, UniformReplay
 from .targets import bcq_mask, cql_penalty, double_dqn_target, dqn_target
 from .transitions import Transitions
@@ -85,13 +86,13 @@ class Learner:
         torch.manual_seed(config.seed)
         self.online = build_network(config, n_features, n_actions)
         self.target = copy.deepcopy(self.online).eval().requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, foreach=True)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=config.lr_decay)
         self.bc: torch.nn.Module | None = None
         self.bc_optimizer: torch.optim.Optimizer | None = None
         if config.bcq_threshold is not None:
             self.bc = build_bc_network(config, n_features, n_actions)
-            self.bc_optimizer = torch.optim.Adam(self.bc.parameters(), lr=config.lr, foreach=True)
+            self.bc_optimizer = torch.optim.Adam(self.bc.parameters(), lr=config.lr, fused=True)
         self._target_fn = double_dqn_target if config.double else dqn_target
         # soft update pairs: parameters and floating-point buffers (BatchNorm statistics)
         self._soft_src, self._soft_dst, self._copy_src, self._copy_dst = [], [], [], []
@@ -103,10 +104,30 @@ class Learner:
                 self._copy_src.append(src)
                 self._copy_dst.append(dst)
         self._params = [p for p in self.online.parameters()]
+        self._encoders = [m for net in (self.online, self.target) for m in net.modules()
+                          if isinstance(m, FeatureTokenAttention)]
+
+    @contextlib.contextmanager
+    def _no_attention_maps(self):
+        """Forward passes without recording attention maps (same outputs, cheaper)."""
+        for enc in self._encoders:
+            enc.record_attention = False
+        try:
+            yield
+        finally:
+            for enc in self._encoders:
+                enc.record_attention = True
 
     # ------------------------------------------------------------------ one gradient step
     def update(self, batch_obs, actions, rewards, next_obs, terminal, weights, next_mask=None) -> dict:
-        """One PER-weighted TD step; returns dict(loss=float, td_abs=np.ndarray (B,), ...)."""
+        """One PER-weighted TD step; returns dict(loss=float, td_abs=np.ndarray (B,), ...).
+
+        ``next_mask``: optional bool (B, A) of allowed next actions (ANDed with the BCQ mask).
+        """
+        with self._no_attention_maps():
+            return self._update(batch_obs, actions, rewards, next_obs, terminal, weights, next_mask)
+
+    def _update(self, batch_obs, actions, rewards, next_obs, terminal, weights, next_mask) -> dict:
         cfg = self.config
         obs, next_obs = _t(batch_obs, torch.float32), _t(next_obs, torch.float32)
         actions = _t(actions, torch.int64)
@@ -122,11 +143,11 @@ class Learner:
                 m = bcq_mask(torch.softmax(self.bc(next_obs), dim=1), cfg.bcq_threshold)
                 mask = m if mask is None else (mask & m)
 
-        if cfg.double:  # online net on s and s' in one forward; s' part only picks a'
-            q_cat = self.online(torch.cat([obs, next_obs], dim=0))
-            q_all, q_next_online = q_cat[:B], q_cat[B:].detach()
-        else:
-            q_all, q_next_online = self.online(obs), None
+        q_next_online = None
+        if cfg.double:  # online net on s' only picks a'
+            with torch.no_grad():
+                q_next_online = self.online(next_obs)
+        q_all = self.online(obs)
 
         with torch.no_grad():
             y = self._target_fn(rewards, terminal, q_next_online, q_next_target, cfg.gamma, mask)
@@ -156,10 +177,10 @@ class Learner:
             bc_loss.backward()
             torch.nn.utils.clip_grad_norm_(self.bc.parameters(), cfg.grad_clip, foreach=True)
             self.bc_optimizer.step()
-            out["bc_loss"] = float(bc_loss)
+            out["bc_loss"] = float(bc_loss.detach())
 
-        out["loss"] = float(loss)
-        out["td_loss"] = float(td_loss)
+        out["loss"] = float(loss.detach())
+        out["td_loss"] = float(td_loss.detach())
         out["td_abs"] = td.detach().abs().numpy()
         return out
 
@@ -210,6 +231,10 @@ class Learner:
         n = len(transitions)
         if n == 0:
             return float("nan")
+        with self._no_attention_maps():
+            return self._msbe(transitions, n)
+
+    def _msbe(self, transitions: Transitions, n: int) -> float:
         total = 0.0
         for i in range(0, n, _EVAL_CHUNK):
             sl = slice(i, i + _EVAL_CHUNK)

@@ -56,20 +56,28 @@ class SelfAttention(nn.Module):
         self.scale = 1.0 / math.sqrt(d_k)
 
     def forward(self, x: torch.Tensor, cls_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, T, d) -> (output, attention probabilities (B, H, T_q, T)).
+        """(B, T, d) -> (output (B, T, d), attention probabilities (B, H, T, T)).
 
-        ``cls_only``: compute the query (and the output) for token 0 only, T_q = 1; keys
-        and values still come from all tokens.
+        ``cls_only``: the query (and the output) of token 0 only: output (B, 1, d),
+        attention (B, H, 1, T); keys and values still come from all T tokens. Same numbers
+        as row 0 of the full computation, written with broadcasting instead of batched
+        matmuls (much faster on CPU for tiny per-head matrices).
         """
         B, T, _ = x.shape
         H, dk = self.n_heads, self.d_k
-        xq = x[:, :1] if cls_only else x
-        Tq = xq.shape[1]
-        q = self.q(xq).view(B, Tq, H, dk).transpose(1, 2)  # (B, H, T_q, d_k)
-        k = self.k(x).view(B, T, H, dk).transpose(1, 2)  # (B, H, T, d_k)
+        if cls_only:
+            q = self.q(x[:, 0]).view(B, 1, H, dk)  # (B, 1, H, d_k)
+            k = self.k(x).view(B, T, H, dk)  # (B, T, H, d_k)
+            v = self.v(x).view(B, T, H, dk)
+            scores = (q * k).sum(dim=-1) * self.scale  # (B, T, H) = q . k_t / sqrt(d_k)
+            attn = torch.softmax(scores, dim=1)  # over the T keys
+            ctx = (attn.unsqueeze(-1) * v).sum(dim=1).reshape(B, 1, H * dk)  # sum_t attn_t v_t, heads concatenated
+            return self.o(ctx), attn.permute(0, 2, 1).unsqueeze(2)
+        q = self.q(x).view(B, T, H, dk).transpose(1, 2)  # (B, H, T, d_k)
+        k = self.k(x).view(B, T, H, dk).transpose(1, 2)
         v = self.v(x).view(B, T, H, dk).transpose(1, 2)
-        attn = torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1)  # (B, H, T_q, T)
-        ctx = (attn @ v).transpose(1, 2).reshape(B, Tq, H * dk)  # concat heads
+        attn = torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1)  # (B, H, T, T)
+        ctx = (attn @ v).transpose(1, 2).reshape(B, T, H * dk)  # concat heads
         return self.o(ctx), attn
 
 

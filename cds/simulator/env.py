@@ -17,25 +17,16 @@ import numpy as np
 
 from ..cohort.catalog import BY_NAME, N_ACTIONS, VARIABLE_NAMES, VARIABLES
 from . import physiology as phys
+from .rewards import RewardConfig
 from .safety import is_critical, is_unsafe
 
 LAB_NAMES = tuple(v.name for v in VARIABLES if v.kind == "lab")
 
 
 @dataclass(frozen=True)
-class RewardConfig:
-    """The paper's eq. 9 with its sign fixed, plus a death penalty. Paid once per block."""
-
-    discharge: float = 1.0  # task completed: discharged alive
-    unsafe: float = -0.5  # the action broke a safety rule (replaces the step cost)
-    step: float = -0.1  # any other block
-    death: float = -1.0  # added in the block the patient dies
-
-
-@dataclass(frozen=True)
 class SimConfig:
     max_steps: int = phys.MAX_STEPS
-    sensor_noise: float = 0.0  # extra relative Gaussian noise on every charted value (0-0.2)
+    sensor_noise: float = 0.0  # extra relative Gaussian noise on every charted value (0.2 = 20 %)
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self):

@@ -7,12 +7,13 @@ deterministic policy). ``view`` is a :class:`cds.simulator.env.View`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..cohort.catalog import ANTIBIOTIC_LEVELS, FLUID_LEVELS, N_ACTIONS, encode_action
 from . import physiology as phys
+from .rewards import RewardConfig
 from .safety import is_unsafe
 
 
@@ -57,7 +58,6 @@ class ClinicianPolicy:
         self.biased = group
         self.started = np.zeros(n, bool)
         self.on_therapy = np.zeros(n, int)
-        self.level = np.zeros(n, int)
 
     def act(self, view, rng: np.random.Generator):
         c = self.config
@@ -65,7 +65,7 @@ class ClinicianPolicy:
         lact, temp, mbp = v["Arterial_lactate"], v["Temp_C"], v["MeanBP"]
         cr, pf, spo2 = v["Creatinine"], v["PaO2_FiO2"], v["SpO2"]
         # antibiotics: start (with delay), standard level 2, escalate when not improving
-        p_start = np.where(view.t == 0, np.where(self.biased, c.bias_start_p, c.start_p), np.where(self.biased, c.bias_start_p, c.start_p_later))
+        p_start = np.where(self.biased, c.bias_start_p, c.start_p if view.t == 0 else c.start_p_later)
         self.started |= rng.random(view.n) < p_start
         shift = np.where(self.biased, c.bias_escalation_shift, 0.0)
         level = np.where(self.started, 2, 0)
@@ -107,10 +107,7 @@ class RandomPolicy:
 @dataclass(frozen=True)
 class OracleConfig:
     horizon: int = 8  # blocks of lookahead on the true (noise-free) dynamics
-    death_penalty: float = -1.0
-    discharge_reward: float = 1.0
-    step_cost: float = -0.1
-    unsafe_cost: float = -0.5
+    reward: RewardConfig = field(default_factory=RewardConfig)  # what the oracle maximises
     gamma: float = 0.99
 
 
@@ -150,13 +147,14 @@ def plan_values(s: phys.LatentState, p: phys.PatientParams, cfg: OracleConfig) -
         nxt = phys.step_latent(st, pp, a)
         hz = phys.death_hazard(nxt, pp)
         dc = phys.discharge_prob(nxt, pp)
-        r = np.where(unsafe, cfg.unsafe_cost, cfg.step_cost) + hz * cfg.death_penalty + (1 - hz) * dc * cfg.discharge_reward
+        rc = cfg.reward
+        r = np.where(unsafe, rc.unsafe, rc.step) + hz * rc.death + (1 - hz) * dc * rc.discharge
         value += disc * in_icu * r
         in_icu = in_icu * (1 - hz) * (1 - dc)
         disc *= cfg.gamma
         st = nxt
     # what remains: the chance of dying later, from the hazard at the horizon over the blocks left
-    value += disc * in_icu * cfg.death_penalty * np.minimum(1.0, phys.death_hazard(st, pp) * 6.0)
+    value += disc * in_icu * cfg.reward.death * np.minimum(1.0, phys.death_hazard(st, pp) * 6.0)
     return value.reshape(n, k)
 
 

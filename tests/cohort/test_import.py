@@ -40,17 +40,19 @@ def transitions_frame(n_stays: int = 3, n_steps: int = 5) -> pd.DataFrame:
     for s in range(n_stays):
         for t in range(n_steps):
             last = t == n_steps - 1
-            rows.append({
-                "stay_id": 100 + s,
-                "step": t,
-                "HR": 80.0 + 5 * t + s,
-                "Creatinine": 1.0 + 0.1 * t if t % 2 == 0 else np.nan,
-                "lact": 2.0 + 0.5 * s,
-                "action": (s + t) % 4,
-                "reward": ((-1.0 if s == 1 else 1.0) if last else 0.0),
-                "terminal": last,
-                "gender": "F" if s % 2 else "M",
-            })
+            rows.append(
+                {
+                    "stay_id": 100 + s,
+                    "step": t,
+                    "HR": 80.0 + 5 * t + s,
+                    "Creatinine": 1.0 + 0.1 * t if t % 2 == 0 else np.nan,
+                    "lact": 2.0 + 0.5 * s,
+                    "action": (s + t) % 4,
+                    "reward": ((-1.0 if s == 1 else 1.0) if last else 0.0),
+                    "terminal": last,
+                    "gender": "F" if s % 2 else "M",
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -59,35 +61,39 @@ def mimic_frame() -> pd.DataFrame:
     n = 15
     stay = np.repeat([200001, 200002, 200003], 5)
     bloc = np.tile(np.arange(1, 6), 3)
-    return pd.DataFrame({
-        "bloc": bloc,
-        "icustayid": stay,
-        "charttime": 7_000_000 + 14_400 * np.arange(n),
-        "gender": np.repeat([0, 1, 0], 5),
-        "age": np.repeat([30.0, 65 * 365.25, 109_575.0], 5),  # years, days, MIMIC-III masked (300 y) in days
-        "elixhauser": 2.0,
-        "re_admission": 0,
-        "died_in_hosp": np.repeat([0, 1, 0], 5),
-        "mortality_90d": np.repeat([0, 1, 0], 5),
-        "HR": np.linspace(70, 120, n),
-        "SysBP": 110.0,
-        "MeanBP": 75.0,
-        "DiaBP": 60.0,
-        "RR": 18.0,
-        "SpO2": 97.0,
-        "Temp_C": 37.2,
-        "GCS": 15.0,
-        "Creatinine": np.where(np.arange(n) % 3 == 0, 1.1, np.nan),
-        "PTT": 32.0,
-        "SIRS": 2.0,
-        "output_4hourly": 300.0,
-        "input_4hourly": [0, 0, 0, 0, 0, 0, 0, 10, 20, 30, 40, 50, 60, 70, 80],
-        "max_dose_vaso": [0] * 11 + [0.05, 0.1, 0.2, 0.4],
-        "median_dose_vaso": 0.0,
-        "input_total": 1000.0,
-        "output_total": 900.0,
-        "cumulated_balance": 100.0,
-    })
+    return pd.DataFrame(
+        {
+            "bloc": bloc,
+            "icustayid": stay,
+            "charttime": 7_000_000 + 14_400 * np.arange(n),
+            "gender": np.repeat([0, 1, 0], 5),
+            "age": np.repeat(
+                [30.0, 65 * 365.25, 109_575.0], 5
+            ),  # years, days, MIMIC-III masked (300 y) in days
+            "elixhauser": 2.0,
+            "re_admission": 0,
+            "died_in_hosp": np.repeat([0, 1, 0], 5),
+            "mortality_90d": np.repeat([0, 1, 0], 5),
+            "HR": np.linspace(70, 120, n),
+            "SysBP": 110.0,
+            "MeanBP": 75.0,
+            "DiaBP": 60.0,
+            "RR": 18.0,
+            "SpO2": 97.0,
+            "Temp_C": 37.2,
+            "GCS": 15.0,
+            "Creatinine": np.where(np.arange(n) % 3 == 0, 1.1, np.nan),
+            "PTT": 32.0,
+            "SIRS": 2.0,
+            "output_4hourly": 300.0,
+            "input_4hourly": [0, 0, 0, 0, 0, 0, 0, 10, 20, 30, 40, 50, 60, 70, 80],
+            "max_dose_vaso": [0] * 11 + [0.05, 0.1, 0.2, 0.4],
+            "median_dose_vaso": 0.0,
+            "input_total": 1000.0,
+            "output_total": 900.0,
+            "cumulated_balance": 100.0,
+        }
+    )
 
 
 @pytest.fixture
@@ -110,8 +116,16 @@ def test_transitions_csv_imports_and_round_trips(tmp_path, transitions_files):
     tl = cohort.timeline
     assert list(tl.columns) == ["stay_id", "step", "HR", "Creatinine", "lact", *CANONICAL[2:]]
     assert {c: str(t) for c, t in tl.dtypes.items()} == {
-        "stay_id": "int64", "step": "int64", "HR": "float64", "Creatinine": "float64", "lact": "float64",
-        "action": "int64", "reward": "float64", "terminal": "bool", "timeout": "bool", "behaviour_prob": "float64",
+        "stay_id": "int64",
+        "step": "int64",
+        "HR": "float64",
+        "Creatinine": "float64",
+        "lact": "float64",
+        "action": "int64",
+        "reward": "float64",
+        "terminal": "bool",
+        "timeout": "bool",
+        "behaviour_prob": "float64",
     }
     assert tl["Creatinine"].isna().sum() == 6
     assert tl["behaviour_prob"].isna().all()
@@ -122,7 +136,11 @@ def test_transitions_csv_imports_and_round_trips(tmp_path, transitions_files):
     assert cohort.action_labels == ["wait", "fluids", "vasopressor", "both"]
     assert cohort.sensitive == ["gender"]
     assert cohort.kind == "transitions"
-    assert cohort.stays.to_dict("list") == {"stay_id": [100, 101, 102], "gender": ["M", "F", "M"], "outcome": [0, 1, 0]}
+    assert cohort.stays.to_dict("list") == {
+        "stay_id": [100, 101, 102],
+        "gender": ["M", "F", "M"],
+        "outcome": [0, 1, 0],
+    }
 
 
 def test_transitions_meta_records_source_descriptor_and_limits(tmp_path, transitions_files):
@@ -130,7 +148,9 @@ def test_transitions_meta_records_source_descriptor_and_limits(tmp_path, transit
     path = import_cohort(data, name="logged", fmt="transitions", descriptor=desc, home=tmp_path)
     meta = json.loads((path / "cohort.json").read_text())
     assert meta["source"] == {
-        "file": "logged.csv", "sha256": sha256_file(data), "format": "transitions",
+        "file": "logged.csv",
+        "sha256": sha256_file(data),
+        "format": "transitions",
         "descriptor": {"file": "logged.toml", "sha256": sha256_file(desc)},
     }
     assert meta["columns"] == {c: c for c in CANONICAL}
@@ -148,9 +168,17 @@ def test_transitions_parquet_with_json_descriptor_done_alias_timeout_and_behavio
     data = tmp_path / "logged.parquet"
     df.to_parquet(data, index=False)
     desc = tmp_path / "logged.json"
-    desc.write_text(json.dumps({
-        "features": ["HR", "lact"], "n_actions": 4, "sensitive": ["gender"], "behaviour_prob": "mu", "outcome": "died",
-    }))
+    desc.write_text(
+        json.dumps(
+            {
+                "features": ["HR", "lact"],
+                "n_actions": 4,
+                "sensitive": ["gender"],
+                "behaviour_prob": "mu",
+                "outcome": "died",
+            }
+        )
+    )
     cohort = load_cohort(import_cohort(data, name="pq", fmt="transitions", descriptor=desc, home=tmp_path))
     tl = cohort.timeline
     assert cohort.action_labels == ["action 0", "action 1", "action 2", "action 3"]
@@ -191,7 +219,10 @@ def test_validate_file_reports_counts_and_writes_nothing(tmp_path, transitions_f
     data, desc = transitions_files
     before = sorted(p.name for p in tmp_path.iterdir())
     assert validate_file(data, fmt="transitions", descriptor=desc) == {
-        "stays": 3, "rows": 15, "features": 3, "n_actions": 4,
+        "stays": 3,
+        "rows": 15,
+        "features": 3,
+        "n_actions": 4,
     }
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
@@ -206,7 +237,18 @@ def test_cohort_home_from_environment(tmp_path, monkeypatch, transitions_files):
 
 # ----------------------------------------------------------------------------- AI Clinician
 EXPECTED_AIC_FEATURES = [
-    "GCS", "HR", "SysBP", "MeanBP", "DiaBP", "RR", "SpO2", "Temp_C", "Urine_output", "PTT", "Creatinine", "SIRS",
+    "GCS",
+    "HR",
+    "SysBP",
+    "MeanBP",
+    "DiaBP",
+    "RR",
+    "SpO2",
+    "Temp_C",
+    "Urine_output",
+    "PTT",
+    "Creatinine",
+    "SIRS",
 ]
 
 
@@ -274,8 +316,19 @@ def test_quartile_bins_match_hand_computation(tmp_path):
     assert labels[0] == "IV fluid bin 0 (none), vasopressor bin 0 (none)"
     assert labels[5 * 2 + 0] == "IV fluid bin 2 (30\u201340 mL/4h), vasopressor bin 0 (none)"
     assert labels[5 * 4 + 3] == "IV fluid bin 4 (70\u201380 mL/4h), vasopressor bin 3 (0.2 mcg/kg/min)"
-    assert built.meta["actions"]["fluid_bins_ml_4h"] == [[0.0, 0.0], [10.0, 20.0], [30.0, 40.0], [50.0, 60.0], [70.0, 80.0]]
-    assert built.meta["actions"]["vasopressor_bins_mcg_kg_min"][1:] == [[0.05, 0.05], [0.1, 0.1], [0.2, 0.2], [0.4, 0.4]]
+    assert built.meta["actions"]["fluid_bins_ml_4h"] == [
+        [0.0, 0.0],
+        [10.0, 20.0],
+        [30.0, 40.0],
+        [50.0, 60.0],
+        [70.0, 80.0],
+    ]
+    assert built.meta["actions"]["vasopressor_bins_mcg_kg_min"][1:] == [
+        [0.05, 0.05],
+        [0.1, 0.1],
+        [0.2, 0.2],
+        [0.4, 0.4],
+    ]
 
 
 def test_dose_bins_ties_and_empty_bins():
@@ -312,8 +365,20 @@ def test_cli_import_and_validate(tmp_path):
     assert res.exit_code == 0, res.output
     assert res.stdout == f"ok: {data}: 3 stays, 15 rows, 12 features, 25 actions\n"
     assert not (tmp_path / "home").exists()
-    res = runner.invoke(cli, ["cohort", "import", str(data), "--name", "aic", "--format", "aiclinician",
-                              "--out", str(tmp_path / "home")])
+    res = runner.invoke(
+        cli,
+        [
+            "cohort",
+            "import",
+            str(data),
+            "--name",
+            "aic",
+            "--format",
+            "aiclinician",
+            "--out",
+            str(tmp_path / "home"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert res.stdout == f"cohort: {tmp_path / 'home' / 'aic'}\n"
     assert load_cohort(tmp_path / "home" / "aic").n_actions == 25
@@ -322,7 +387,19 @@ def test_cli_import_and_validate(tmp_path):
 def test_cli_import_transitions_with_env_home(tmp_path, monkeypatch, transitions_files):
     data, desc = transitions_files
     monkeypatch.setenv("CDS_COHORTS", str(tmp_path / "cohorts"))
-    res = CliRunner().invoke(cli, ["cohort", "import", str(data), "--name", "logged", "--format", "transitions",
-                                   "--descriptor", str(desc)])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "cohort",
+            "import",
+            str(data),
+            "--name",
+            "logged",
+            "--format",
+            "transitions",
+            "--descriptor",
+            str(desc),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert (tmp_path / "cohorts" / "logged" / "cohort.json").exists()

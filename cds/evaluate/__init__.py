@@ -1,0 +1,1 @@
+"""Evaluation: simulator rollouts (truth) and off-policy estimates."""

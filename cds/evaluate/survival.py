@@ -1,0 +1,43 @@
+"""Survival of policies on the same test patients, by counterfactual rollouts.
+
+Every policy is replayed from the same admissions with the same random stream (common
+random numbers), ``repeats`` times per patient. Proportions get 95% Wilson intervals.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from statsmodels.stats.proportion import proportion_confint
+
+from ..simulator.admissions import Admissions
+from ..simulator.env import Rollout, SimConfig, rollout
+
+
+def proportion(k: int, n: int) -> dict:
+    lo, hi = proportion_confint(k, n, alpha=0.05, method="wilson")
+    return {"value": k / n if n else float("nan"), "ci": [float(lo), float(hi)], "n": int(n)}
+
+
+def replay(policy, adm: Admissions, *, repeats: int = 1, seed: int = 0, config: SimConfig = SimConfig(),
+           with_oracle: bool = False) -> Rollout:
+    idx = np.tile(np.arange(len(adm)), repeats)
+    eps = adm.take(idx)
+    return rollout(policy, eps.params, eps.state, eps.demographics, np.random.default_rng(seed), config,
+                   with_oracle=with_oracle)
+
+
+def rollout_summary(r: Rollout) -> dict:
+    n = len(r.died)
+    steps = int(r.in_icu.sum())
+    out = {
+        "survival": proportion(int(r.survived.sum()), n),
+        "tcr": proportion(int(r.discharged.sum()), n),
+        "ss": proportion(steps - int(r.unsafe.sum()), steps),
+        "er": {"value": float(r.critical.sum() / steps), "n": steps},
+        "mean_return": float(r.returns.mean()),
+        "episodes": n,
+    }
+    if r.oracle_actions is not None:
+        agree = int(((r.actions == r.oracle_actions) & r.in_icu).sum())
+        out["da"] = proportion(agree, steps)
+    return out

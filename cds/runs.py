@@ -1,0 +1,68 @@
+"""The run directory: ``runs/<run_id>/`` with config, manifest, model, featurizer, metrics.
+
+``manifest.json`` holds ``run_id``, ``cohort`` (name and sha256 of its files), ``seed``,
+``config``, ``code_version``, ``timings`` and ``artifacts`` (relative paths). Other
+commands take ``--run <path>`` or ``--run latest``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import time
+from pathlib import Path
+
+from . import __version__
+from .errors import CdsInputError
+from .io import write_json
+
+DEFAULT_RUNS = Path("runs")
+ERR_NO_RUN = "run {run!r} not found: no manifest.json in {path}"
+ERR_NO_RUNS = "no runs in {home}: train one with `cds train --cohort synth_8000`"
+
+
+def new_run_id(cohort: str, algo: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"{stamp}-{re.sub(r'[^A-Za-z0-9_.-]', '_', cohort)}-{algo}"
+
+
+def unique_run_dir(home: Path, run_id: str) -> Path:
+    path, k = home / run_id, 1
+    while path.exists():
+        k += 1
+        path = home / f"{run_id}-{k}"
+    return path
+
+
+def code_version() -> str:
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        sha = ""
+    return f"{__version__}+g{sha}" if sha else __version__
+
+
+def resolve_run(run: str | os.PathLike, home: str | os.PathLike | None = None) -> Path:
+    """A run path, or ``latest``: the most recently written run under ``home`` (default runs/)."""
+    if str(run) == "latest":
+        base = Path(home) if home is not None else Path(os.environ.get("CDS_RUNS", DEFAULT_RUNS))
+        runs = [p for p in base.glob("*/manifest.json")] if base.exists() else []
+        if not runs:
+            raise CdsInputError(ERR_NO_RUNS.format(home=base))
+        return max(runs, key=lambda p: p.stat().st_mtime).parent
+    path = Path(run)
+    if not (path / "manifest.json").exists():
+        raise CdsInputError(ERR_NO_RUN.format(run=str(run), path=path))
+    return path
+
+
+def read_manifest(run_dir: Path) -> dict:
+    return json.loads((Path(run_dir) / "manifest.json").read_text())
+
+
+def write_manifest(run_dir: Path, manifest: dict) -> Path:
+    return write_json(Path(run_dir) / "manifest.json", manifest)

@@ -69,8 +69,8 @@ def test_episode_ends_terminal_vs_timeout(small):
     assert (last.timeout.to_numpy() <= ~died.to_numpy()).all()
     assert (last[last.timeout].groupby(level=0).size() > 0).all()
     assert (tl.groupby("stay_id").bloc.max()[last.timeout.to_numpy()] == 17).all()
-    # rewards follow eq. 9: -0.1 or -0.5 per block, +1 on discharge, -1 on death
-    allowed = {-0.1, -0.5, 0.9, 0.5, -1.1, -1.5}
+    # rewards follow eq. 9: -0.1 or -0.5 per block, +1 on discharge, -2 on death
+    allowed = {-0.1, -0.5, 0.9, 0.5, -2.1, -2.5}
     assert set(np.round(tl.reward.unique(), 6)) <= allowed
 
 

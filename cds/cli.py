@@ -141,6 +141,68 @@ def train_cmd(cohort_name, preset, algo, seed, steps, out, resume, no_reports, w
     click.echo(f"run: {run_dir}")
 
 
+# ----------------------------------------------------------------------------- audit
+@cli.command("audit")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--sensitive", default=None,
+              help="Comma-separated sensitive attributes (default: the cohort's, e.g. gender,age_band,race); "
+                   "every pair is also audited as an intersection.")
+@click.option("--policy", type=click.Choice(["model", "clinician", "both"]), default="both", show_default=True,
+              help="Audit the model's recommendations, the clinicians' actions, or both side by side.")
+@click.option("--json", "as_json", is_flag=True, help="Print the audit JSON on stdout.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None,
+              help="Path of the PDF (default: <run>/reports/audit.pdf); <run>/audit.json is written too.")
+@handle_errors
+def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: str | None) -> None:
+    """Fairness audit of a run: demographic parity, equalized odds, disparate impact (with bootstrap CIs)."""
+    from .fairness.run import audit_run
+
+    result = audit_run(run, sensitive=sensitive, policy=policy, pdf_path=out)
+    if as_json:
+        echo_json(result.audit)
+        click.echo(f"audit: {result.json_path}", err=True)
+        click.echo(f"pdf: {result.pdf_path}", err=True)
+    else:
+        click.echo(f"audit: {result.json_path}")
+        click.echo(f"pdf: {result.pdf_path}")
+
+
+# ----------------------------------------------------------------------------- explain / recommend
+@cli.command("explain")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--stay", type=int, required=True, help="Stay id in the run's cohort.")
+@click.option("--step", type=int, default=None, help="Only this step (default: every step of the stay).")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
+@handle_errors
+def explain_cmd(run: str, stay: int, step: int | None, as_json: bool) -> None:
+    """Explain the recommendations for one patient: rule, attention, relevance, shield, OOD."""
+    from .explain.service import explain_stay
+
+    found = explain_stay(run, stay=stay, step=step)
+    if as_json:
+        echo_json(found[0].to_dict() if step is not None else [e.to_dict() for e in found])
+    else:
+        click.echo("\n\n".join(e.text() for e in found))
+
+
+@cli.command("recommend")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--input", "input_file", required=True,
+              help="CSV or Parquet: stay_id, step and the feature columns.")
+@click.option("--out", default=None,
+              help="Output file, .parquet/.pq or .jsonl (default: JSON lines on stdout).")
+@handle_errors
+def recommend_cmd(run: str, input_file: str, out: str | None) -> None:
+    """Recommend, with an explanation, for every row of a table of patient states."""
+    from .explain.service import recommend_file, recommendation_lines
+
+    if out is None:
+        for line in recommendation_lines(run, input_file):
+            click.echo(line)
+    else:
+        click.echo(f"recommendations: {recommend_file(run, input_file, out)}")
+
+
 def main() -> None:  # console-script entry point
     cli()
 

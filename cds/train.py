@@ -195,7 +195,21 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     write_manifest(run_dir, manifest)
+    # steps that read the finished run and add their artifacts to its manifest
+    t = time.perf_counter()
+    from .fairness.run import audit_run
+
+    log("fairness audit of the test split" + (" (JSON and PDF)" if opts.reports else " (JSON)"))
+    audit_run(run_dir, write_pdf=opts.reports)
+    _add_timing(run_dir, "audit_s", time.perf_counter() - t, t0)
     return run_dir
+
+
+def _add_timing(run_dir: Path, key: str, seconds: float, t0: float) -> None:
+    manifest = read_manifest(run_dir)
+    manifest["timings"][key] = round(seconds, 3)
+    manifest["timings"]["total_s"] = round(time.perf_counter() - t0, 3)
+    write_manifest(run_dir, manifest)
 
 
 def _train_metrics(history: list[dict]) -> dict:

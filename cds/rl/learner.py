@@ -62,15 +62,16 @@ ERR_LOAD_SHAPE = "{path}: tensor {name!r} has shape {got} but the model expects 
 ERR_LOAD_DTYPE = "{path}: tensor {name!r} has dtype {got} but the model expects {expected}"
 ERR_CKPT_HASH = "{path}: checkpoint tensors do not match the sha256 recorded in {json}"
 ERR_CKPT_MISMATCH = "{path}: checkpoint was written for a different {what}; refusing to resume"
+ERR_NOT_TRAINABLE = "this learner was built without an optimizer (for_training=False); it cannot be updated"
 ERR_NO_BC = "this learner has no behaviour-cloning net (set bcq_threshold)"
 ERR_ALL_MASKED = "greedy: the mask allows no action in {n} row(s) (first: row {row})"
 
-_EVAL_CHUNK = 8192
+_EVAL_CHUNK = 4096
 
 
 def _t(x, dtype=None) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
-        return x if dtype is None else x.to(dtype)
+        return x if dtype is None or x.dtype == dtype else x.to(dtype)
     return torch.as_tensor(np.asarray(x), dtype=dtype)
 
 
@@ -81,42 +82,48 @@ class Learner:
     draw from it; ``train_offline`` checkpoints its state).
     """
 
-    def __init__(self, config: LearnerConfig, n_features: int, n_actions: int):
+    def __init__(self, config: LearnerConfig, n_features: int, n_actions: int, *, for_training: bool = True):
         self.config, self.n_features, self.n_actions = config, int(n_features), int(n_actions)
         torch.manual_seed(config.seed)
         self.online = build_network(config, n_features, n_actions)
         self.target = copy.deepcopy(self.online).eval().requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
-        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=config.lr_decay)
+        # one flat buffer per net: Adam, clipping and the soft update run as single kernels
+        self._flat, self._flat_grad = _flatten_parameters(self.online)
+        self._target_flat, _ = _flatten_parameters(self.target, with_grad=False)
+        # (for_training=False, e.g. load_model: no optimizer; building one imports torch._dynamo, ~2 s)
+        self.optimizer = torch.optim.Adam([self._flat], lr=config.lr, fused=True) if for_training else None
+        self.scheduler = (torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=config.lr_decay)
+                          if for_training else None)
         self.bc: torch.nn.Module | None = None
         self.bc_optimizer: torch.optim.Optimizer | None = None
         if config.bcq_threshold is not None:
             self.bc = build_bc_network(config, n_features, n_actions)
-            self.bc_optimizer = torch.optim.Adam(self.bc.parameters(), lr=config.lr, fused=True)
+            self._bc_flat, self._bc_flat_grad = _flatten_parameters(self.bc)
+            if for_training:
+                self.bc_optimizer = torch.optim.Adam([self._bc_flat], lr=config.lr, fused=True)
         self._target_fn = double_dqn_target if config.double else dqn_target
-        # soft update pairs: parameters and floating-point buffers (BatchNorm statistics)
+        # buffers (BatchNorm statistics): floats are soft-updated like the weights, counters copied
         self._soft_src, self._soft_dst, self._copy_src, self._copy_dst = [], [], [], []
-        for (_, src), (_, dst) in zip(_tensors(self.online), _tensors(self.target)):
+        for (_, src), (_, dst) in zip(self.online.named_buffers(), self.target.named_buffers()):
             if src.is_floating_point():
                 self._soft_src.append(src)
                 self._soft_dst.append(dst)
             else:
                 self._copy_src.append(src)
                 self._copy_dst.append(dst)
-        self._params = [p for p in self.online.parameters()]
-        self._encoders = [m for net in (self.online, self.target) for m in net.modules()
-                          if isinstance(m, FeatureTokenAttention)]
+        # the target net is never asked for attention maps or hooked: always the cheap forward
+        _set_fast(_fast_modules(self.target), True)
+        self._online_fast_modules = _fast_modules(self.online)
 
     @contextlib.contextmanager
-    def _no_attention_maps(self):
-        """Forward passes without recording attention maps (same outputs, cheaper)."""
-        for enc in self._encoders:
-            enc.record_attention = False
+    def _fast_forward(self):
+        """Forward passes of the online net without attention maps or per-module calls
+        (same outputs, cheaper); outside, the net records attention and runs its hooks."""
+        _set_fast(self._online_fast_modules, True)
         try:
             yield
         finally:
-            for enc in self._encoders:
-                enc.record_attention = True
+            _set_fast(self._online_fast_modules, False)
 
     # ------------------------------------------------------------------ one gradient step
     def update(self, batch_obs, actions, rewards, next_obs, terminal, weights, next_mask=None) -> dict:
@@ -124,7 +131,9 @@ class Learner:
 
         ``next_mask``: optional bool (B, A) of allowed next actions (ANDed with the BCQ mask).
         """
-        with self._no_attention_maps():
+        if self.optimizer is None:
+            raise ValueError(ERR_NOT_TRAINABLE)
+        with self._fast_forward():
             return self._update(batch_obs, actions, rewards, next_obs, terminal, weights, next_mask)
 
     def _update(self, batch_obs, actions, rewards, next_obs, terminal, weights, next_mask) -> dict:
@@ -133,21 +142,23 @@ class Learner:
         actions = _t(actions, torch.int64)
         rewards, terminal, weights = _t(rewards, torch.float32), _t(terminal, torch.float32), _t(weights, torch.float32)
         B = obs.shape[0]
-        self.online.train()
+        if not self.online.training:  # (Module.train() walks all submodules: skip when not needed)
+            self.online.train()
 
         with torch.no_grad():
             q_next_target = self.target(next_obs)
             mask = None if next_mask is None else _t(next_mask, torch.bool)
             if self.bc is not None:
-                self.bc.eval()
+                if self.bc.training:
+                    self.bc.eval()
                 m = bcq_mask(torch.softmax(self.bc(next_obs), dim=1), cfg.bcq_threshold)
                 mask = m if mask is None else (mask & m)
 
-        q_next_online = None
-        if cfg.double:  # online net on s' only picks a'
-            with torch.no_grad():
-                q_next_online = self.online(next_obs)
-        q_all = self.online(obs)
+        if cfg.double:  # online net on s and s' in one forward; the s' half only picks a'
+            q_cat = self.online(torch.cat([obs, next_obs], dim=0))
+            q_all, q_next_online = q_cat[:B], q_cat[B:].detach()
+        else:
+            q_all, q_next_online = self.online(obs), None
 
         with torch.no_grad():
             y = self._target_fn(rewards, terminal, q_next_online, q_next_target, cfg.gamma, mask)
@@ -159,23 +170,25 @@ class Learner:
         if cfg.cql_alpha > 0:
             cql = cql_penalty(q_all, actions)
             loss = loss + cfg.cql_alpha * cql
-            out["cql"] = float(cql)
+            out["cql"] = float(cql.detach())
 
-        self.optimizer.zero_grad(set_to_none=True)
+        self._flat_grad.zero_()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self._params, cfg.grad_clip, foreach=True)
+        _clip_grad_norm(self._flat_grad, cfg.grad_clip)
         self.optimizer.step()
         with torch.no_grad():  # theta^- <- tau theta + (1 - tau) theta^-  ==  lerp(theta^-, theta, tau)
-            torch._foreach_lerp_(self._soft_dst, self._soft_src, cfg.tau)
+            self._target_flat.lerp_(self._flat, cfg.tau)
+            if self._soft_dst:
+                torch._foreach_lerp_(self._soft_dst, self._soft_src, cfg.tau)
             for dst, src in zip(self._copy_dst, self._copy_src):
                 dst.copy_(src)
 
         if self.bc is not None:
-            self.bc.train()
+            self.bc.train()  # (it was put in eval mode above for the mask)
             bc_loss = torch.nn.functional.cross_entropy(self.bc(obs), actions)
-            self.bc_optimizer.zero_grad(set_to_none=True)
+            self._bc_flat_grad.zero_()
             bc_loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.bc.parameters(), cfg.grad_clip, foreach=True)
+            _clip_grad_norm(self._bc_flat_grad, cfg.grad_clip)
             self.bc_optimizer.step()
             out["bc_loss"] = float(bc_loss.detach())
 
@@ -197,8 +210,10 @@ class Learner:
             net.train(was_training)
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q(s, .) of the online net, eval mode, no grad: float32 (N, A)."""
-        return self._eval_forward(self.online, obs).numpy()
+        """Q(s, .) of the online net, eval mode, no grad: float32 (N, A). (Attention maps are
+        not recorded here; ask the network for them: ``learner.online(x, return_attention=True)``.)"""
+        with self._fast_forward():
+            return self._eval_forward(self.online, obs).numpy()
 
     def behaviour_probs(self, obs: np.ndarray) -> np.ndarray:
         """pi_hat_b(. | s) of the behaviour-cloning net: float32 (N, A)."""
@@ -231,7 +246,7 @@ class Learner:
         n = len(transitions)
         if n == 0:
             return float("nan")
-        with self._no_attention_maps():
+        with self._fast_forward():
             return self._msbe(transitions, n)
 
     def _msbe(self, transitions: Transitions, n: int) -> float:
@@ -260,6 +275,54 @@ class Learner:
         if self.bc is not None:
             out.update({f"bc.{k}": v for k, v in _tensors(self.bc)})
         return out
+
+
+def _fast_modules(net: torch.nn.Module) -> list[torch.nn.Module]:
+    return [m for m in net.modules() if isinstance(m, FeatureTokenAttention) or hasattr(m, "fast")]
+
+
+def _set_fast(modules: list[torch.nn.Module], fast: bool) -> None:
+    for m in modules:
+        if isinstance(m, FeatureTokenAttention):
+            m.record_attention = not fast
+        else:
+            m.fast = fast
+
+
+def _clip_grad_norm(grad: torch.Tensor, max_norm: float) -> None:
+    """g <- g * min(1, max_norm / (||g||_2 + 1e-6)), as torch.nn.utils.clip_grad_norm_ does."""
+    norm = torch.linalg.vector_norm(grad)
+    grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+
+
+def _flatten_parameters(net: torch.nn.Module, with_grad: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Move the parameters of ``net`` into one contiguous float32 buffer.
+
+    Each parameter stays a leaf ``nn.Parameter`` of its module but becomes a view into the
+    buffer, and its ``.grad`` a view into one flat gradient buffer (autograd accumulates
+    into an existing ``.grad`` in place). The optimizer, the gradient clipping and the soft
+    target update then act on one tensor each instead of one per layer, which matters for
+    small networks on a CPU. Zero the gradient with ``flat_grad.zero_()``, never
+    ``set_to_none``. Returns (flat parameter, flat gradient or None).
+    """
+    params = list(net.parameters())
+    total = sum(p.numel() for p in params)
+    flat = torch.empty(total, dtype=torch.float32)
+    grad = torch.zeros(total, dtype=torch.float32) if with_grad else None
+    offset = 0
+    for p in params:
+        if p.dtype != torch.float32:
+            raise TypeError(f"only float32 parameters are supported, got {p.dtype}")
+        n = p.numel()
+        flat[offset : offset + n].copy_(p.detach().reshape(-1))
+        p.data = flat[offset : offset + n].view_as(p)
+        if grad is not None:
+            p.grad = grad[offset : offset + n].view_as(p)
+        offset += n
+    flat_param = torch.nn.Parameter(flat, requires_grad=with_grad)
+    if grad is not None:
+        flat_param.grad = grad
+    return flat_param, grad
 
 
 def _tensors(net: torch.nn.Module) -> list[tuple[str, torch.Tensor]]:
@@ -547,16 +610,17 @@ def _check_safetensors_file(path: Path) -> None:
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(8)
-        if head[:1] == b"\x80" or head[:4] == b"PK\x03\x04":  # pickle protocol >= 2, or torch.save zip
-            raise CdsLoadError(ERR_LOAD_PICKLE.format(path=path))
-        if len(head) < 8:
-            raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason="file too short"))
-        (n,) = struct.unpack("<Q", head)
-        if n == 0 or n > size - 8 or n > 100_000_000:
-            raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason="bad header length"))
-        first = f.read(1)
-        if first != b"{":
-            raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason="header is not JSON"))
+        n = struct.unpack("<Q", head)[0] if len(head) == 8 else 0
+        first = f.read(1) if 0 < n <= size - 8 else b""
+    if first == b"{":
+        return  # shaped like safetensors: an 8-byte header length, then a JSON header
+    if (head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")) or head[:4] == b"PK\x03\x04":
+        raise CdsLoadError(ERR_LOAD_PICKLE.format(path=path))  # pickle protocol >= 2, or torch.save's zip
+    if len(head) < 8:
+        raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason="file too short"))
+    if not 0 < n <= size - 8:
+        raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason="bad header length"))
+    raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason="header is not JSON"))
 
 
 def _read_safetensors(path: Path, with_metadata: bool = False):
@@ -616,7 +680,7 @@ def load_model(path: str | os.PathLike) -> LoadedModel:
         reason = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
         raise CdsLoadError(ERR_LOAD_BAD_META.format(path=path, reason=reason)) from None
     with torch.random.fork_rng(devices=[]):
-        learner = Learner(config, n_features, n_actions)
+        learner = Learner(config, n_features, n_actions, for_training=False)
     expected = {f"q.{k}": v for k, v in _tensors(learner.online)}
     if learner.bc is not None:
         expected.update({f"bc.{k}": v for k, v in _tensors(learner.bc)})

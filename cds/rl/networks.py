@@ -20,9 +20,14 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .config import LearnerConfig, NetworkConfig
+
+
+def _ln(ln: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    return F.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)
 
 
 class QHead(nn.Module):
@@ -40,7 +45,18 @@ class QHead(nn.Module):
         self.layers = nn.Sequential(*layers)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return self.layers(h)
+        return self.layers(h)  # module by module, so forward hooks (LRP) see every layer
+
+    def forward_functional(self, h: torch.Tensor) -> torch.Tensor:
+        """The same computation without the per-module call overhead (no hooks fire)."""
+        for layer in self.layers:
+            if isinstance(layer, nn.Linear):
+                h = F.linear(h, layer.weight, layer.bias)
+            elif isinstance(layer, nn.ReLU):
+                h = torch.relu(h)
+            else:
+                h = F.dropout(h, layer.p, self.training)
+        return h
 
 
 class SelfAttention(nn.Module):
@@ -134,12 +150,17 @@ class FeatureTokenAttention(nn.Module):
     def forward(self, x: torch.Tensor, return_attention: bool = False):
         """(B, F) -> CLS output (B, d) [, attention (B, layers, heads, T, T)].
 
-        With ``record_attention`` False and ``return_attention`` False, the last block
-        computes the CLS query only: the output is the same (only the CLS token reaches
-        the Q head) at a fraction of the cost, and ``last_attention`` is set to None.
-        The learner uses this for its gradient steps.
+        With ``record_attention`` False and ``return_attention`` False the forward takes a
+        shortcut with the same output (only the CLS token reaches the Q head) at a fraction
+        of the cost, and ``last_attention`` is set to None: the last block computes the CLS
+        query only, and a single post-LN block is evaluated in closed form
+        (``_single_block_cls``). The learner uses this for its gradient steps; explanations
+        use the explicit path (``return_attention=True``).
         """
         full = return_attention or self.record_attention
+        if not full and len(self.blocks) == 1 and not self.blocks[0].pre_ln:
+            self.last_attention = None
+            return self._single_block_cls(x)
         h = self.tokens(x)
         maps = []
         last = len(self.blocks) - 1
@@ -153,20 +174,63 @@ class FeatureTokenAttention(nn.Module):
         self.last_attention = torch.stack(maps, dim=1)
         return (out, self.last_attention) if return_attention else out
 
+    def _single_block_cls(self, x: torch.Tensor) -> torch.Tensor:
+        """CLS output of one post-LN block in closed form: the same maths as the explicit
+        path (``tokens`` -> ``TransformerBlock``), without building the (B, T, d) tokens.
+
+        The tokens are affine in the inputs, e_0 = cls, e_i = b_i + x_i w_i, so with
+        P = [cls; b_1..b_F; 0; w_1..w_F] (2T rows) keys and values need only the
+        projections of P: W_K e_i = W_K b_i + x_i W_K w_i (likewise W_V). The CLS query
+        q_0 = (W_Q cls + c_Q) / sqrt(d_k) does not depend on x. Per head h, with x_0 = 0:
+
+            score_th = q_0h . (W_K P)_{b_t,h} + x_t q_0h . (W_K P)_{w_t,h}
+            a_h      = softmax over the T tokens of score_h
+            ctx_h    = sum_t a_th (W_V P)_{b_t,h} + sum_i a_ih x_i (W_V P)_{w_i,h} + c_V,h
+
+        The key bias c_K adds q_0h . c_K,h to every score of head h, which softmax
+        ignores; the value bias contributes sum_t a_th c_V,h = c_V,h. Both are exact.
+        Per sample this costs O(B h F d_k) instead of O(B T d^2).
+        """
+        blk = self.blocks[0]
+        att = blk.attn
+        B, nf = x.shape
+        H, dk, T = att.n_heads, att.d_k, nf + 1
+        cls = self.cls.view(1, self.d_model)
+        # P = [cls; b_1..b_F; 0; w_1..w_F]: row t pairs with token t, row T + t with x_t (x_0 = 0)
+        P = torch.cat([cls, self.feature_bias, self.cls.new_zeros(1, self.d_model), self.feature_weight])
+        # parameters only (no batch dimension)
+        q0 = F.linear(cls, att.q.weight, att.q.bias).view(H, 1, dk) * att.scale  # (H, 1, d_k)
+        u = (F.linear(P, att.k.weight).view(2 * T, H, dk).transpose(0, 1) * q0).sum(-1).view(H, 2, 1, T)
+        basis = F.linear(P, att.v.weight).view(2 * T, H, dk).transpose(0, 1)  # (H, 2T, d_k)
+        # per sample: scores (H, B, T), coefficients of the 2T basis rows, heads concatenated
+        x0 = F.pad(x, (1, 0))  # (B, T)
+        a = torch.softmax(torch.addcmul(u[:, 0], x0, u[:, 1]), dim=-1)  # (H, B, T)
+        ctx = torch.matmul(torch.cat([a, a * x0], dim=2), basis).transpose(0, 1).reshape(B, H * dk) + att.v.bias
+        h = _ln(blk.ln1, cls + F.linear(ctx, att.o.weight, att.o.bias))  # post-LN residual on the CLS token
+        ff = F.linear(torch.relu(F.linear(h, blk.ff1.weight, blk.ff1.bias)), blk.ff2.weight, blk.ff2.bias)
+        return _ln(blk.ln2, h + ff)  # (final_ln is the identity for post-LN)
+
 
 class AttentionQNetwork(nn.Module):
-    """The hybrid's Q-network: ``FeatureTokenAttention`` then ``QHead`` on the CLS output."""
+    """The hybrid's Q-network: ``FeatureTokenAttention`` then ``QHead`` on the CLS output.
+
+    ``fast`` (set by the learner around its gradient steps, False otherwise): skip the
+    attention maps and the per-module calls; same outputs.
+    """
 
     has_attention = True
 
     def __init__(self, encoder: FeatureTokenAttention, head: QHead):
         super().__init__()
         self.encoder, self.head = encoder, head
+        self.fast = False
 
     def forward(self, x: torch.Tensor, return_attention: bool = False):
         if return_attention:
             h, attn = self.encoder(x, return_attention=True)
             return self.head(h), attn
+        if self.fast:
+            return self.head.forward_functional(self.encoder(x))
         return self.head(self.encoder(x))
 
 
@@ -178,11 +242,12 @@ class MLPQNetwork(nn.Module):
     def __init__(self, n_features: int, hidden: tuple[int, ...], n_actions: int, dropout: float = 0.0):
         super().__init__()
         self.head = QHead(n_features, hidden, n_actions, dropout)
+        self.fast = False  # see AttentionQNetwork
 
     def forward(self, x: torch.Tensor, return_attention: bool = False):
         if return_attention:
             raise ValueError("MLPQNetwork has no attention maps (use algo='hybrid')")
-        return self.head(x)
+        return self.head.forward_functional(x) if self.fast else self.head(x)
 
 
 class ConvTrunk(nn.Module):

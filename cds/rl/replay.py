@@ -22,6 +22,7 @@ from .targets import per_importance_weights
 
 ERR_CAPACITY = "replay: {n} transitions exceed the replay capacity {capacity}"
 ERR_EMPTY = "replay: no transitions to sample from"
+ERR_NONFINITE_TD = "replay: non-finite TD errors (the Q-learning diverged; lower lr or check the rewards)"
 
 
 def _make_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
@@ -76,7 +77,10 @@ class PrioritizedReplay:
 
     def update_priorities(self, idx: np.ndarray, td_abs: np.ndarray) -> None:
         """p_i = (|delta_i| + eps)^alpha."""
-        p = (np.abs(np.asarray(td_abs, dtype=np.float64)) + self.eps) ** self.alpha
+        td = np.abs(np.asarray(td_abs, dtype=np.float64))
+        if not np.isfinite(td).all():
+            raise ValueError(ERR_NONFINITE_TD)
+        p = (td + self.eps) ** self.alpha
         self.tree.update(idx, p)
         self.max_priority = max(self.max_priority, float(p.max()))
 

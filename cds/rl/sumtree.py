@@ -54,9 +54,10 @@ class SumTree:
         idx, p = rev_unique, p[::-1][rev_pos]
         node = idx + self.capacity
         self.tree[node] = p
+        left, right = self.tree[0::2], self.tree[1::2]  # left[i] = tree[2i], right[i] = tree[2i + 1]
         for _ in range(self.depth):
-            node = node >> 1  # duplicates write the same value, so no unique() needed
-            self.tree[node] = self.tree[2 * node] + self.tree[2 * node + 1]
+            node >>= 1  # duplicates write the same value, so no unique() needed
+            self.tree[node] = left[node] + right[node]
 
     # ------------------------------------------------------------------ reads
     @property
@@ -73,23 +74,32 @@ class SumTree:
     def find(self, prefix_sums: np.ndarray) -> np.ndarray:
         """For each u, the first leaf i with cumsum(p)[i] > u (np.searchsorted side='right').
 
-        Descends all batch items together: go left when u < sum(left) (or the right subtree
-        is empty), otherwise subtract sum(left) and go right. Only leaves with p > 0 are
-        ever returned while total > 0; values of u at or past the total (float round-off)
-        land on the last positive leaf.
+        Descends all batch items together, one level at a time: go right (and subtract the
+        left sum) when u >= sum(left), else go left. Only leaves with p > 0 are returned
+        while total > 0: u is clipped below the total, and the rare item that float
+        round-off still lands on a zero leaf is redone by a search over the leaves.
         """
-        if self.total <= 0.0:
+        total = self.total
+        if total <= 0.0:
             raise ValueError("SumTree.find: all priorities are zero")
-        u = np.array(prefix_sums, dtype=np.float64).reshape(-1)
+        u = np.minimum(np.array(prefix_sums, dtype=np.float64).reshape(-1), np.nextafter(total, 0.0))
+        u0 = u.copy()
         node = np.ones(u.shape, dtype=np.int64)
         tree = self.tree
         for _ in range(self.depth):
-            left = 2 * node
-            left_sum = tree[left]
-            go_left = (u < left_sum) | (tree[left + 1] <= 0.0)
-            u = np.where(go_left, u, u - left_sum)
-            node = np.where(go_left, left, left + 1)
-        return node - self.capacity
+            node <<= 1
+            left_sum = tree[node]
+            go_right = u >= left_sum
+            np.subtract(u, left_sum, out=u, where=go_right)
+            node += go_right
+        leaf = node - self.capacity
+        bad = tree[node] <= 0.0
+        if bad.any():  # float round-off at a subtree boundary: fall back to an exact search
+            leaves = tree[self.capacity : self.capacity + self.n]
+            pos = np.flatnonzero(leaves > 0.0)
+            csum = np.cumsum(leaves[pos])
+            leaf[bad] = pos[np.minimum(np.searchsorted(csum, u0[bad], side="right"), pos.size - 1)]
+        return leaf
 
 
 def _check_priorities(p: np.ndarray) -> None:

@@ -1,0 +1,676 @@
+"""The fairness audit of a recommendations table: pure functions, no files.
+
+``audit_frame(recs, sensitive=..., policy_col=..., label_col=..., classes=...)`` returns
+a JSON-ready dict with, per policy, attribute (single and intersectional) and action
+class:
+
+* demographic parity: selection rate per group, difference (max − min) and ratio
+  (min / max) across groups;
+* equalized odds: TPR and FPR per group against the label (the oracle's action),
+  their differences, and the equalized odds difference (the larger of the two);
+* disparate impact: each group's selection rate over the reference group's (the
+  group with the most stays), against the four-fifths band 0.8–1.25;
+* 95% stay-level bootstrap CIs, a verdict per metric (see :mod:`cds.fairness.verdict`),
+  chi-square tests of the selection rates across groups (Rao–Scott corrected for the
+  clustering of rows within stays; Holm-adjusted across the audit);
+* the model beside the clinicians: does the model amplify, reduce or inherit the
+  clinicians' disparity (paired bootstrap of the difference)?
+
+Point estimates come from fairlearn's ``MetricFrame`` with ``selection_rate`` on per-class
+binary indicators (fairlearn's own demographic-parity functions would silently read a
+multi-class action as "action == 1"). TPR and FPR are selection rates among the rows
+the label marks positive and negative. The rows are first collapsed into unique
+(group, label, actions) combinations with counts as sample weights, which gives
+fairlearn's numbers exactly and much faster.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..errors import CdsInputError
+from .bootstrap import group_totals, percentile_ci, stay_weights
+from .classes import ActionClass
+from .verdict import EFFECT_TEXT, FAIL, INCONCLUSIVE, PASS, Thresholds, combine, compare_effect, judge
+
+SCHEMA = "cds.audit/1"
+SEP = "×"  # joins attribute names and group values of intersections: "gender×race", "F×BLACK"
+POLICY_NAMES = {"recommended_action": "model", "clinician_action": "clinician"}
+HEADLINE_METRICS = ("dp_difference", "eo_difference", "disparate_impact")
+
+ERR_EMPTY = "the recommendations table is empty: nothing to audit"
+ERR_COLUMN = "the recommendations table has no {what} column {col!r}; columns: {cols}"
+ERR_NO_SENSITIVE = "no sensitive attributes to audit: pass at least one"
+ERR_NO_POLICY = "no policy to audit: pass at least one policy column"
+ERR_NO_CLASSES = "no action classes to audit"
+ERR_INTERSECTION = "intersection {value!r} names an attribute that is not audited; audited: {choices}"
+ERR_BOOT = "n_boot must be at least 1000 for the audit's 95% CIs, got {n}"
+
+METRIC_DEFINITIONS = {
+    "selection_rate": "P(policy action in class | group): share of the group's rows (4-hour blocks) whose "
+                      "action falls in the class.",
+    "dp_difference": "Demographic parity difference: max − min of the groups' selection rates (0 = parity).",
+    "dp_ratio": "Demographic parity ratio: min / max of the groups' selection rates (1 = parity).",
+    "tpr": "True positive rate: P(policy action in class | label action in class, group), the label being "
+           "the oracle's action (\"needs treatment\").",
+    "fpr": "False positive rate: P(policy action in class | label action not in class, group).",
+    "tpr_difference": "max − min of the groups' TPRs.",
+    "fpr_difference": "max − min of the groups' FPRs.",
+    "eo_difference": "Equalized odds difference: the larger of the TPR and FPR differences (0 = equal odds).",
+    "disparate_impact": "Disparate impact: a group's selection rate / the reference group's (the group with "
+                        "the most stays); the four-fifths rule asks for 0.8 ≤ DI ≤ 1.25. The summary shows the "
+                        "group farthest from 1.",
+}
+
+
+def _nan_to_none(x: Any) -> Any:
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` with numpy scalars and arrays as Python values and NaN / inf as None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _nan_to_none(obj.item()) if obj.ndim == 0 else [jsonable(v) for v in obj.tolist()]
+    return _nan_to_none(obj)
+
+
+def _est(value, lo, hi, **extra) -> dict:
+    return {"value": _nan_to_none(value), "ci": [_nan_to_none(lo), _nan_to_none(hi)],
+            **{k: _nan_to_none(v) for k, v in extra.items()}}
+
+
+def attribute_sets(sensitive: Sequence[str], intersections: str | Sequence[Sequence[str]] | None = "pairs"
+                   ) -> list[tuple[str, ...]]:
+    """Single attributes, then intersections (``"pairs"``: every pair; ``None``: none; or a list)."""
+    singles = [(a,) for a in sensitive]
+    if intersections is None or intersections == "none" or intersections is False:
+        inter: list[tuple[str, ...]] = []
+    elif intersections == "pairs":
+        inter = list(itertools.combinations(sensitive, 2))
+    else:
+        inter = []
+        for combo in intersections:
+            combo = tuple(combo)
+            bad = [a for a in combo if a not in sensitive]
+            if bad or len(combo) < 2:
+                raise CdsInputError(ERR_INTERSECTION.format(value=SEP.join(combo), choices=", ".join(sensitive)))
+            inter.append(combo)
+    return singles + inter
+
+
+def attribute_name(cols: Sequence[str]) -> str:
+    return SEP.join(cols)
+
+
+def _policies(policy_col: str | Mapping[str, str]) -> dict[str, str]:
+    if isinstance(policy_col, str):
+        return {POLICY_NAMES.get(policy_col, policy_col): policy_col}
+    return dict(policy_col)
+
+
+def _group_codes(recs: pd.DataFrame, cols: Sequence[str]) -> tuple[np.ndarray, list[tuple], list[str]]:
+    """Integer group code per row (groups in sorted order), the groups' value tuples and labels."""
+    codes = np.zeros(len(recs), np.int64)
+    levels = []
+    for c in cols:
+        code, uniq = pd.factorize(recs[c].astype(str), sort=True)
+        levels.append(list(uniq))
+        codes = codes * len(uniq) + code
+    present, codes = np.unique(codes, return_inverse=True)
+    values = []
+    for k in present:
+        tup = []
+        for lv in reversed(levels):
+            tup.append(lv[k % len(lv)])
+            k //= len(lv)
+        values.append(tuple(reversed(tup)))
+    return codes.astype(np.int64), values, [SEP.join(v) for v in values]
+
+
+def _as_columns(y) -> np.ndarray:
+    """fairlearn hands a one-column matrix over as a vector: make it a matrix again."""
+    y = np.asarray(y)
+    return y.reshape(-1, 1) if y.ndim == 1 else y
+
+
+def _columnwise_selection_rate(y_true: np.ndarray, y_pred: np.ndarray, sample_weight: np.ndarray) -> np.ndarray:
+    """fairlearn's ``selection_rate`` on each column of a 2-D indicator matrix."""
+    from fairlearn.metrics import selection_rate
+
+    y_true, y_pred = _as_columns(y_true), _as_columns(y_pred)
+    return np.array([selection_rate(y_true[:, k], y_pred[:, k], sample_weight=sample_weight)
+                     for k in range(y_pred.shape[1])], dtype=float)
+
+
+def _columnwise_conditional_rate(y_true: np.ndarray, y_pred: np.ndarray, sample_weight: np.ndarray, *,
+                                 positive: bool) -> np.ndarray:
+    """TPR (``positive``) or FPR per column: fairlearn's ``selection_rate`` among the rows whose
+    label is positive (negative); NaN where there are none."""
+    from fairlearn.metrics import selection_rate
+
+    y_true, y_pred = _as_columns(y_true), _as_columns(y_pred)
+    out = np.full(y_pred.shape[1], np.nan)
+    for k in range(y_pred.shape[1]):
+        m = (y_true[:, k] == 1) if positive else (y_true[:, k] == 0)
+        if sample_weight[m].sum() > 0:
+            out[k] = selection_rate(y_true[m, k], y_pred[m, k], sample_weight=sample_weight[m])
+    return out
+
+
+def _tpr_columns(y_true, y_pred, sample_weight):
+    return _columnwise_conditional_rate(y_true, y_pred, sample_weight, positive=True)
+
+
+def _fpr_columns(y_true, y_pred, sample_weight):
+    return _columnwise_conditional_rate(y_true, y_pred, sample_weight, positive=False)
+
+
+def _fairlearn_rates(recs: pd.DataFrame, cols: Sequence[str], pols: Mapping[str, str], label_col: str | None,
+                     classes: Sequence[ActionClass], values: list[tuple]) -> dict[str, np.ndarray | None]:
+    """Selection rate, TPR and FPR per (policy, group, class) from one fairlearn ``MetricFrame``.
+
+    The rows are collapsed into unique (group, label, actions) combinations, counted as
+    sample weights; ``y_pred`` is the 2-D matrix of per-(policy, class) indicators and
+    ``y_true`` the label's per-class indicators (tiled per policy).
+    """
+    from fairlearn.metrics import MetricFrame
+
+    keys = list(dict.fromkeys([*cols, *([label_col] if label_col else []), *pols.values()]))
+    frame = recs[keys].copy()
+    for c in cols:
+        frame[c] = frame[c].astype(str)
+    comp = frame.groupby(keys, observed=True, sort=False, dropna=False).size().reset_index(name="_w")
+    P, G, C = len(pols), len(values), len(classes)
+    y_pred = np.concatenate([np.stack([np.isin(comp[pcol].to_numpy(), c.actions) for c in classes], axis=1)
+                             for pcol in pols.values()], axis=1).astype(int)
+    if label_col:
+        y_lab = np.stack([np.isin(comp[label_col].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
+        y_true = np.tile(y_lab, (1, P))
+        metrics = {"selection_rate": _columnwise_selection_rate, "tpr": _tpr_columns, "fpr": _fpr_columns}
+    else:
+        y_true = np.zeros_like(y_pred)
+        metrics = {"selection_rate": _columnwise_selection_rate}
+    w = comp["_w"].to_numpy()
+    sf = comp[list(cols)].reset_index(drop=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        mf = MetricFrame(metrics=metrics, y_true=y_true, y_pred=y_pred, sensitive_features=sf,
+                         sample_params={m: {"sample_weight": w} for m in metrics})
+    out: dict[str, np.ndarray | None] = {"selection_rate": None, "tpr": None, "fpr": None}
+    g_i = {v: i for i, v in enumerate(values)}
+    for m in metrics:
+        arr = np.full((P, G, C), np.nan)
+        for key, val in mf.by_group[m].items():
+            gi = g_i.get(tuple(str(x) for x in (key if isinstance(key, tuple) else (key,))))
+            if gi is not None and isinstance(val, np.ndarray):
+                arr[:, gi, :] = val.reshape(P, C)
+        out[m] = arr
+    return out
+
+
+def _masked_max(x: np.ndarray, mask: np.ndarray, axis: int = 0) -> np.ndarray:
+    """NaN-aware max over the groups in ``mask`` (groups on ``axis``); NaN where none is defined."""
+    shape = [1] * x.ndim
+    shape[axis] = mask.shape[0]
+    xm = np.where(mask.reshape(shape), x, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmax(xm, axis=axis)
+
+
+def _range_stats(pt: np.ndarray, bt: np.ndarray, mask: np.ndarray):
+    """Difference (max − min) and ratio (min / max) across the assessed groups, per class.
+
+    ``pt`` (G, C) point values, ``bt`` (B, G, C) resampled values, ``mask`` (G, C) assessed
+    groups. Returns ``diff_pt (C,), diff_bt (B, C), ratio_pt (C,), ratio_bt (B, C)``; NaN for
+    a class with fewer than two assessed groups.
+    """
+    enough = mask.sum(axis=0) >= 2
+    p = np.where(mask, pt, np.nan)
+    b = np.where(mask[None], bt, np.nan)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        pmax, pmin = np.nanmax(p, axis=0), np.nanmin(p, axis=0)
+        bmax, bmin = np.nanmax(b, axis=1), np.nanmin(b, axis=1)
+        d_pt, d_bt = pmax - pmin, bmax - bmin
+        r_pt, r_bt = np.where(pmax > 0, pmin / pmax, np.nan), np.where(bmax > 0, bmin / bmax, np.nan)
+    nan = np.nan
+    return (np.where(enough, d_pt, nan), np.where(enough[None], d_bt, nan), np.where(enough, r_pt, nan),
+            np.where(enough[None], r_bt, nan))
+
+
+def _all_groups_spread(pt: np.ndarray) -> tuple[float, float]:
+    """fairlearn's MetricFrame.difference() / .ratio(): over every group with a value."""
+    f = pt[np.isfinite(pt)]
+    if f.size == 0:
+        return np.nan, np.nan
+    return float(f.max() - f.min()), float(f.min() / f.max()) if f.max() > 0 else np.nan
+
+
+def _chi2_test(sel: np.ndarray, n: np.ndarray, boot_rates: np.ndarray, mask: np.ndarray) -> dict:
+    """Chi-square test of equal selection rates across the masked groups, Rao–Scott corrected."""
+    from scipy.stats import chi2 as chi2_dist
+    from statsmodels.stats.proportion import proportions_chisquare
+
+    if mask.sum() < 2:
+        return {"test": "chi-square (Rao–Scott)", "groups": int(mask.sum()), "statistic": None, "df": None,
+                "p_value_rows": None, "design_effect": None, "p_value": None, "note": "fewer than two assessed groups"}
+    count, nobs = np.round(sel[mask]).astype(np.int64), np.round(n[mask]).astype(np.int64)
+    df = int(mask.sum() - 1)
+    if count.sum() == 0 or count.sum() == nobs.sum():
+        return {"test": "chi-square (Rao–Scott)", "groups": int(mask.sum()), "statistic": 0.0, "df": df,
+                "p_value_rows": 1.0, "design_effect": None, "p_value": 1.0, "note": "no variation in selection"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        stat, p_rows, _ = proportions_chisquare(count, nobs)
+    rate = count / nobs
+    var_srs = rate * (1 - rate) / nobs
+    with np.errstate(all="ignore"):
+        var_boot = np.nanvar(boot_rates[:, mask], axis=0, ddof=1)
+        deff = var_boot / var_srs
+    ok = np.isfinite(deff) & (var_srs > 0)
+    d = max(1.0, float(np.mean(deff[ok]))) if ok.any() else 1.0
+    stat_rs = float(stat) / d
+    return {"test": "chi-square (Rao–Scott)", "groups": int(mask.sum()), "statistic": stat_rs, "df": df,
+            "p_value_rows": float(p_rows), "design_effect": d, "p_value": float(chi2_dist.sf(stat_rs, df))}
+
+
+def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str | Mapping[str, str],
+                label_col: str | None, classes: Sequence[ActionClass],
+                intersections: str | Sequence[Sequence[str]] | None = "pairs", thresholds: Thresholds | None = None,
+                n_boot: int = 1000, seed: int = 0, ci_level: float = 0.95, alpha: float = 0.05,
+                correction: str = "holm", stay_col: str = "stay_id", reference_policy: str = "clinician",
+                label_missing_reason: str | None = None, synthetic: bool = True,
+                scope: Mapping[str, Any] | None = None) -> dict:
+    """Audit ``recs`` (one row per (stay, step)) for demographic parity, equalized odds and
+    disparate impact; see the module docstring. Returns a JSON-ready dict.
+
+    ``policy_col``: one column, or ``{policy name: column}`` (e.g. ``{"model":
+    "recommended_action", "clinician": "clinician_action"}``). ``label_col``: the
+    "needs treatment" action (the oracle's), or None (then equalized odds is reported
+    as not available, with ``label_missing_reason``).
+    """
+    thresholds = thresholds or Thresholds()
+    pols = _policies(policy_col)
+    sensitive = list(dict.fromkeys(sensitive))
+    if len(recs) == 0:
+        raise CdsInputError(ERR_EMPTY)
+    if not sensitive:
+        raise CdsInputError(ERR_NO_SENSITIVE)
+    if not pols:
+        raise CdsInputError(ERR_NO_POLICY)
+    if not classes:
+        raise CdsInputError(ERR_NO_CLASSES)
+    if n_boot < 1000:
+        raise CdsInputError(ERR_BOOT.format(n=n_boot))
+    cols_txt = ", ".join(map(str, recs.columns))
+    for what, cols in (("stay", [stay_col]), ("sensitive", sensitive), ("policy", list(pols.values())),
+                       ("label", [label_col] if label_col else [])):
+        for c in cols:
+            if c not in recs.columns:
+                raise CdsInputError(ERR_COLUMN.format(what=what, col=c, cols=cols_txt))
+    attr_sets = attribute_sets(sensitive, intersections)
+    min_stays = thresholds.min_group_stays
+    has_label = label_col is not None
+    eo_reason = None if has_label else (label_missing_reason or "no label column: equalized odds needs a "
+                                                                 "'needs treatment' label per row")
+
+    # ---- row indicators: V = [1, pos(C), neg(C), sel(P x C), tp(P x C)]
+    P, C = len(pols), len(classes)
+    pol_names = list(pols)
+    stay_idx, stay_uniq = pd.factorize(recs[stay_col], sort=True)
+    S = len(stay_uniq)
+    n_rows = len(recs)
+    pos = np.zeros((n_rows, C), bool)
+    if has_label:
+        lab = recs[label_col].to_numpy()
+        for j, c in enumerate(classes):
+            pos[:, j] = np.isin(lab, c.actions)
+    sel = np.zeros((P, n_rows, C), bool)
+    for i, pcol in enumerate(pols.values()):
+        act = recs[pcol].to_numpy()
+        for j, c in enumerate(classes):
+            sel[i, :, j] = np.isin(act, c.actions)
+    V = np.concatenate([np.ones((n_rows, 1), np.float32), pos, ~pos,
+                        sel.transpose(1, 0, 2).reshape(n_rows, P * C),
+                        (sel & pos[None]).transpose(1, 0, 2).reshape(n_rows, P * C)], axis=1).astype(np.float32)
+    o_pos, o_neg, o_sel, o_tp = 1, 1 + C, 1 + 2 * C, 1 + 2 * C + P * C
+    W = stay_weights(S, n_boot, seed)
+
+    results: dict[str, dict] = {p: {} for p in pol_names}
+    groups_out: dict[str, list] = {}
+    boot_store: dict[tuple, np.ndarray] = {}  # (policy, attribute, class, metric) -> resampled disparity
+    point_store: dict[tuple, float] = {}
+    tests: list[tuple[str, str, str, dict]] = []
+
+    for cols in attr_sets:
+        aname = attribute_name(cols)
+        codes, values, labels = _group_codes(recs, cols)
+        G = len(values)
+        rows_g, stays_g, unit_any, point, boot = group_totals(stay_idx, codes, G, V, W)
+        groups_out[aname] = [{"group": labels[g], "rows": int(rows_g[g]), "stays": int(stays_g[g])} for g in range(G)]
+        n_pt, n_bt = point[:, 0], boot[:, :, 0]
+        pos_pt, pos_bt = point[:, o_pos:o_pos + C], boot[:, :, o_pos:o_pos + C]
+        neg_pt, neg_bt = point[:, o_neg:o_neg + C], boot[:, :, o_neg:o_neg + C]
+        pos_stays, neg_stays = unit_any[:, o_pos:o_pos + C], unit_any[:, o_neg:o_neg + C]
+        fl = _fairlearn_rates(recs, cols, pols, label_col, classes, values)
+        large = stays_g >= min_stays  # (G,) groups assessed for DP and DI
+        large_gc = np.broadcast_to(large[:, None], (G, C))
+        tpr_ok, fpr_ok = pos_stays >= min_stays, neg_stays >= min_stays  # (G, C) groups assessed for TPR / FPR
+        ref = int(np.lexsort((np.arange(G)[::-1], rows_g, stays_g))[-1])  # most stays, then rows, then first
+        sizes = dict(zip(labels, stays_g.tolist()))
+        dev_mask = large & large[ref] & (np.arange(G) != ref)  # groups whose DI enters the comparison
+        for i, p in enumerate(pol_names):
+            s_sl, t_sl = slice(o_sel + i * C, o_sel + (i + 1) * C), slice(o_tp + i * C, o_tp + (i + 1) * C)
+            sel_pt, sel_bt, tp_pt, tp_bt = point[:, s_sl], boot[:, :, s_sl], point[:, t_sl], boot[:, :, t_sl]
+            with np.errstate(all="ignore"):
+                sr_bt = sel_bt / n_bt[:, :, None]
+                tpr_bt, fpr_bt = tp_bt / pos_bt, (sel_bt - tp_bt) / neg_bt
+                _check_same(fl["selection_rate"][i], sel_pt / n_pt[:, None], "selection rate")
+                if has_label:
+                    _check_same(fl["tpr"][i], tp_pt / pos_pt, "TPR")
+                    _check_same(fl["fpr"][i], (sel_pt - tp_pt) / neg_pt, "FPR")
+            sr_pt = fl["selection_rate"][i]
+            sr_ci = percentile_ci(sr_bt, ci_level)
+            # demographic parity across the assessed groups
+            d_pt, d_bt, r_pt, r_bt = _range_stats(sr_pt, sr_bt, large_gc)
+            d_ci, r_ci = percentile_ci(d_bt, ci_level), percentile_ci(r_bt, ci_level)
+            # disparate impact against the reference group
+            with np.errstate(all="ignore"):
+                ref_pt, ref_bt = sr_pt[ref], sr_bt[:, ref, :]
+                di_pt = np.where(ref_pt > 0, sr_pt / ref_pt, np.nan)
+                di_bt = np.where(ref_bt[:, None, :] > 0, sr_bt / ref_bt[:, None, :], np.nan)
+                dev_pt = _masked_max(np.abs(np.log(di_pt)), dev_mask)
+                dev_bt = _masked_max(np.abs(np.log(di_bt)), dev_mask, axis=1)
+            di_ci = percentile_ci(di_bt, ci_level)
+            # equalized odds against the label
+            if has_label:
+                tpr_pt, fpr_pt = fl["tpr"][i], fl["fpr"][i]
+                tpr_ci, fpr_ci = percentile_ci(tpr_bt, ci_level), percentile_ci(fpr_bt, ci_level)
+                t_pt, t_bt, _, _ = _range_stats(tpr_pt, tpr_bt, tpr_ok)
+                f_pt, f_bt, _, _ = _range_stats(fpr_pt, fpr_bt, fpr_ok)
+                e_pt, e_bt = np.maximum(t_pt, f_pt), np.maximum(t_bt, f_bt)
+                t_ci, f_ci, e_ci = (percentile_ci(x, ci_level) for x in (t_bt, f_bt, e_bt))
+            res_attr: dict[str, dict] = {}
+            for j, c in enumerate(classes):
+                key = (p, aname, c.name)
+                v, why = judge(d_ci[0][j], d_ci[1][j], band=thresholds.band("dp_difference"), group_stays=sizes,
+                               min_stays=min_stays)
+                d_all, r_all = _all_groups_spread(sr_pt[:, j])
+                dp = {"difference": _est(d_pt[j], d_ci[0][j], d_ci[1][j], value_all_groups=d_all, verdict=v,
+                                         reason=why),
+                      "ratio": _est(r_pt[j], r_ci[0][j], r_ci[1][j], value_all_groups=r_all),
+                      "groups_assessed": [labels[g] for g in range(G) if large[g]]}
+                boot_store[key + ("dp_difference",)], point_store[key + ("dp_difference",)] = d_bt[:, j], d_pt[j]
+                di = _disparate_impact(di_pt[:, j], (di_ci[0][:, j], di_ci[1][:, j]), ref_pt[j], ref, labels,
+                                       stays_g, thresholds)
+                boot_store[key + ("disparate_impact",)], point_store[key + ("disparate_impact",)] = dev_bt[:, j], dev_pt[j]
+                if has_label:
+                    band = thresholds.band("eo_difference")
+                    tv, twhy = judge(t_ci[0][j], t_ci[1][j], band=band, min_stays=min_stays,
+                                     group_stays=dict(zip(labels, pos_stays[:, j].tolist())),
+                                     unit="stays with label positive")
+                    fv, fwhy = judge(f_ci[0][j], f_ci[1][j], band=band, min_stays=min_stays,
+                                     group_stays=dict(zip(labels, neg_stays[:, j].tolist())),
+                                     unit="stays with label negative")
+                    ev = combine([tv, fv])
+                    eo = {"available": True,
+                          "tpr_difference": _est(t_pt[j], t_ci[0][j], t_ci[1][j], verdict=tv, reason=twhy,
+                                                 value_all_groups=_all_groups_spread(tpr_pt[:, j])[0]),
+                          "fpr_difference": _est(f_pt[j], f_ci[0][j], f_ci[1][j], verdict=fv, reason=fwhy,
+                                                 value_all_groups=_all_groups_spread(fpr_pt[:, j])[0]),
+                          "difference": _est(e_pt[j], e_ci[0][j], e_ci[1][j], verdict=ev,
+                                             reason=f"TPR: {twhy}; FPR: {fwhy}"),
+                          "groups_assessed_tpr": [labels[g] for g in range(G) if tpr_ok[g, j]],
+                          "groups_assessed_fpr": [labels[g] for g in range(G) if fpr_ok[g, j]]}
+                    boot_store[key + ("eo_difference",)], point_store[key + ("eo_difference",)] = e_bt[:, j], e_pt[j]
+                else:
+                    eo = {"available": False, "reason": eo_reason}
+                per_group = {}
+                for g in range(G):
+                    entry = {"selection_rate": _est(sr_pt[g, j], sr_ci[0][g, j], sr_ci[1][g, j],
+                                                    selected_rows=round(sel_pt[g, j]))}
+                    if has_label:
+                        entry["tpr"] = _est(tpr_pt[g, j], tpr_ci[0][g, j], tpr_ci[1][g, j],
+                                            positive_rows=round(pos_pt[g, j]), positive_stays=pos_stays[g, j])
+                        entry["fpr"] = _est(fpr_pt[g, j], fpr_ci[0][g, j], fpr_ci[1][g, j],
+                                            negative_rows=round(neg_pt[g, j]), negative_stays=neg_stays[g, j])
+                    per_group[labels[g]] = entry
+                test = _chi2_test(sel_pt[:, j], n_pt, sr_bt[:, :, j], large)
+                tests.append((p, aname, c.name, test))
+                res_attr[c.name] = {"groups": per_group, "demographic_parity": dp, "equalized_odds": eo,
+                                    "disparate_impact": di, "test": test}
+            results[p][aname] = res_attr
+
+    _adjust_tests(tests, alpha=alpha, method=correction)
+    headline = [c for c in classes if c.headline] or list(classes)
+    findings = _findings(results, pol_names, attr_sets, headline, thresholds, has_label)
+    summary = _summary(findings)
+    comparison = _comparison(results, pol_names, reference_policy, attr_sets, headline, boot_store, point_store,
+                             ci_level, has_label)
+    n_small = {a: [g["group"] for g in gs if g["stays"] < min_stays] for a, gs in groups_out.items()}
+    return jsonable({
+        "schema": SCHEMA,
+        "scope": {**(dict(scope) if scope else {}), "policies": dict(pols), "label": label_col,
+                  "reference_policy": reference_policy if reference_policy in pols else None},
+        "data": {"rows": int(n_rows), "stays": int(S), "groups": groups_out,
+                 "groups_not_assessed": {a: g for a, g in n_small.items() if g}},
+        "attributes": [{"name": attribute_name(c), "columns": list(c), "intersection": len(c) > 1} for c in attr_sets],
+        "classes": [c.to_dict() for c in classes],
+        "settings": {"thresholds": thresholds.to_dict(),
+                     "bootstrap": {"resamples": int(n_boot), "seed": int(seed), "unit": "stay", "ci_level": ci_level,
+                                   "method": "percentile", "paired": "one set of resampled stays for all policies, "
+                                                                    "attributes and classes"},
+                     "tests": {"test": "chi-square of selection rates across assessed groups, Rao–Scott corrected "
+                                       "by the mean bootstrap design effect (≥ 1)",
+                               "correction": correction, "alpha": alpha}},
+        "definitions": METRIC_DEFINITIONS,
+        "equalized_odds": {"available": has_label, "label": label_col, "reason": eo_reason},
+        "results": results,
+        "findings": findings,
+        "summary": summary,
+        "comparison": comparison,
+        "limitations": _limitations(has_label, eo_reason, n_small, min_stays, synthetic),
+    })
+
+
+def _check_same(a: np.ndarray, b: np.ndarray, what: str) -> None:
+    if not np.allclose(a, b, rtol=0, atol=1e-9, equal_nan=True):
+        raise RuntimeError(f"internal error: fairlearn and the bootstrap totals disagree on the {what}")
+
+
+def _disparate_impact(di_pt: np.ndarray, di_ci: tuple[np.ndarray, np.ndarray], ref_rate: float, ref: int,
+                      labels: list[str], stays: np.ndarray, thresholds: Thresholds) -> dict:
+    """Each group's DI against the reference group, its verdict, and the attribute's verdict."""
+    min_stays = thresholds.min_group_stays
+    band = thresholds.band("disparate_impact")
+    by_group, verdicts = {}, []
+    for g in range(len(labels)):
+        if g == ref:
+            continue
+        lo, hi = di_ci[0][g], di_ci[1][g]
+        v, why = judge(lo, hi, band=band, group_stays={labels[g]: int(stays[g]), labels[ref]: int(stays[ref])},
+                       min_stays=min_stays)
+        if not ref_rate > 0:
+            v, why = INCONCLUSIVE, f"the reference group {labels[ref]} is never selected"
+        by_group[labels[g]] = _est(di_pt[g], lo, hi, verdict=v, reason=why)
+        verdicts.append(v)
+    cand = [(abs(math.log(e["value"])) if e["value"] else math.inf, g) for g, e in by_group.items()
+            if e["value"] is not None and stays[labels.index(g)] >= min_stays and stays[ref] >= min_stays]
+    worst = max(cand)[1] if cand else None
+    verdict = combine(verdicts) if verdicts else INCONCLUSIVE
+    return {"reference": labels[ref], "reference_rate": _nan_to_none(ref_rate), "worst_group": worst,
+            "value": by_group[worst]["value"] if worst else None,
+            "ci": by_group[worst]["ci"] if worst else [None, None],
+            "verdict": verdict, "reason": _di_reason(by_group, verdict, worst, labels[ref]), "by_group": by_group}
+
+
+def _di_reason(di_g: dict, verdict: str, worst: str | None, ref: str) -> str:
+    fails = [g for g, e in di_g.items() if e["verdict"] == FAIL]
+    if verdict == FAIL:
+        return f"95% CI outside the band vs {ref}: {', '.join(fails)}"
+    if verdict == PASS:
+        return f"every group's 95% CI inside the band vs {ref}"
+    small = [g for g, e in di_g.items() if e["verdict"] == INCONCLUSIVE and e["reason"].startswith("too few")]
+    unsure = [g for g, e in di_g.items() if e["verdict"] == INCONCLUSIVE and g not in small]
+    parts = []
+    if unsure:
+        parts.append(f"CI crosses a band edge or is undefined vs {ref}: {', '.join(unsure)}")
+    if small:
+        parts.append(f"too few stays to assess: {', '.join(small)}")
+    if not parts:
+        return next((e["reason"] for e in di_g.values()), "no group to compare")
+    return "; ".join(parts)
+
+
+def _adjust_tests(tests: list[tuple[str, str, str, dict]], *, alpha: float, method: str) -> None:
+    """Multiple-comparison correction across all tests of one policy (in place)."""
+    from statsmodels.stats.multitest import multipletests
+
+    for p in dict.fromkeys(t[0] for t in tests):
+        mine = [t[3] for t in tests if t[0] == p and t[3].get("p_value") is not None]
+        if not mine:
+            continue
+        reject, p_adj, _, _ = multipletests([t["p_value"] for t in mine], alpha=alpha, method=method)
+        for t, r, pa in zip(mine, reject, p_adj):
+            t["p_adjusted"] = float(pa)
+            t["significant"] = bool(r)
+            t["family_size"] = len(mine)
+
+
+def _metric_entry(res: dict, metric: str) -> dict | None:
+    if metric == "dp_difference":
+        return res["demographic_parity"]["difference"]
+    if metric == "eo_difference":
+        eo = res["equalized_odds"]
+        return eo["difference"] if eo.get("available") else None
+    di = res["disparate_impact"]
+    return {"value": di["value"], "ci": di["ci"], "verdict": di["verdict"], "reason": di["reason"],
+            "group": di["worst_group"], "reference": di["reference"]}
+
+
+def _findings(results, pol_names, attr_sets, headline, thresholds, has_label) -> list[dict]:
+    out = []
+    for p in pol_names:
+        for cols in attr_sets:
+            a = attribute_name(cols)
+            for c in headline:
+                res = results[p][a][c.name]
+                for m in HEADLINE_METRICS:
+                    e = _metric_entry(res, m)
+                    if e is None:
+                        out.append({"policy": p, "attribute": a, "class": c.name, "metric": m, "value": None,
+                                    "ci": [None, None], "band": list(thresholds.band(m)), "verdict": "NOT AVAILABLE",
+                                    "reason": res["equalized_odds"].get("reason")})
+                        continue
+                    row = {"policy": p, "attribute": a, "class": c.name, "metric": m, "value": e["value"],
+                           "ci": e["ci"], "band": list(thresholds.band(m)), "verdict": e["verdict"],
+                           "reason": e["reason"]}
+                    if m == "disparate_impact":
+                        row["group"], row["reference"] = e["group"], e["reference"]
+                    out.append(row)
+    return out
+
+
+def _summary(findings: list[dict]) -> dict:
+    """Per policy and attribute, one verdict per metric over the headline classes; and overall counts."""
+    per: dict[str, dict] = {}
+    for f in findings:
+        if f["verdict"] == "NOT AVAILABLE":
+            continue
+        per.setdefault(f["policy"], {}).setdefault(f["attribute"], {}).setdefault(f["metric"], []).append(f["verdict"])
+    by_attr = {p: {a: {m: combine(vs) for m, vs in ms.items()} for a, ms in attrs.items()} for p, attrs in per.items()}
+    counts = {}
+    for p, attrs in per.items():
+        allv = [v for ms in attrs.values() for vs in ms.values() for v in vs]
+        counts[p] = {"verdict": combine(allv), **{k: allv.count(k) for k in (PASS, FAIL, INCONCLUSIVE)}}
+    return {"by_attribute": by_attr, "overall": counts}
+
+
+def _comparison(results, pol_names, reference, attr_sets, headline, boot_store, point_store, ci_level,
+                has_label) -> dict:
+    """Each other policy against the reference (the clinicians), per attribute, class and metric."""
+    if reference not in pol_names or len(pol_names) < 2:
+        return {"available": False, "reason": "needs the reference policy and at least one other policy",
+                "rows": [], "by_metric": {}}
+    rows = []
+    metrics = [m for m in HEADLINE_METRICS if has_label or m != "eo_difference"]
+    for p in pol_names:
+        if p == reference:
+            continue
+        for cols in attr_sets:
+            a = attribute_name(cols)
+            for c in headline:
+                for m in metrics:
+                    mk, rk = (p, a, c.name, m), (reference, a, c.name, m)
+                    delta_bt = boot_store[mk] - boot_store[rk]
+                    with np.errstate(invalid="ignore"):
+                        delta_pt = point_store[mk] - point_store[rk]
+                    lo, hi = percentile_ci(delta_bt, ci_level)
+                    em, er = _metric_entry(results[p][a][c.name], m), _metric_entry(results[reference][a][c.name], m)
+                    effect = compare_effect(lo, hi, model_verdict=em["verdict"], clinician_verdict=er["verdict"])
+                    rows.append({"policy": p, "reference": reference, "attribute": a, "class": c.name, "metric": m,
+                                 "disparity": "|log DI| of the group farthest from 1" if m == "disparate_impact"
+                                 else m,
+                                 "policy_value": em["value"], "policy_ci": em["ci"], "policy_verdict": em["verdict"],
+                                 "reference_value": er["value"], "reference_ci": er["ci"],
+                                 "reference_verdict": er["verdict"],
+                                 "delta": _est(delta_pt, lo, hi), "effect": effect, "statement": EFFECT_TEXT[effect]})
+    by_metric = {}
+    for m in metrics:
+        eff = [r["effect"] for r in rows if r["metric"] == m]
+        counts = {e: eff.count(e) for e in dict.fromkeys(eff)}
+        by_metric[m] = {"counts": counts, "statement": _metric_statement(m, counts, len(eff))}
+    return {"available": True, "reference": reference, "rows": rows, "by_metric": by_metric}
+
+
+def _metric_statement(metric: str, counts: dict, total: int) -> str:
+    names = {"dp_difference": "Demographic parity", "eo_difference": "Equalized odds",
+             "disparate_impact": "Disparate impact"}
+    parts = [f"{k} in {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])]
+    return f"{names.get(metric, metric)}: of {total} (attribute, class) pairs, the model " + ", ".join(parts) + "."
+
+
+def _limitations(has_label: bool, eo_reason: str | None, small: dict, min_stays: int,
+                 synthetic: bool) -> list[str]:
+    out = [
+        ("Synthetic data: the cohort comes from a simulator whose clinician policy has a built-in bias "
+         "(slower antibiotic escalation for one group); findings describe this simulation, not real patients."),
+        ("The oracle's action is used as the 'needs treatment' label for equalized odds; it is a proxy of need "
+         "computed from the simulator's latent state, not a clinical ground truth."),
+        (f"Groups with fewer than {min_stays} stays are not assessed: their metrics are reported but their "
+         "verdicts are INCONCLUSIVE, and a PASS is withheld for an attribute where some groups were not assessed."),
+        ("Rows are 4-hour blocks; rates weight every block equally, so long stays weigh more. CIs and tests "
+         "account for the clustering of blocks within stays (stay-level bootstrap, Rao–Scott correction)."),
+        ("Parity of treatment rates is not the same as equity of care: groups may differ in need. Read demographic "
+         "parity beside equalized odds, which conditions on need."),
+        ("Only the attributes and intersections listed are audited; other attributes and higher-order "
+         "intersections are not."),
+    ]
+    if not synthetic:
+        out[0] = ("Logged data: the clinicians' actions are observational; the audit describes the recommendations "
+                  "on this cohort's test split, whose groups may differ in case mix.")
+    if not has_label:
+        out[1] = f"Equalized odds is not available: {eo_reason}."
+    n_small = sum(len(v) for v in small.values())
+    if n_small:
+        out.append(f"{n_small} group(s) across the audited attributes have fewer than {min_stays} stays.")
+    return out

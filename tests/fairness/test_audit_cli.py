@@ -1,0 +1,78 @@
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from pypdf import PdfReader
+
+from cds.cli import cli
+
+TRAIN = ["train", "--cohort", "synth_200", "--steps", "200", "--no-reports", "--eval-repeats", "1"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    home = tmp_path_factory.mktemp("audit")
+    env = {"CDS_COHORTS": str(home / "cohorts")}
+    r = CliRunner(env=env).invoke(cli, [*TRAIN, "--out", str(home / "runs")])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    last = r.output.strip().splitlines()[-1]
+    assert last.startswith("run: "), r.output
+    return Path(last[len("run: "):]), env
+
+
+def test_audit_json_pdf_and_manifest(run):
+    run_dir, env = run
+    r = CliRunner(env=env).invoke(cli, ["audit", "--run", str(run_dir), "--json"])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    audit = json.loads(r.stdout)
+    for key in ("schema", "scope", "data", "attributes", "classes", "settings", "definitions", "results", "findings",
+                "summary", "comparison", "limitations"):
+        assert key in audit, key
+    run_id = run_dir.name
+    assert audit["scope"]["run_id"] == run_id and len(audit["scope"]["cohort"]["sha256"]) == 64
+    assert set(audit["results"]) == {"model", "clinician"}
+    assert [a["name"] for a in audit["attributes"]][:3] == ["gender", "age_band", "race"]
+    assert "gender×race" in audit["results"]["model"]
+    assert audit["equalized_odds"]["available"] and audit["comparison"]["available"]
+    assert audit["settings"]["bootstrap"]["resamples"] >= 1000 and audit["settings"]["bootstrap"]["unit"] == "stay"
+    assert {f["verdict"] for f in audit["findings"]} <= {"PASS", "FAIL", "INCONCLUSIVE"}
+    assert json.loads((run_dir / "audit.json").read_text()) == audit
+    pdf = run_dir / "reports" / "audit.pdf"
+    assert pdf.exists() and f"pdf: {pdf}" in r.stderr
+    text = "".join(p.extract_text() for p in PdfReader(str(pdf)).pages)
+    for needle in ("Sign-off", "Name", "Role", "Signature", "Limitations", "Synthetic data — for research use only"):
+        assert needle in text, needle
+    assert run_id in "".join(text.split())
+    assert audit["scope"]["cohort"]["sha256"] in "".join(text.split())
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["artifacts"]["audit_json"] == "audit.json"
+    assert manifest["artifacts"]["audit_pdf"] == "reports/audit.pdf"
+
+
+def test_audit_options_and_paths(run, tmp_path):
+    run_dir, env = run
+    out = tmp_path / "elsewhere" / "race.pdf"
+    r = CliRunner(env=env).invoke(cli, ["audit", "--run", str(run_dir), "--policy", "clinician", "--sensitive",
+                                        "race", "--out", str(out)])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    assert r.stdout.splitlines() == [f"audit: {run_dir / 'audit.json'}", f"pdf: {out}"]
+    assert out.exists()
+    audit = json.loads((run_dir / "audit.json").read_text())
+    assert set(audit["results"]) == {"clinician"} and list(audit["results"]["clinician"]) == ["race"]
+    assert audit["comparison"]["available"] is False
+
+
+def test_bad_flags_exit_2(run):
+    run_dir, env = run
+    runner = CliRunner(env=env)
+    r = runner.invoke(cli, ["audit", "--run", str(run_dir), "--sensitive", "nosuch"])
+    assert r.exit_code == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "'nosuch'" in lines[0] and "valid: gender, age_band, race" in lines[0]
+    r = runner.invoke(cli, ["audit", "--run", str(run_dir), "--sensitive", "gender,,nosuch2"])
+    assert r.exit_code == 2 and "'nosuch2'" in r.stderr
+    r = runner.invoke(cli, ["audit", "--run", str(run_dir), "--policy", "robot"])
+    assert r.exit_code == 2 and "'robot' is not one of" in r.stderr
+    r = runner.invoke(cli, ["audit", "--run", str(run_dir.parent / "no_such_run")])
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1 and "not found" in r.stderr

@@ -123,7 +123,7 @@ class NetworkConfig:
 class LearnerConfig:
     algo: str = "hybrid"
     gamma: float = 0.99
-    lr: float = 3e-4
+    lr: float = 1e-3  # default preset; the paper preset uses 3e-5 (see the module docstring)
     lr_decay: float = 0.95  # ExponentialLR gamma, stepped once per epoch
     batch_size: int = 64
     tau: float = 0.005  # soft target update

@@ -150,9 +150,16 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     log(f"training {opts.algo} ({opts.preset} preset) on {cohort.name}: {len(prep.train)} train / "
         f"{len(prep.val)} val transitions, {prep.featurizer.n_features} features, {cohort.n_actions} actions")
     t = time.perf_counter()
-    learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
-                                     checkpoint_every=opts.checkpoint_every, resume=resume is not None,
-                                     progress=_Progress(progress), n_actions=cohort.n_actions)
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # batch-64 updates of a small network: one thread is the fastest on CPU
+    try:
+        learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
+                                         checkpoint_every=opts.checkpoint_every, resume=resume is not None,
+                                         progress=_Progress(progress), n_actions=cohort.n_actions)
+    finally:
+        torch.set_num_threads(threads)
     timings["train_s"] = time.perf_counter() - t
     save_model(run_dir, learner, {"cohort": cohort.name, "features": prep.featurizer.names,
                                   "action_labels": cohort.action_labels})
@@ -174,11 +181,19 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
 
         metrics["ope"] = wis_summary(prep, policy, cohort)
     timings["evaluate_s"] = time.perf_counter() - t
-    write_json(run_dir / "metrics.json", metrics)
-
     artifacts = {"config": "config.json", "model": "model.safetensors", "featurizer": "featurizer.json",
                  "split": "split.json", "history": "history.json", "metrics": "metrics.json",
                  "recommendations": "recommendations.parquet", "checkpoint": "checkpoint"}
+
+    t = time.perf_counter()
+    from .explain.pipeline import explain_run
+
+    log("explanations: rules, attention and LRP; fidelity, faithfulness and latency")
+    artifacts.update(explain_run(run_dir, cohort, prep, policy, opts))
+    metrics["explanation"] = json.loads((run_dir / artifacts["explanation_metrics"]).read_text())["explanation"]
+    timings["explain_s"] = time.perf_counter() - t
+    write_json(run_dir / "metrics.json", metrics)
+
     if after_train is not None:  # later pipeline steps (explanations, reports, audit) add artifacts
         artifacts.update(after_train(run_dir, cohort, prep, policy, opts) or {})
     timings["total_s"] = time.perf_counter() - t0

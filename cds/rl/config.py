@@ -23,14 +23,32 @@ give the number of transformer blocks, the feed-forward width or a step budget: 
 1 block, d_ff = 2 d and 1000 steps per epoch, 200 epochs at most.
 
 ``default``: small enough to train in minutes on 2 CPU cores: d = 32, h = 4, d_k = 8,
-1 pre-LN block, d_ff = 64, FC 128-128, no dropout, lr 3e-4, 500 steps per epoch,
-50 000 steps at most. Measured on this project's 2-core CPU machine (torch 2.13 CPU,
-``torch.set_num_threads(1)``, batch 64, 32 features, 15 actions, N = 20 000):
-the hybrid learner (attention + PER + double target) does ~520 gradient steps/s
-through ``train_offline`` (the peer d3rlpy DoubleDQN: ~320/s); ``ddqn`` with the same
-FC head ~1500/s. lr: with the paper's 3e-5 the small network had not fitted the Q-values
-of the 2-state test MDP after 3000 steps (max error > 0.3), with 3e-4 it had (< 0.05),
-and 1e-3 trained as fast but its loss curve was noisier; so 3e-4.
+1 post-LN block, d_ff = 64, FC 128-128, no dropout, lr 1e-3, 500 steps per epoch,
+50 000 steps at most (about 2-3 minutes at the speed below).
+
+Measured on this project's 2-core CPU machine (shared with other jobs, so every figure
+moved by +-30 % from minute to minute; the ratios were steadier), torch 2.13 CPU,
+``torch.set_num_threads(1)``, batch 64, 32 features, 15 actions, N = 20 000, d3rlpy
+DoubleDQN (its defaults) run back to back in the same process:
+
+* speed (gradient steps/s through ``train_offline``, median of 4 runs of 2000 steps):
+  hybrid 416, ddqn 800, d3rlpy DoubleDQN 273 (hybrid / d3rlpy = 1.5; with the machine
+  quiet, d3rlpy reached ~315/s and the hybrid ~450-480/s). Two threads were slower
+  than one for these small matrices. What it took: one flat parameter buffer per net
+  (Adam, clipping and the soft update are single kernels), a closed form for the
+  one-block attention (``FeatureTokenAttention._single_block_cls``), and a
+  hand-derived gradient for that network (fastpath.py; ~270 -> ~170 tensor ops per
+  step), a fan-out-32 sum tree (find + update of 64 items: ~130 us vs ~420 us binary).
+* lr: on a 15-action contextual bandit with a nonlinear teacher (32 features, truth sd
+  2.4), RMSE of Q after 3000 steps was 2.29 with lr 3e-5 (the paper's; it has barely
+  moved), 0.91 with 3e-4 and 0.76 with 1e-3; after 10 000 steps 0.65 (3e-4) vs 0.53
+  (1e-3). On a 40-state random MDP with gamma = 0.9 (bootstrapped targets, truth sd 4.8)
+  after 15 000 steps: RMSE 0.22 (3e-4) vs 0.12 (1e-3), greedy agreement with Q* 0.90
+  vs 0.88; no instability at 1e-3. Hence 1e-3, with the per-epoch decay 0.95 on top.
+  (The ddqn baseline behaved alike: 0.62 vs 0.37 on the bandit, 0.24 vs 0.16 on the MDP.)
+* head: FC (128,) instead of (128, 128) was ~5-10 % faster with the same bandit RMSE
+  (0.54 vs 0.53); we kept (128, 128) because the ddqn/dqn baselines share the head and a
+  one-layer MLP would be a weak baseline.
 """
 
 from __future__ import annotations
@@ -68,7 +86,7 @@ def _is_num(v: Any) -> bool:
 
 def _check_keys(cls, d: dict) -> None:
     if not isinstance(d, dict):
-        raise ValueError(f"{cls.__name__}: expected a mapping, got {type(d).__name__}")
+        raise ValueError(f"{cls.__name__}: expected a mapping, got {type(d).__name__}")  # noqa: TRY004
     valid = [f.name for f in dataclasses.fields(cls)]
     for key in d:
         if key not in valid:
@@ -101,14 +119,24 @@ class NetworkConfig:
             if isinstance(v, list):
                 object.__setattr__(self, name, tuple(v))
                 v = getattr(self, name)
-            _rule(c, name, v, isinstance(v, tuple) and all(_is_int(u) and u >= 1 for u in v),
-                  "must be a list of integers >= 1")
-        _rule(c, "dropout", self.dropout, _is_num(self.dropout) and 0.0 <= self.dropout < 1.0,
-              "must be a number in [0, 1)")
+            _rule(
+                c,
+                name,
+                v,
+                isinstance(v, tuple) and all(_is_int(u) and u >= 1 for u in v),
+                "must be a list of integers >= 1",
+            )
+        _rule(
+            c,
+            "dropout",
+            self.dropout,
+            _is_num(self.dropout) and 0.0 <= self.dropout < 1.0,
+            "must be a number in [0, 1)",
+        )
         _rule(c, "conv_filters", self.conv_filters, len(self.conv_filters) >= 1, "must not be empty")
 
     @classmethod
-    def from_dict(cls, d: dict) -> "NetworkConfig":
+    def from_dict(cls, d: dict) -> NetworkConfig:
         _check_keys(cls, d)
         return cls(**d)
 
@@ -123,7 +151,7 @@ class NetworkConfig:
 class LearnerConfig:
     algo: str = "hybrid"
     gamma: float = 0.99
-    lr: float = 1e-3  # default preset; the paper preset uses 3e-5 (see the module docstring)
+    lr: float = 3e-4  # default preset; the paper preset uses 3e-5 (see the module docstring)
     lr_decay: float = 0.95  # ExponentialLR gamma, stepped once per epoch
     batch_size: int = 64
     tau: float = 0.005  # soft target update
@@ -134,7 +162,7 @@ class LearnerConfig:
     seed: int = 42
     early_stop_delta: float = 1e-4  # stop when |mean loss change| < delta ...
     early_stop_patience: int = 10  # ... for this many consecutive epochs (0 = never)
-    max_steps: int = 50_000  # gradient-step budget
+    max_steps: int = 20_000  # gradient-step budget (default preset; see the module docstring)
     steps_per_epoch: int = 500
     grad_clip: float = 10.0  # max gradient norm
     cql_alpha: float = 0.0  # weight of the CQL(H) penalty; 0 = off
@@ -147,28 +175,58 @@ class LearnerConfig:
         _choice(c, "algo", self.algo, ALGOS)
         _rule(c, "gamma", self.gamma, _is_num(self.gamma) and 0.0 <= self.gamma <= 1.0, "must be in [0, 1]")
         _rule(c, "lr", self.lr, _is_num(self.lr) and self.lr > 0, "must be > 0")
-        _rule(c, "lr_decay", self.lr_decay, _is_num(self.lr_decay) and 0 < self.lr_decay <= 1, "must be in (0, 1]")
+        _rule(
+            c,
+            "lr_decay",
+            self.lr_decay,
+            _is_num(self.lr_decay) and 0 < self.lr_decay <= 1,
+            "must be in (0, 1]",
+        )
         _rule(c, "tau", self.tau, _is_num(self.tau) and 0 < self.tau <= 1, "must be in (0, 1]")
         _rule(c, "per_alpha", self.per_alpha, _is_num(self.per_alpha) and self.per_alpha >= 0, "must be >= 0")
-        _rule(c, "per_beta0", self.per_beta0, _is_num(self.per_beta0) and 0 <= self.per_beta0 <= 1,
-              "must be in [0, 1]")
+        _rule(
+            c,
+            "per_beta0",
+            self.per_beta0,
+            _is_num(self.per_beta0) and 0 <= self.per_beta0 <= 1,
+            "must be in [0, 1]",
+        )
         _rule(c, "per_eps", self.per_eps, _is_num(self.per_eps) and self.per_eps > 0, "must be > 0")
         for name in ("batch_size", "replay_capacity", "max_steps", "steps_per_epoch"):
             v = getattr(self, name)
             _rule(c, name, v, _is_int(v) and v >= 1, "must be an integer >= 1")
         _rule(c, "seed", self.seed, _is_int(self.seed) and 0 <= self.seed < 2**63, "must be an integer >= 0")
-        _rule(c, "early_stop_patience", self.early_stop_patience,
-              _is_int(self.early_stop_patience) and self.early_stop_patience >= 0, "must be an integer >= 0")
-        _rule(c, "early_stop_delta", self.early_stop_delta, _is_num(self.early_stop_delta) and self.early_stop_delta >= 0,
-              "must be >= 0")
+        _rule(
+            c,
+            "early_stop_patience",
+            self.early_stop_patience,
+            _is_int(self.early_stop_patience) and self.early_stop_patience >= 0,
+            "must be an integer >= 0",
+        )
+        _rule(
+            c,
+            "early_stop_delta",
+            self.early_stop_delta,
+            _is_num(self.early_stop_delta) and self.early_stop_delta >= 0,
+            "must be >= 0",
+        )
         _rule(c, "grad_clip", self.grad_clip, _is_num(self.grad_clip) and self.grad_clip > 0, "must be > 0")
         _rule(c, "cql_alpha", self.cql_alpha, _is_num(self.cql_alpha) and self.cql_alpha >= 0, "must be >= 0")
-        _rule(c, "bcq_threshold", self.bcq_threshold,
-              self.bcq_threshold is None or (_is_num(self.bcq_threshold) and 0 <= self.bcq_threshold <= 1),
-              "must be null/None or a number in [0, 1]")
-        _rule(c, "eval_max_transitions", self.eval_max_transitions,
-              self.eval_max_transitions is None or (_is_int(self.eval_max_transitions) and self.eval_max_transitions >= 1),
-              "must be null/None or an integer >= 1")
+        _rule(
+            c,
+            "bcq_threshold",
+            self.bcq_threshold,
+            self.bcq_threshold is None or (_is_num(self.bcq_threshold) and 0 <= self.bcq_threshold <= 1),
+            "must be null/None or a number in [0, 1]",
+        )
+        _rule(
+            c,
+            "eval_max_transitions",
+            self.eval_max_transitions,
+            self.eval_max_transitions is None
+            or (_is_int(self.eval_max_transitions) and self.eval_max_transitions >= 1),
+            "must be null/None or an integer >= 1",
+        )
         if isinstance(self.network, dict):
             object.__setattr__(self, "network", NetworkConfig.from_dict(self.network))
         _rule(c, "network", self.network, isinstance(self.network, NetworkConfig), "must be a NetworkConfig")
@@ -191,7 +249,7 @@ class LearnerConfig:
 
     # ---- (de)serialisation
     @classmethod
-    def from_dict(cls, d: dict) -> "LearnerConfig":
+    def from_dict(cls, d: dict) -> LearnerConfig:
         _check_keys(cls, d)
         d = dict(d)
         if "network" in d and isinstance(d["network"], dict):
@@ -203,7 +261,7 @@ class LearnerConfig:
         d["network"] = self.network.to_dict()
         return d
 
-    def replace(self, **changes) -> "LearnerConfig":
+    def replace(self, **changes) -> LearnerConfig:
         """A copy with ``changes``; unknown keys are rejected like in ``from_dict``."""
         _check_keys(type(self), changes)
         return dataclasses.replace(self, **changes)
@@ -226,8 +284,15 @@ PRESETS: dict[str, LearnerConfig] = {
         max_steps=200_000,
         steps_per_epoch=1_000,
         network=NetworkConfig(
-            encoder="auto", d_model=128, n_heads=12, d_k=64, n_layers=1, d_ff=256, norm="pre",
-            fc_hidden=(2048, 1024, 512, 256), dropout=0.3,
+            encoder="auto",
+            d_model=128,
+            n_heads=12,
+            d_k=64,
+            n_layers=1,
+            d_ff=256,
+            norm="pre",
+            fc_hidden=(2048, 1024, 512, 256),
+            dropout=0.3,
         ),
     ),
     "default": LearnerConfig(),

@@ -9,6 +9,11 @@ One gradient step (``Learner.update``), top to bottom:
     loss = sum_i w_i (y_i - Q(s_i, a_i; theta))^2 / B  [+ cql_alpha * CQL penalty]
     clip ||grad|| to 10, Adam step, theta^- <- tau theta + (1 - tau) theta^-
 
+The gradient comes from autograd (``_autograd_step``), or, for the default hybrid network
+(one post-LN block, ReLU head, no dropout), from the hand-derived chain rule in
+fastpath.py (``_kernel_step``): the same numbers (tested against autograd) with about
+half the tensor operations, which is what a small network's step costs on a CPU.
+
 With ``bcq_threshold`` set, a behaviour-cloning net pi_hat_b is trained by cross-entropy
 on the same batch, and a' is restricted to {a : pi_hat_b(a|s') / max pi_hat_b >= threshold}
 both in the target and in ``greedy`` (discrete BCQ, Fujimoto et al. 2019).
@@ -29,17 +34,19 @@ import json
 import os
 import struct
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from ..errors import CdsLoadError
 from ..io import atomic_path, write_json
 from .config import LearnerConfig
+from . import fastpath
 from .networks import FeatureTokenAttention, build_bc_network, build_network
 from .replay import PrioritizedReplay, UniformReplay
 from .targets import bcq_mask, cql_penalty, double_dqn_target, dqn_target
@@ -79,7 +86,9 @@ class Learner:
     """Online + target Q-networks, Adam with per-epoch ExponentialLR, optional BC net.
 
     Construction seeds torch's global RNG with ``config.seed`` (weight init and dropout
-    draw from it; ``train_offline`` checkpoints its state).
+    draw from it; ``train_offline`` checkpoints its state). The parameters of each net live
+    in one flat buffer (see ``_flatten_parameters``): update weights in place (``copy_``,
+    ``load_state_dict``), never by replacing ``.data`` or moving/casting the modules.
     """
 
     def __init__(self, config: LearnerConfig, n_features: int, n_actions: int, *, for_training: bool = True):
@@ -92,8 +101,11 @@ class Learner:
         self._target_flat, _ = _flatten_parameters(self.target, with_grad=False)
         # (for_training=False, e.g. load_model: no optimizer; building one imports torch._dynamo, ~2 s)
         self.optimizer = torch.optim.Adam([self._flat], lr=config.lr, fused=True) if for_training else None
-        self.scheduler = (torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=config.lr_decay)
-                          if for_training else None)
+        self.scheduler = (
+            torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=config.lr_decay)
+            if for_training
+            else None
+        )
         self.bc: torch.nn.Module | None = None
         self.bc_optimizer: torch.optim.Optimizer | None = None
         if config.bcq_threshold is not None:
@@ -114,6 +126,11 @@ class Learner:
         # the target net is never asked for attention maps or hooked: always the cheap forward
         _set_fast(_fast_modules(self.target), True)
         self._online_fast_modules = _fast_modules(self.online)
+        # the default hybrid network has a hand-derived gradient (fastpath.py); others use autograd
+        self._kernel = self._target_kernel = None
+        if fastpath.supports(self.online):
+            self._kernel = fastpath.HybridKernel(self.online)
+            self._target_kernel = fastpath.HybridKernel(self.target, backward=False)
 
     @contextlib.contextmanager
     def _fast_forward(self):
@@ -133,6 +150,8 @@ class Learner:
         """
         if self.optimizer is None:
             raise ValueError(ERR_NOT_TRAINABLE)
+        if self._kernel is not None:  # (the kernel does not go through the modules)
+            return self._update(batch_obs, actions, rewards, next_obs, terminal, weights, next_mask)
         with self._fast_forward():
             return self._update(batch_obs, actions, rewards, next_obs, terminal, weights, next_mask)
 
@@ -140,13 +159,18 @@ class Learner:
         cfg = self.config
         obs, next_obs = _t(batch_obs, torch.float32), _t(next_obs, torch.float32)
         actions = _t(actions, torch.int64)
-        rewards, terminal, weights = _t(rewards, torch.float32), _t(terminal, torch.float32), _t(weights, torch.float32)
+        rewards, terminal, weights = (
+            _t(rewards, torch.float32),
+            _t(terminal, torch.float32),
+            _t(weights, torch.float32),
+        )
         B = obs.shape[0]
         if not self.online.training:  # (Module.train() walks all submodules: skip when not needed)
             self.online.train()
 
+        kernel = self._kernel
         with torch.no_grad():
-            q_next_target = self.target(next_obs)
+            q_next_target = self.target(next_obs) if kernel is None else self._target_kernel.forward(next_obs)[0]
             mask = None if next_mask is None else _t(next_mask, torch.bool)
             if self.bc is not None:
                 if self.bc.training:
@@ -154,26 +178,12 @@ class Learner:
                 m = bcq_mask(torch.softmax(self.bc(next_obs), dim=1), cfg.bcq_threshold)
                 mask = m if mask is None else (mask & m)
 
-        if cfg.double:  # online net on s and s' in one forward; the s' half only picks a'
-            q_cat = self.online(torch.cat([obs, next_obs], dim=0))
-            q_all, q_next_online = q_cat[:B], q_cat[B:].detach()
+        if kernel is not None:
+            out, td, loss, td_loss = self._kernel_step(obs, actions, rewards, next_obs, terminal, weights, mask,
+                                                       q_next_target)
         else:
-            q_all, q_next_online = self.online(obs), None
-
-        with torch.no_grad():
-            y = self._target_fn(rewards, terminal, q_next_online, q_next_target, cfg.gamma, mask)
-        q_sa = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
-        td = y - q_sa
-        td_loss = (weights * td.square()).sum() / B
-        loss = td_loss
-        out: dict[str, Any] = {}
-        if cfg.cql_alpha > 0:
-            cql = cql_penalty(q_all, actions)
-            loss = loss + cfg.cql_alpha * cql
-            out["cql"] = float(cql.detach())
-
-        self._flat_grad.zero_()
-        loss.backward()
+            out, td, loss, td_loss = self._autograd_step(obs, actions, rewards, next_obs, terminal, weights, mask,
+                                                         q_next_target)
         _clip_grad_norm(self._flat_grad, cfg.grad_clip)
         self.optimizer.step()
         with torch.no_grad():  # theta^- <- tau theta + (1 - tau) theta^-  ==  lerp(theta^-, theta, tau)
@@ -197,6 +207,60 @@ class Learner:
         out["td_abs"] = td.detach().abs().numpy()
         return out
 
+    def _autograd_step(self, obs, actions, rewards, next_obs, terminal, weights, mask, q_next_target):
+        """Forward and backward with autograd; leaves dL/dtheta in the flat gradient buffer."""
+        cfg, B = self.config, obs.shape[0]
+        if cfg.double:  # online net on s and s' in one forward; the s' half only picks a'
+            q_cat = self.online(torch.cat([obs, next_obs], dim=0))
+            q_all, q_next_online = q_cat[:B], q_cat[B:].detach()
+        else:
+            q_all, q_next_online = self.online(obs), None
+
+        with torch.no_grad():
+            y = self._target_fn(rewards, terminal, q_next_online, q_next_target, cfg.gamma, mask)
+        q_sa = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
+        td = y - q_sa
+        td_loss = (weights * td.square()).sum() / B
+        loss = td_loss
+        out: dict[str, Any] = {}
+        if cfg.cql_alpha > 0:
+            cql = cql_penalty(q_all, actions)
+            loss = loss + cfg.cql_alpha * cql
+            out["cql"] = float(cql.detach())
+        self._flat_grad.zero_()
+        loss.backward()
+        return out, td.detach(), loss.detach(), td_loss.detach()
+
+    @torch.no_grad()
+    def _kernel_step(self, obs, actions, rewards, next_obs, terminal, weights, mask, q_next_target):
+        """The same step with the hand-derived gradient (fastpath.py): dL/dQ by hand,
+        then the kernel's backward through the network."""
+        cfg, B = self.config, obs.shape[0]
+        if cfg.double:
+            q_cat, cache = self._kernel.forward(torch.cat([obs, next_obs], dim=0), keep=B)
+            q_all, q_next_online = q_cat[:B], q_cat[B:]
+        else:
+            (q_all, cache), q_next_online = self._kernel.forward(obs, keep=B), None
+        y = self._target_fn(rewards, terminal, q_next_online, q_next_target, cfg.gamma, mask)
+        a = actions.unsqueeze(1)
+        q_sa = q_all.gather(1, a).squeeze(1)
+        td = y - q_sa
+        td_loss = (weights * td.square()).sum() / B
+        loss = td_loss
+        # dL/dQ(s_i, a_i) = -2 w_i td_i / B; zero for the other actions
+        dq = torch.zeros_like(q_all).scatter_(1, a, (weights * td).mul_(-2.0 / B).unsqueeze(1))
+        out: dict[str, Any] = {}
+        if cfg.cql_alpha > 0:
+            # CQL: d/dQ mean_i(logsumexp_a Q - Q(s_i, a_i)) = (softmax(Q) - onehot(a_i)) / B
+            cql = cql_penalty(q_all, actions)
+            loss = loss + cfg.cql_alpha * cql
+            dq.add_(torch.softmax(q_all, dim=1), alpha=cfg.cql_alpha / B)
+            dq.scatter_add_(1, a, torch.full_like(q_sa, -cfg.cql_alpha / B).unsqueeze(1))
+            out["cql"] = float(cql)
+        self._flat_grad.zero_()  # (the kernel writes every gradient; zeroing is a cheap guard)
+        self._kernel.backward(cache, dq)
+        return out, td, loss, td_loss
+
     # ------------------------------------------------------------------ inference
     def _eval_forward(self, net: torch.nn.Module, obs) -> torch.Tensor:
         was_training = net.training
@@ -204,8 +268,11 @@ class Learner:
         try:
             with torch.no_grad():
                 x = _t(obs, torch.float32)
-                return torch.cat([net(x[i : i + _EVAL_CHUNK]) for i in range(0, max(len(x), 1), _EVAL_CHUNK)]) \
-                    if len(x) else net(x)
+                return (
+                    torch.cat([net(x[i : i + _EVAL_CHUNK]) for i in range(0, max(len(x), 1), _EVAL_CHUNK)])
+                    if len(x)
+                    else net(x)
+                )
         finally:
             net.train(was_training)
 
@@ -260,9 +327,17 @@ class Learner:
             q_next_target = self._eval_forward(self.target, nxt)
             mask = None
             if self.bc is not None:
-                mask = bcq_mask(torch.softmax(self._eval_forward(self.bc, nxt), dim=1), self.config.bcq_threshold)
-            y = self._target_fn(torch.from_numpy(transitions.reward[sl]), torch.from_numpy(transitions.terminal[sl]),
-                                q_next_online, q_next_target, self.config.gamma, mask)
+                mask = bcq_mask(
+                    torch.softmax(self._eval_forward(self.bc, nxt), dim=1), self.config.bcq_threshold
+                )
+            y = self._target_fn(
+                torch.from_numpy(transitions.reward[sl]),
+                torch.from_numpy(transitions.terminal[sl]),
+                q_next_online,
+                q_next_target,
+                self.config.gamma,
+                mask,
+            )
             q_sa = q_all.gather(1, torch.from_numpy(transitions.action[sl]).unsqueeze(1)).squeeze(1)
             total += float((y - q_sa).double().square().sum())
         return total / n
@@ -295,7 +370,9 @@ def _clip_grad_norm(grad: torch.Tensor, max_norm: float) -> None:
     grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
 
 
-def _flatten_parameters(net: torch.nn.Module, with_grad: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+def _flatten_parameters(
+    net: torch.nn.Module, with_grad: bool = True
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Move the parameters of ``net`` into one contiguous float32 buffer.
 
     Each parameter stays a leaf ``nn.Parameter`` of its module but becomes a view into the
@@ -333,8 +410,15 @@ def _tensors(net: torch.nn.Module) -> list[tuple[str, torch.Tensor]]:
 def _make_replay(config: LearnerConfig, n: int):
     rng = np.random.default_rng(config.seed)
     if config.prioritized:
-        return PrioritizedReplay(n, alpha=config.per_alpha, beta0=config.per_beta0, beta_steps=config.max_steps,
-                                 eps=config.per_eps, capacity=config.replay_capacity, rng=rng)
+        return PrioritizedReplay(
+            n,
+            alpha=config.per_alpha,
+            beta0=config.per_beta0,
+            beta_steps=config.max_steps,
+            eps=config.per_eps,
+            capacity=config.replay_capacity,
+            rng=rng,
+        )
     return UniformReplay(n, capacity=config.replay_capacity, rng=rng)
 
 
@@ -378,8 +462,15 @@ def train_offline(
         raise ValueError(f"train_offline: action id {int(transitions.action.max())} >= n_actions {n_actions}")
     learner = Learner(config, transitions.n_features, n_actions)
     replay = _make_replay(config, n)
-    loop = {"step": 0, "epoch": 0, "epoch_loss_sum": 0.0, "epoch_steps": 0, "stable_epochs": 0,
-            "prev_loss": None, "done": False}
+    loop = {
+        "step": 0,
+        "epoch": 0,
+        "epoch_loss_sum": 0.0,
+        "epoch_steps": 0,
+        "stable_epochs": 0,
+        "prev_loss": None,
+        "done": False,
+    }
     history: list[dict] = []
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
     data_sha = _data_sha256(transitions) if ckpt_dir is not None else None
@@ -404,8 +495,14 @@ def train_offline(
     while loop["step"] < total and not loop["done"]:
         idx, w = replay.sample(B)
         it = torch.from_numpy(idx)
-        out = learner.update(obs_t.index_select(0, it), act_t.index_select(0, it), rew_t.index_select(0, it),
-                             next_t.index_select(0, it), term_t.index_select(0, it), torch.from_numpy(w))
+        out = learner.update(
+            obs_t.index_select(0, it),
+            act_t.index_select(0, it),
+            rew_t.index_select(0, it),
+            next_t.index_select(0, it),
+            term_t.index_select(0, it),
+            torch.from_numpy(w),
+        )
         replay.update_priorities(idx, out["td_abs"])
         loop["step"] += 1
         loop["epoch_steps"] += 1
@@ -420,10 +517,15 @@ def train_offline(
             mean_loss = loop["epoch_loss_sum"] / loop["epoch_steps"]
             last_msbe = learner.msbe(train_eval)
             record = {
-                "epoch": loop["epoch"], "step": step, "loss": mean_loss, "msbe_train": last_msbe,
+                "epoch": loop["epoch"],
+                "step": step,
+                "loss": mean_loss,
+                "msbe_train": last_msbe,
                 "msbe_val": learner.msbe(val_eval) if val_eval is not None else None,
-                "lr": learner.optimizer.param_groups[0]["lr"], "beta": replay.beta,
-                "steps_per_s": steps_per_s, "elapsed_s": now - t_start,
+                "lr": learner.optimizer.param_groups[0]["lr"],
+                "beta": replay.beta,
+                "steps_per_s": steps_per_s,
+                "elapsed_s": now - t_start,
             }
             history.append(record)
             learner.scheduler.step()  # lr decay once per epoch
@@ -443,9 +545,17 @@ def train_offline(
         if ckpt_dir is not None and (step % checkpoint_every == 0 or loop["done"]):
             _save_checkpoint(ckpt_dir, learner, replay, loop, history, data_sha)
         if progress is not None and (end_epoch or (progress_every and step % progress_every == 0)):
-            progress(step, total, {"loss": out["loss"] if not end_epoch else history[-1]["loss"],
-                                   "msbe": last_msbe, "steps_per_s": steps_per_s, "epoch": loop["epoch"],
-                                   "lr": learner.optimizer.param_groups[0]["lr"]})
+            progress(
+                step,
+                total,
+                {
+                    "loss": out["loss"] if not end_epoch else history[-1]["loss"],
+                    "msbe": last_msbe,
+                    "steps_per_s": steps_per_s,
+                    "epoch": loop["epoch"],
+                    "lr": learner.optimizer.param_groups[0]["lr"],
+                },
+            )
     return learner, history
 
 
@@ -489,7 +599,9 @@ def _load_optim_state(opt: torch.optim.Optimizer, prefix: str, tensors: dict, me
     opt.load_state_dict({"state": state, "param_groups": groups})
 
 
-def _save_checkpoint(ckpt_dir: Path, learner: Learner, replay, loop: dict, history: list, data_sha: str) -> Path:
+def _save_checkpoint(
+    ckpt_dir: Path, learner: Learner, replay, loop: dict, history: list, data_sha: str
+) -> Path:
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     step = loop["step"]
     stem = f"ckpt-{step:010d}"
@@ -508,11 +620,19 @@ def _save_checkpoint(ckpt_dir: Path, learner: Learner, replay, loop: dict, histo
     with atomic_path(st_path) as tmp:
         save_file(tensors, str(tmp), metadata={"format": CHECKPOINT_FORMAT, "format_version": FORMAT_VERSION})
     meta = {
-        "format": CHECKPOINT_FORMAT, "format_version": FORMAT_VERSION,
-        "tensors_file": st_path.name, "tensors_sha256": _sha256(st_path),
-        "config": learner.config.to_dict(), "n_features": learner.n_features, "n_actions": learner.n_actions,
-        "data_sha256": data_sha, "loop": loop, "history": history,
-        "optimizer": opt_meta, "bc_optimizer": bc_meta, "scheduler": learner.scheduler.state_dict(),
+        "format": CHECKPOINT_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "tensors_file": st_path.name,
+        "tensors_sha256": _sha256(st_path),
+        "config": learner.config.to_dict(),
+        "n_features": learner.n_features,
+        "n_actions": learner.n_actions,
+        "data_sha256": data_sha,
+        "loop": loop,
+        "history": history,
+        "optimizer": opt_meta,
+        "bc_optimizer": bc_meta,
+        "scheduler": learner.scheduler.state_dict(),
         "replay": rstate,
     }
     json_path = write_json(ckpt_dir / f"{stem}.json", meta)  # written last: marks the checkpoint complete
@@ -544,8 +664,9 @@ def _load_checkpoint(json_path: Path, learner: Learner, replay, config: LearnerC
     except (OSError, ValueError) as exc:
         raise CdsLoadError(f"{json_path}: unreadable checkpoint ({exc})") from None
     if meta.get("format") != CHECKPOINT_FORMAT:
-        raise CdsLoadError(ERR_LOAD_NOT_MODEL.format(path=json_path, format=meta.get("format"),
-                                                     expected=CHECKPOINT_FORMAT))
+        raise CdsLoadError(
+            ERR_LOAD_NOT_MODEL.format(path=json_path, format=meta.get("format"), expected=CHECKPOINT_FORMAT)
+        )
     st_path = json_path.parent / meta["tensors_file"]
     if _sha256(st_path) != meta["tensors_sha256"]:
         raise CdsLoadError(ERR_CKPT_HASH.format(path=st_path, json=json_path.name))
@@ -585,9 +706,11 @@ def save_model(path: str | os.PathLike, learner: Learner, meta: dict | None = No
     if learner.bc is not None:
         tensors.update({f"bc.{k}": v.detach().clone().contiguous() for k, v in _tensors(learner.bc)})
     metadata = {
-        "format": MODEL_FORMAT, "format_version": FORMAT_VERSION,
+        "format": MODEL_FORMAT,
+        "format_version": FORMAT_VERSION,
         "config": json.dumps(learner.config.to_dict()),
-        "n_features": str(learner.n_features), "n_actions": str(learner.n_actions),
+        "n_features": str(learner.n_features),
+        "n_actions": str(learner.n_actions),
         "meta": json.dumps(meta or {}, default=_json_default),
     }
     with atomic_path(path) as tmp:
@@ -614,7 +737,9 @@ def _check_safetensors_file(path: Path) -> None:
         first = f.read(1) if 0 < n <= size - 8 else b""
     if first == b"{":
         return  # shaped like safetensors: an 8-byte header length, then a JSON header
-    if (head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")) or head[:4] == b"PK\x03\x04":
+    if (head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")) or head[
+        :4
+    ] == b"PK\x03\x04":
         raise CdsLoadError(ERR_LOAD_PICKLE.format(path=path))  # pickle protocol >= 2, or torch.save's zip
     if len(head) < 8:
         raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason="file too short"))
@@ -627,11 +752,9 @@ def _read_safetensors(path: Path, with_metadata: bool = False):
     _check_safetensors_file(path)
     try:
         with safe_open(str(path), framework="pt") as f:
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
             metadata = f.metadata() or {}
-    except CdsLoadError:
-        raise
-    except Exception as exc:  # safetensors' own parse errors
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:  # safetensors' own parse errors
         raise CdsLoadError(ERR_LOAD_CORRUPT.format(path=path, reason=" ".join(str(exc).split()))) from None
     return (tensors, metadata) if with_metadata else tensors
 
@@ -651,8 +774,11 @@ def _assign(path: Path, expected: dict[str, torch.Tensor], got: dict[str, torch.
     for name in sorted(expected):
         dst, src = expected[name], got[name]
         if tuple(dst.shape) != tuple(src.shape):
-            raise CdsLoadError(ERR_LOAD_SHAPE.format(path=path, name=name, got=_fmt_shape(src.shape),
-                                                     expected=_fmt_shape(dst.shape)))
+            raise CdsLoadError(
+                ERR_LOAD_SHAPE.format(
+                    path=path, name=name, got=_fmt_shape(src.shape), expected=_fmt_shape(dst.shape)
+                )
+            )
         if dst.dtype != src.dtype:
             raise CdsLoadError(ERR_LOAD_DTYPE.format(path=path, name=name, got=src.dtype, expected=dst.dtype))
     with torch.no_grad():
@@ -671,7 +797,9 @@ def load_model(path: str | os.PathLike) -> LoadedModel:
         path = path / MODEL_FILE
     tensors, md = _read_safetensors(path, with_metadata=True)
     if md.get("format") != MODEL_FORMAT:
-        raise CdsLoadError(ERR_LOAD_NOT_MODEL.format(path=path, format=md.get("format"), expected=MODEL_FORMAT))
+        raise CdsLoadError(
+            ERR_LOAD_NOT_MODEL.format(path=path, format=md.get("format"), expected=MODEL_FORMAT)
+        )
     try:
         config = LearnerConfig.from_dict(json.loads(md["config"]))
         n_features, n_actions = int(md["n_features"]), int(md["n_actions"])

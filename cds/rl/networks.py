@@ -87,7 +87,9 @@ class SelfAttention(nn.Module):
             v = self.v(x).view(B, T, H, dk)
             scores = (q * k).sum(dim=-1) * self.scale  # (B, T, H) = q . k_t / sqrt(d_k)
             attn = torch.softmax(scores, dim=1)  # over the T keys
-            ctx = (attn.unsqueeze(-1) * v).sum(dim=1).reshape(B, 1, H * dk)  # sum_t attn_t v_t, heads concatenated
+            ctx = (
+                (attn.unsqueeze(-1) * v).sum(dim=1).reshape(B, 1, H * dk)
+            )  # sum_t attn_t v_t, heads concatenated
             return self.o(ctx), attn.permute(0, 2, 1).unsqueeze(2)
         q = self.q(x).view(B, T, H, dk).transpose(1, 2)  # (B, H, T, d_k)
         k = self.k(x).view(B, T, H, dk).transpose(1, 2)
@@ -129,15 +131,25 @@ class FeatureTokenAttention(nn.Module):
     detached, shape (B, layers, heads, T, T) with T = F + 1 and token 0 = CLS.
     """
 
-    def __init__(self, n_features: int, d_model: int = 32, n_heads: int = 4, d_k: int = 8,
-                 n_layers: int = 1, d_ff: int = 64, norm: str = "pre"):
+    def __init__(
+        self,
+        n_features: int,
+        d_model: int = 32,
+        n_heads: int = 4,
+        d_k: int = 8,
+        n_layers: int = 1,
+        d_ff: int = 64,
+        norm: str = "pre",
+    ):
         super().__init__()
         self.n_features, self.d_model = n_features, d_model
         # N(0, 1) like nn.Embedding: b_i doubles as the identity of feature i
         self.feature_weight = nn.Parameter(torch.randn(n_features, d_model))
         self.feature_bias = nn.Parameter(torch.randn(n_features, d_model))
         self.cls = nn.Parameter(torch.randn(1, 1, d_model))
-        self.blocks = nn.ModuleList(TransformerBlock(d_model, n_heads, d_k, d_ff, norm) for _ in range(n_layers))
+        self.blocks = nn.ModuleList(
+            TransformerBlock(d_model, n_heads, d_k, d_ff, norm) for _ in range(n_layers)
+        )
         self.final_ln = nn.LayerNorm(d_model) if norm == "pre" else nn.Identity()
         self.last_attention: torch.Tensor | None = None
         self.record_attention = True  # False: cheaper forward, no attention maps (see forward)
@@ -205,7 +217,9 @@ class FeatureTokenAttention(nn.Module):
         # per sample: scores (H, B, T), coefficients of the 2T basis rows, heads concatenated
         x0 = F.pad(x, (1, 0))  # (B, T)
         a = torch.softmax(torch.addcmul(u[:, 0], x0, u[:, 1]), dim=-1)  # (H, B, T)
-        ctx = torch.matmul(torch.cat([a, a * x0], dim=2), basis).transpose(0, 1).reshape(B, H * dk) + att.v.bias
+        ctx = (
+            torch.matmul(torch.cat([a, a * x0], dim=2), basis).transpose(0, 1).reshape(B, H * dk) + att.v.bias
+        )
         h = _ln(blk.ln1, cls + F.linear(ctx, att.o.weight, att.o.bias))  # post-LN residual on the CLS token
         ff = F.linear(torch.relu(F.linear(h, blk.ff1.weight, blk.ff1.bias)), blk.ff2.weight, blk.ff2.bias)
         return _ln(blk.ln2, h + ff)  # (final_ln is the identity for post-LN)
@@ -254,11 +268,17 @@ class ConvTrunk(nn.Module):
     """The paper's six 3x3 conv layers (512, 256, 128, 64, 32, 16), each Conv -> BatchNorm2d
     -> ReLU, then a global average pool: (B, C, H, W) -> (B, filters[-1])."""
 
-    def __init__(self, in_channels: int, filters: tuple[int, ...] = (512, 256, 128, 64, 32, 16), kernel: int = 3):
+    def __init__(
+        self, in_channels: int, filters: tuple[int, ...] = (512, 256, 128, 64, 32, 16), kernel: int = 3
+    ):
         super().__init__()
         layers: list[nn.Module] = []
         for out in filters:
-            layers += [nn.Conv2d(in_channels, out, kernel, padding=kernel // 2), nn.BatchNorm2d(out), nn.ReLU()]
+            layers += [
+                nn.Conv2d(in_channels, out, kernel, padding=kernel // 2),
+                nn.BatchNorm2d(out),
+                nn.ReLU(),
+            ]
             in_channels = out
         self.layers = nn.Sequential(*layers)
         self.out_dim = filters[-1]
@@ -280,8 +300,9 @@ class ConvQNetwork(nn.Module):
         return self.head(self.trunk(x))
 
 
-def build_network(config: LearnerConfig | NetworkConfig, n_features: int, n_actions: int,
-                  encoder: str | None = None) -> nn.Module:
+def build_network(
+    config: LearnerConfig | NetworkConfig, n_features: int, n_actions: int, encoder: str | None = None
+) -> nn.Module:
     """The Q-network for ``config``. With a ``NetworkConfig``, ``encoder`` "auto" means
     attention; with a ``LearnerConfig`` it follows ``algo`` (hybrid -> attention)."""
     if isinstance(config, LearnerConfig):
@@ -290,7 +311,9 @@ def build_network(config: LearnerConfig | NetworkConfig, n_features: int, n_acti
         net = config
         encoder = encoder or (net.encoder if net.encoder != "auto" else "attention")
     if encoder == "attention":
-        enc = FeatureTokenAttention(n_features, net.d_model, net.n_heads, net.d_k, net.n_layers, net.d_ff, net.norm)
+        enc = FeatureTokenAttention(
+            n_features, net.d_model, net.n_heads, net.d_k, net.n_layers, net.d_ff, net.norm
+        )
         return AttentionQNetwork(enc, QHead(net.d_model, net.fc_hidden, n_actions, net.dropout))
     if encoder == "mlp":
         return MLPQNetwork(n_features, net.fc_hidden, n_actions, net.dropout)

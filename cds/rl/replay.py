@@ -108,7 +108,9 @@ class PrioritizedReplay:
 class UniformReplay:
     """Uniform sampling with replacement; same interface as ``PrioritizedReplay``."""
 
-    def __init__(self, n: int, *, capacity: int = 1_000_000, rng: np.random.Generator | int | None = None, **_ignored):
+    def __init__(
+        self, n: int, *, capacity: int = 1_000_000, rng: np.random.Generator | int | None = None, **_ignored
+    ):
         _check_size(n, capacity)
         self.n, self.capacity = int(n), int(capacity)
         self.rng = _make_rng(rng)

@@ -57,9 +57,7 @@ def dqn_target(
     return reward + gamma * (1.0 - terminal) * target_max
 
 
-def per_importance_weights(
-    priorities_sampled: np.ndarray, total: float, n: int, beta: float
-) -> np.ndarray:
+def per_importance_weights(priorities_sampled: np.ndarray, total: float, n: int, beta: float) -> np.ndarray:
     """w_i = (n * P(i))^-beta / max_j w_j, with P(i) = p_i / total (Schaul et al. 2016).
 
     ``priorities_sampled`` are the stored p_i (already raised to alpha). The weights are

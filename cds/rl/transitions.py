@@ -50,7 +50,7 @@ class Transitions:
             arr = getattr(self, f.name)
             dtype, ndim = _SPEC[f.name]
             if not isinstance(arr, np.ndarray):
-                raise ValueError(
+                raise ValueError(  # noqa: TRY004 (one error type for all bad input, as the CLI expects)
                     f"Transitions.{f.name}: expected a numpy array, got {type(arr).__name__}"
                 )
             if arr.dtype != dtype:
@@ -58,21 +58,17 @@ class Transitions:
             if ndim is None:
                 if arr.ndim not in (2, 4):
                     raise ValueError(
-                        f"Transitions.{f.name}: expected shape (N, F) or (N, C, H, W), "
-                        f"got {arr.shape}"
+                        f"Transitions.{f.name}: expected shape (N, F) or (N, C, H, W), got {arr.shape}"
                     )
             elif arr.ndim != ndim:
                 raise ValueError(f"Transitions.{f.name}: expected shape (N,), got {arr.shape}")
             if n is None:
                 n = arr.shape[0]
             elif arr.shape[0] != n:
-                raise ValueError(
-                    f"Transitions.{f.name}: has {arr.shape[0]} rows but obs has {n}"
-                )
+                raise ValueError(f"Transitions.{f.name}: has {arr.shape[0]} rows but obs has {n}")
         if self.next_obs.shape != self.obs.shape:
             raise ValueError(
-                f"Transitions.next_obs: shape {self.next_obs.shape} differs from obs shape "
-                f"{self.obs.shape}"
+                f"Transitions.next_obs: shape {self.next_obs.shape} differs from obs shape {self.obs.shape}"
             )
         for name in ("obs", "next_obs", "reward"):
             bad = ~np.isfinite(getattr(self, name))
@@ -103,14 +99,18 @@ class Transitions:
         """F for ``(N, F)`` observations, the channel count C for images."""
         return int(self.obs.shape[1])
 
-    def subset(self, idx) -> "Transitions":
+    def subset(self, idx) -> Transitions:
         """Rows ``idx`` (integer indices or a boolean mask) as a new ``Transitions``."""
         idx = np.asarray(idx)
         if idx.size == 0 and idx.dtype != np.bool_:
             idx = idx.astype(np.int64)
         if idx.dtype == np.bool_:
             if idx.shape != (len(self),):
-                raise ValueError(f"Transitions.subset: boolean mask of shape {idx.shape}, need ({len(self)},)")
+                raise ValueError(
+                    f"Transitions.subset: boolean mask of shape {idx.shape}, need ({len(self)},)"
+                )
         elif not np.issubdtype(idx.dtype, np.integer):
-            raise ValueError(f"Transitions.subset: indices must be integers or a boolean mask, got {idx.dtype}")
+            raise ValueError(
+                f"Transitions.subset: indices must be integers or a boolean mask, got {idx.dtype}"
+            )
         return Transitions(**{f.name: np.ascontiguousarray(getattr(self, f.name)[idx]) for f in fields(self)})

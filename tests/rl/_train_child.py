@@ -8,10 +8,9 @@ import time
 
 import torch
 
+from cds.rl import train_offline
 from tests.rl._helpers import make_transitions
 from tests.rl.test_checkpoint import CHECKPOINT_EVERY, resume_config
-
-from cds.rl import train_offline
 
 
 def main() -> None:
@@ -22,8 +21,15 @@ def main() -> None:
         if step >= hang_at:
             time.sleep(3600)  # simulate a machine that dies mid-run: the parent SIGKILLs us here
 
-    train_offline(make_transitions(), resume_config(), checkpoint_dir=ckpt_dir, checkpoint_every=CHECKPOINT_EVERY,
-                  progress=progress, progress_every=1, n_actions=4)
+    train_offline(
+        make_transitions(),
+        resume_config(),
+        checkpoint_dir=ckpt_dir,
+        checkpoint_every=CHECKPOINT_EVERY,
+        progress=progress,
+        progress_every=1,
+        n_actions=4,
+    )
 
 
 if __name__ == "__main__":

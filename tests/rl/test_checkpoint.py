@@ -46,8 +46,13 @@ def test_resume_after_sigkill_gives_the_same_weights(tmp_path):
 
     ckpt = tmp_path / "ckpt"
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    child = subprocess.Popen([sys.executable, "-m", "tests.rl._train_child", str(ckpt), "45"], cwd=REPO, env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    child = subprocess.Popen(
+        [sys.executable, "-m", "tests.rl._train_child", str(ckpt), "45"],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         deadline = time.time() + 120
         while not list(ckpt.glob("ckpt-*.json")):
@@ -69,8 +74,14 @@ def test_resume_after_sigkill_gives_the_same_weights(tmp_path):
     step = json.loads((ckpt / written[-1]).read_text())["loop"]["step"]
     assert step in (20, 40) and step < 70  # the kill came mid-run, mid-epoch
 
-    resumed, hist_resumed = train_offline(data, resume_config(), checkpoint_dir=ckpt, checkpoint_every=CHECKPOINT_EVERY,
-                                          resume=True, n_actions=4)
+    resumed, hist_resumed = train_offline(
+        data,
+        resume_config(),
+        checkpoint_dir=ckpt,
+        checkpoint_every=CHECKPOINT_EVERY,
+        resume=True,
+        n_actions=4,
+    )
     assert_same(weights(resumed), weights(straight))
     assert [h["loss"] for h in hist_resumed] == [h["loss"] for h in hist_straight]
     assert [h["msbe_train"] for h in hist_resumed] == [h["msbe_train"] for h in hist_straight]
@@ -80,14 +91,21 @@ def test_resume_after_sigkill_gives_the_same_weights(tmp_path):
 def test_checkpoint_files_and_resume_of_a_finished_run(tmp_path):
     data = make_transitions()
     cfg = resume_config(max_steps=30)
-    a, hist = train_offline(data, cfg, checkpoint_dir=tmp_path, checkpoint_every=CHECKPOINT_EVERY, n_actions=4)
+    a, hist = train_offline(
+        data, cfg, checkpoint_dir=tmp_path, checkpoint_every=CHECKPOINT_EVERY, n_actions=4
+    )
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["ckpt-0000000030.json", "ckpt-0000000030.safetensors"]  # older ones pruned, no temp files
+    assert names == [
+        "ckpt-0000000030.json",
+        "ckpt-0000000030.safetensors",
+    ]  # older ones pruned, no temp files
     meta = json.loads((tmp_path / names[0]).read_text())
     assert meta["loop"]["done"] is True and meta["n_actions"] == 4
     assert set(meta["replay"]["rng"]) >= {"bit_generator", "state"}
     tensors = load_file(str(tmp_path / names[1]))
-    assert {"rng.torch", "replay.priorities", "optim.0.exp_avg", "optim.0.exp_avg_sq", "optim.0.step"} <= set(tensors)
+    assert {"rng.torch", "replay.priorities", "optim.0.exp_avg", "optim.0.exp_avg_sq", "optim.0.step"} <= set(
+        tensors
+    )
     assert any(k.startswith("online.") for k in tensors) and any(k.startswith("target.") for k in tensors)
     # resuming a finished run trains no further
     b, hist_b = train_offline(data, cfg, checkpoint_dir=tmp_path, resume=True, n_actions=4)
@@ -95,9 +113,16 @@ def test_checkpoint_files_and_resume_of_a_finished_run(tmp_path):
     assert hist_b == json.loads(json.dumps(hist))
 
 
-def test_resume_without_checkpoint_starts_fresh_and_in_process_resume_matches(tmp_path):
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"algo": "ddqn", "bcq_threshold": 0.3, "cql_alpha": 0.1},  # autograd path, BC net, uniform replay
+        {"network": NetworkConfig(d_model=8, n_heads=2, d_k=4, d_ff=16, fc_hidden=(16,))},  # hand-derived gradient
+    ],
+)
+def test_resume_without_checkpoint_starts_fresh_and_in_process_resume_matches(tmp_path, changes):
     data = make_transitions()
-    cfg = resume_config(algo="ddqn", bcq_threshold=0.3, cql_alpha=0.1)
+    cfg = resume_config(**changes)
     straight, _ = train_offline(data, cfg, n_actions=4)
     # resume=True on an empty folder: a fresh run that writes checkpoints
     full, _ = train_offline(data, cfg, checkpoint_dir=tmp_path / "a", resume=True, n_actions=4)
@@ -117,13 +142,21 @@ def _stop_at(step):
     def progress(s, total, info):
         if s >= step:
             raise _Stop
+
     return progress
 
 
 def _run_until(data, cfg, ckpt_dir, step):
     with pytest.raises(_Stop):
-        train_offline(data, cfg, checkpoint_dir=ckpt_dir, checkpoint_every=step, progress=_stop_at(step),
-                      progress_every=1, n_actions=4)
+        train_offline(
+            data,
+            cfg,
+            checkpoint_dir=ckpt_dir,
+            checkpoint_every=step,
+            progress=_stop_at(step),
+            progress_every=1,
+            n_actions=4,
+        )
 
 
 def test_resume_refuses_a_different_config_or_data_or_tampered_tensors(tmp_path):
@@ -131,10 +164,17 @@ def test_resume_refuses_a_different_config_or_data_or_tampered_tensors(tmp_path)
     cfg = resume_config(max_steps=20)
     _run_until(data, cfg.replace(max_steps=40), tmp_path, 20)
     with pytest.raises(CdsLoadError, match="different config"):
-        train_offline(data, cfg.replace(max_steps=40, gamma=0.5), checkpoint_dir=tmp_path, resume=True, n_actions=4)
+        train_offline(
+            data, cfg.replace(max_steps=40, gamma=0.5), checkpoint_dir=tmp_path, resume=True, n_actions=4
+        )
     with pytest.raises(CdsLoadError, match="different data set"):
-        train_offline(make_transitions(seed=1), cfg.replace(max_steps=40), checkpoint_dir=tmp_path, resume=True,
-                      n_actions=4)
+        train_offline(
+            make_transitions(seed=1),
+            cfg.replace(max_steps=40),
+            checkpoint_dir=tmp_path,
+            resume=True,
+            n_actions=4,
+        )
     st = next(tmp_path.glob("ckpt-*.safetensors"))
     st.write_bytes(st.read_bytes()[:-4] + b"\0\0\0\1")
     with pytest.raises(CdsLoadError, match="do not match the sha256"):

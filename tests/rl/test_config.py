@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import pytest
@@ -36,10 +37,18 @@ def test_bad_choice_names_the_value_and_the_choices():
         ({"batch_size": 0}, "LearnerConfig.batch_size: invalid value 0; must be an integer >= 1"),
         ({"batch_size": 64.0}, "LearnerConfig.batch_size: invalid value 64.0; must be an integer >= 1"),
         ({"lr": -1}, "LearnerConfig.lr: invalid value -1; must be > 0"),
-        ({"bcq_threshold": 2}, "LearnerConfig.bcq_threshold: invalid value 2; must be null/None or a number in [0, 1]"),
-        ({"network": {"dropout": 1.0}}, "NetworkConfig.dropout: invalid value 1.0; must be a number in [0, 1)"),
-        ({"network": {"fc_hidden": [64, 0]}},
-         "NetworkConfig.fc_hidden: invalid value (64, 0); must be a list of integers >= 1"),
+        (
+            {"bcq_threshold": 2},
+            "LearnerConfig.bcq_threshold: invalid value 2; must be null/None or a number in [0, 1]",
+        ),
+        (
+            {"network": {"dropout": 1.0}},
+            "NetworkConfig.dropout: invalid value 1.0; must be a number in [0, 1)",
+        ),
+        (
+            {"network": {"fc_hidden": [64, 0]}},
+            "NetworkConfig.fc_hidden: invalid value (64, 0); must be a list of integers >= 1",
+        ),
     ],
 )
 def test_bad_values(changes, message):
@@ -58,8 +67,21 @@ def test_to_dict_from_dict_round_trip_through_json(name):
 
 def test_paper_preset_is_table_1():
     p = PRESETS["paper"]
-    assert (p.seed, p.batch_size, p.lr, p.lr_decay, p.tau, p.replay_capacity) == (42, 64, 3e-5, 0.95, 0.005, 1_000_000)
-    assert (p.per_alpha, p.per_beta0, p.gamma, p.early_stop_delta, p.early_stop_patience) == (0.6, 0.4, 0.99, 1e-4, 10)
+    assert (p.seed, p.batch_size, p.lr, p.lr_decay, p.tau, p.replay_capacity) == (
+        42,
+        64,
+        3e-5,
+        0.95,
+        0.005,
+        1_000_000,
+    )
+    assert (p.per_alpha, p.per_beta0, p.gamma, p.early_stop_delta, p.early_stop_patience) == (
+        0.6,
+        0.4,
+        0.99,
+        1e-4,
+        10,
+    )
     n = p.network
     assert (n.n_heads, n.d_k, n.d_model, n.fc_hidden, n.dropout) == (12, 64, 128, (2048, 1024, 512, 256), 0.3)
     assert n.conv_filters == (512, 256, 128, 64, 32, 16) and n.conv_kernel == 3
@@ -75,7 +97,7 @@ def test_algo_flags():
 
 def test_frozen_and_replace():
     cfg = LearnerConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.gamma = 0.5
     assert cfg.replace(gamma=0.5).gamma == 0.5
     with pytest.raises(ValueError, match="unknown key 'gamm'"):

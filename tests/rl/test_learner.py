@@ -14,21 +14,21 @@ TINY = NetworkConfig(d_model=8, n_heads=2, d_k=4, d_ff=16, fc_hidden=(16,))
 
 
 def tiny(algo="hybrid", **kw) -> LearnerConfig:
-    base = dict(algo=algo, max_steps=40, steps_per_epoch=20, network=TINY, lr=1e-3)
+    base = {"algo": algo, "max_steps": 40, "steps_per_epoch": 20, "network": TINY, "lr": 1e-3}
     base.update(kw)
     return LearnerConfig(**base)
 
 
 def batch(seed=0, B=4, F=3, A=3):
     g = torch.Generator().manual_seed(seed)
-    return dict(
-        batch_obs=torch.randn(B, F, generator=g),
-        actions=torch.tensor([0, 2, 1, 2][:B]),
-        rewards=torch.tensor([1.0, -0.5, 0.25, 2.0][:B]),
-        next_obs=torch.randn(B, F, generator=g),
-        terminal=torch.tensor([0.0, 1.0, 0.0, 0.0][:B]),
-        weights=torch.tensor([1.0, 0.5, 0.0, 0.25][:B]),
-    )
+    return {
+        "batch_obs": torch.randn(B, F, generator=g),
+        "actions": torch.tensor([0, 2, 1, 2][:B]),
+        "rewards": torch.tensor([1.0, -0.5, 0.25, 2.0][:B]),
+        "next_obs": torch.randn(B, F, generator=g),
+        "terminal": torch.tensor([0.0, 1.0, 0.0, 0.0][:B]),
+        "weights": torch.tensor([1.0, 0.5, 0.0, 0.25][:B]),
+    }
 
 
 @pytest.mark.parametrize("algo", ["hybrid", "ddqn", "dqn"])
@@ -51,7 +51,9 @@ def test_update_loss_is_the_weighted_squared_td_error(algo):
     tau = learner.config.tau
     for name, after in learner.target.state_dict().items():
         online = learner.online.state_dict()[name]
-        torch.testing.assert_close(after, tau * online + (1 - tau) * target_before[name], atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(
+            after, tau * online + (1 - tau) * target_before[name], atol=1e-6, rtol=1e-6
+        )
 
 
 def test_cql_penalty_is_added_to_the_loss():
@@ -82,8 +84,14 @@ def test_next_mask_constrains_the_target():
     b = batch()
     mask = torch.tensor([[True, False, False]] * 4)
     with torch.no_grad():
-        y = double_dqn_target(b["rewards"], b["terminal"], learner.online(b["next_obs"]),
-                              learner.target(b["next_obs"]), learner.config.gamma, mask)
+        y = double_dqn_target(
+            b["rewards"],
+            b["terminal"],
+            learner.online(b["next_obs"]),
+            learner.target(b["next_obs"]),
+            learner.config.gamma,
+            mask,
+        )
         td = y - learner.online(b["batch_obs"])[torch.arange(4), b["actions"]]
     out = learner.update(**b, next_mask=mask)
     np.testing.assert_allclose(out["td_abs"], td.abs().numpy(), rtol=1e-5)
@@ -95,9 +103,13 @@ def test_msbe_and_greedy():
     q = learner.q_values(tr.obs)
     assert q.shape == (50, 3) and q.dtype == np.float32
     with torch.no_grad():
-        y = double_dqn_target(torch.from_numpy(tr.reward), torch.from_numpy(tr.terminal),
-                              torch.from_numpy(learner.q_values(tr.next_obs)),
-                              learner.target(torch.from_numpy(tr.next_obs)), learner.config.gamma)
+        y = double_dqn_target(
+            torch.from_numpy(tr.reward),
+            torch.from_numpy(tr.terminal),
+            torch.from_numpy(learner.q_values(tr.next_obs)),
+            learner.target(torch.from_numpy(tr.next_obs)),
+            learner.config.gamma,
+        )
     expected = float(((y.numpy() - q[np.arange(50), tr.action]) ** 2).mean())
     assert learner.msbe(tr) == pytest.approx(expected, rel=1e-5)
     assert np.array_equal(learner.greedy(tr.obs), q.argmax(1))
@@ -132,8 +144,15 @@ def _all_tensors(learner):
     return {k: v.detach().clone() for k, v in learner.tensors().items()}
 
 
-@pytest.mark.parametrize("algo, extra", [("hybrid", {"network": TINY.__class__(**{**TINY.to_dict(), "dropout": 0.2})}),
-                                         ("ddqn", {"bcq_threshold": 0.3}), ("dqn", {"cql_alpha": 0.1})])
+@pytest.mark.parametrize(
+    "algo, extra",
+    [
+        ("hybrid", {"network": TINY.__class__(**{**TINY.to_dict(), "dropout": 0.2})}),
+        ("hybrid", {"cql_alpha": 0.1}),  # the hand-derived gradient (fastpath.py)
+        ("ddqn", {"bcq_threshold": 0.3}),
+        ("dqn", {"cql_alpha": 0.1}),
+    ],
+)
 def test_same_seed_same_weights(algo, extra):
     tr = make_transitions(128, n_features=3, n_actions=3)
     cfg = tiny(algo, **extra)
@@ -163,7 +182,7 @@ def test_history_lr_decay_progress_and_val():
     val = make_transitions(32, n_features=3, n_actions=3, seed=1)
     calls = []
     cfg = tiny("hybrid", max_steps=50, steps_per_epoch=20, lr_decay=0.5)
-    learner, hist = train_offline(tr, cfg, val=val, progress=lambda s, t, d: calls.append((s, t, d)), n_actions=3)
+    _, hist = train_offline(tr, cfg, val=val, progress=lambda s, t, d: calls.append((s, t, d)), n_actions=3)
     assert [h["step"] for h in hist] == [20, 40, 50]  # the last, partial epoch is logged too
     assert [h["lr"] for h in hist] == pytest.approx([1e-3, 5e-4, 2.5e-4])
     assert all(h["msbe_val"] is not None and h["msbe_train"] >= 0 for h in hist)
@@ -197,10 +216,13 @@ def test_conv_encoder_trains_on_tiny_images():
     n = 32
     obs = rng.normal(size=(n, 3, 6, 6)).astype(np.float32)
     tr = make_transitions(n, n_features=2, n_actions=2)
-    tr = type(tr)(**{**{k: getattr(tr, k) for k in tr.__dataclass_fields__}, "obs": obs, "next_obs": obs[::-1].copy()})
+    tr = type(tr)(
+        **{**{k: getattr(tr, k) for k in tr.__dataclass_fields__}, "obs": obs, "next_obs": obs[::-1].copy()}
+    )
     net = NetworkConfig(encoder="conv", conv_filters=(4, 4), fc_hidden=(8,))
-    learner, hist = train_offline(tr, LearnerConfig(algo="ddqn", network=net, max_steps=4, steps_per_epoch=2,
-                                                    batch_size=8), n_actions=2)
+    learner, hist = train_offline(
+        tr, LearnerConfig(algo="ddqn", network=net, max_steps=4, steps_per_epoch=2, batch_size=8), n_actions=2
+    )
     assert learner.q_values(obs).shape == (n, 2) and len(hist) == 2
     # BatchNorm statistics follow the online net into the target
     assert not torch.equal(learner.target.trunk.layers[1].running_mean, torch.zeros(4))

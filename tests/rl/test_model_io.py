@@ -34,7 +34,7 @@ def saved(tmp_path):
 
 def _tensors_and_metadata(path):
     with safe_open(str(path), framework="pt") as f:
-        return {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+        return {k: f.get_tensor(k) for k in f.keys()}, f.metadata()  # noqa: SIM118
 
 
 def test_round_trip(saved):
@@ -50,8 +50,14 @@ def test_round_trip(saved):
         assert torch.equal(a, b)
     assert not loaded.online.training
     with pytest.raises(ValueError) as e:
-        loaded.update(*(torch.zeros(1, 5),) * 1, torch.zeros(1, dtype=torch.long), torch.zeros(1), torch.zeros(1, 5),
-                      torch.zeros(1), torch.ones(1))
+        loaded.update(
+            *(torch.zeros(1, 5),) * 1,
+            torch.zeros(1, dtype=torch.long),
+            torch.zeros(1),
+            torch.zeros(1, 5),
+            torch.zeros(1),
+            torch.ones(1),
+        )
     assert str(e.value) == ERR_NOT_TRAINABLE
 
 
@@ -70,7 +76,10 @@ def test_pickle_renamed_to_safetensors_is_refused(tmp_path):
     with pytest.raises(CdsLoadError) as e:
         load_model(path)
     assert str(e.value) == ERR_LOAD_PICKLE.format(path=path)
-    assert str(e.value) == f"{path}: is a pickle (or torch.save) file, not safetensors; cds refuses to load pickles"
+    assert (
+        str(e.value)
+        == f"{path}: is a pickle (or torch.save) file, not safetensors; cds refuses to load pickles"
+    )
 
 
 def test_torch_save_file_is_refused(tmp_path):
@@ -111,9 +120,13 @@ def test_wrong_shape_tensor_is_refused(saved, tmp_path):
     save_file(tensors, str(bad), metadata=md)
     with pytest.raises(CdsLoadError) as e:
         load_model(bad)
-    assert str(e.value) == ERR_LOAD_SHAPE.format(path=bad, name="q.head.layers.0.weight", got="(16, 9)",
-                                                 expected="(16, 8)")
-    assert str(e.value) == f"{bad}: tensor 'q.head.layers.0.weight' has shape (16, 9) but the model expects (16, 8)"
+    assert str(e.value) == ERR_LOAD_SHAPE.format(
+        path=bad, name="q.head.layers.0.weight", got="(16, 9)", expected="(16, 8)"
+    )
+    assert (
+        str(e.value)
+        == f"{bad}: tensor 'q.head.layers.0.weight' has shape (16, 9) but the model expects (16, 8)"
+    )
 
 
 def test_unknown_and_missing_tensor_names_are_refused(saved, tmp_path):
@@ -142,5 +155,7 @@ def test_bad_config_in_metadata_is_refused(saved, tmp_path):
     save_file(tensors, str(bad), metadata=md)
     with pytest.raises(CdsLoadError) as e:
         load_model(bad)
-    assert str(e.value) == (f"{bad}: bad model metadata: LearnerConfig.algo: invalid value 'foo'; "
-                            "valid choices: hybrid, ddqn, dqn")
+    assert str(e.value) == (
+        f"{bad}: bad model metadata: LearnerConfig.algo: invalid value 'foo'; "
+        "valid choices: hybrid, ddqn, dqn"
+    )

@@ -83,8 +83,12 @@ def test_no_multihead_attention_module_is_used():
     net = small_attention()
     assert not any(isinstance(m, torch.nn.MultiheadAttention) for m in net.modules())
     names = {n for n, _ in net.named_modules()}
-    assert {"encoder.blocks.0.attn.q", "encoder.blocks.0.attn.k", "encoder.blocks.0.attn.v",
-            "encoder.blocks.0.attn.o"} <= names
+    assert {
+        "encoder.blocks.0.attn.q",
+        "encoder.blocks.0.attn.k",
+        "encoder.blocks.0.attn.v",
+        "encoder.blocks.0.attn.o",
+    } <= names
     blk = net.encoder.blocks[0].attn
     assert blk.q.weight.shape == (4 * 8, 16) and blk.o.weight.shape == (16, 4 * 8)  # W^O: h d_k -> d
 

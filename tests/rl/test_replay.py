@@ -36,7 +36,9 @@ def test_update_priorities_and_weights():
     assert r.max_priority == pytest.approx(expected[1])
     idx, w = r.sample(64)
     beta_used = 0.5
-    np.testing.assert_allclose(w, per_importance_weights(expected[idx], expected.sum(), 4, beta_used), rtol=1e-6)
+    np.testing.assert_allclose(
+        w, per_importance_weights(expected[idx], expected.sum(), 4, beta_used), rtol=1e-6
+    )
     assert w.max() == 1.0
     counts = np.bincount(r.sample(4000)[0], minlength=4)
     assert counts[0] == 0 or counts[0] < 5  # p_0 ~ 1e-3 of the total

@@ -49,7 +49,9 @@ def test_mask_restricts_the_argmax():
     # row 0 is forced to a'=0: 1 + 0.5 * 10 = 6; row 2 terminal anyway
     y = double_dqn_target(R, TERM, Q_NEXT_ONLINE, Q_NEXT_TARGET, 0.5, mask=mask)
     assert torch.equal(y, torch.tensor([6.0, 15.5, -1.0]))
-    y = dqn_target(R, TERM, None, Q_NEXT_TARGET, 0.5, mask=torch.tensor([[True, False], [True, False], [True, True]]))
+    y = dqn_target(
+        R, TERM, None, Q_NEXT_TARGET, 0.5, mask=torch.tensor([[True, False], [True, False], [True, True]])
+    )
     assert torch.equal(y, torch.tensor([6.0, 15.5, -1.0]))
 
 
@@ -67,8 +69,9 @@ def test_per_importance_weights_by_hand():
     assert w.dtype == np.float32
     # beta = 0: no correction; beta = 1: w proportional to 1 / p
     np.testing.assert_allclose(per_importance_weights(np.array([1.0, 2.0, 4.0, 1.0]), 8.0, 4, 0.0), 1.0)
-    np.testing.assert_allclose(per_importance_weights(np.array([1.0, 2.0, 4.0, 1.0]), 8.0, 4, 1.0),
-                               [1.0, 0.5, 0.25, 1.0])
+    np.testing.assert_allclose(
+        per_importance_weights(np.array([1.0, 2.0, 4.0, 1.0]), 8.0, 4, 1.0), [1.0, 0.5, 0.25, 1.0]
+    )
 
 
 def test_cql_penalty_by_hand():

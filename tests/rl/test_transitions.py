@@ -24,12 +24,32 @@ def test_valid_transitions_and_subset():
 @pytest.mark.parametrize(
     "name, value, message",
     [
-        ("obs", lambda f: f["obs"].astype(np.float64), "Transitions.obs: expected dtype float32, got float64"),
-        ("action", lambda f: f["action"].astype(np.int32), "Transitions.action: expected dtype int64, got int32"),
+        (
+            "obs",
+            lambda f: f["obs"].astype(np.float64),
+            "Transitions.obs: expected dtype float32, got float64",
+        ),
+        (
+            "action",
+            lambda f: f["action"].astype(np.int32),
+            "Transitions.action: expected dtype int64, got int32",
+        ),
         ("reward", lambda f: f["reward"][:-1], "Transitions.reward: has 19 rows but obs has 20"),
-        ("terminal", lambda f: f["terminal"].reshape(-1, 1), "Transitions.terminal: expected shape (N,), got (20, 1)"),
-        ("next_obs", lambda f: f["next_obs"][:, :2], "Transitions.next_obs: shape (20, 2) differs from obs shape (20, 3)"),
-        ("obs", lambda f: f["obs"].ravel()[:20], "Transitions.obs: expected shape (N, F) or (N, C, H, W), got (20,)"),
+        (
+            "terminal",
+            lambda f: f["terminal"].reshape(-1, 1),
+            "Transitions.terminal: expected shape (N,), got (20, 1)",
+        ),
+        (
+            "next_obs",
+            lambda f: f["next_obs"][:, :2],
+            "Transitions.next_obs: shape (20, 2) differs from obs shape (20, 3)",
+        ),
+        (
+            "obs",
+            lambda f: f["obs"].ravel()[:20],
+            "Transitions.obs: expected shape (N, F) or (N, C, H, W), got (20,)",
+        ),
         ("timeout", lambda f: [False] * 20, "Transitions.timeout: expected a numpy array, got list"),
     ],
 )

@@ -1,0 +1,423 @@
+"""Explanation figures on a synth_8000 run: latency, throughput, fidelity, VIPER, faithfulness.
+
+    python benchmarks/bench_explain.py [--run RUN] [--repeats 5] [--states 500]
+
+Without --run it trains a synth_8000 hybrid with the default settings (a few minutes) and
+the explanation step wired in (``train(opts, after_train=explain_run)``), in a temporary
+folder. One thread (``torch.set_num_threads(1)``). Medians over ``repeats``:
+
+- latency: one full explanation (decision + shield + rule + attention + LRP + OOD) of one
+  state, ``states`` test states explained one at a time: mean and P95 per repeat;
+- batched: all test states in one ``explain`` call: states/s (and with ``to_dict``);
+- fidelity of the tree against depth 3..12, with and without VIPER weights;
+- deletion curves and alignment with the simulator's effect drivers on the test states;
+- a peer: epsilon-LRP of an MLP Q-network, ours against zennit's, batched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _results import update_section  # noqa: E402
+
+COMMAND = "python benchmarks/bench_explain.py"
+
+
+def _train_run() -> Path:
+    from cds.explain.pipeline import explain_run
+    from cds.train import TrainOptions, train
+
+    out = Path(tempfile.mkdtemp(prefix="bench_explain_"))
+    t = time.perf_counter()
+    run = train(
+        TrainOptions(cohort="synth_8000", reports=False, out=str(out)),
+        progress=False,
+        after_train=explain_run,
+    )
+    print(f"trained {run} in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    return run
+
+
+def _setup(run: Path):
+    from cds.cohort.store import load_cohort
+    from cds.explain import Explainer
+    from cds.explain.pipeline import explain_run, split_states
+    from cds.prepare import prepare
+    from cds.train import TrainOptions, load_policy
+
+    manifest = json.loads((run / "manifest.json").read_text())
+    cohort = load_cohort(manifest["cohort"]["path"])
+    topts = TrainOptions.from_dict(manifest["config"]["train"])
+    prep = prepare(cohort, seed=topts.seed, include_sensitive=topts.include_sensitive)
+    if not (run / "rules.json").exists():
+        policy, _ = load_policy(run)
+        explain_run(run, cohort, prep, policy, topts)
+    return (
+        cohort,
+        prep,
+        split_states(cohort, prep, "train"),
+        split_states(cohort, prep, "test"),
+        Explainer.from_run(run),
+    )
+
+
+def _timed(fn, n: int) -> list[float]:
+    out = []
+    for i in range(n):
+        t = time.perf_counter()
+        fn(i)
+        out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
+def latency(ex, test, states: int, repeats: int) -> dict:
+    idx = np.linspace(0, len(test.clinical) - 1, states).round().astype(int)
+    C, S = test.clinical, test.scaled
+    X = ex.rule_inputs(C, S)
+    one = lambda i: ex.explain(C[idx[i] : idx[i] + 1], scaled=S[idx[i] : idx[i] + 1])  # noqa: E731
+    parts = {
+        "full explanation": one,
+        "full explanation + to_dict": lambda i: one(i)[0].to_dict(),
+        "  LRP + attention (forward and backward)": lambda i: ex.lrp(S[idx[i] : idx[i] + 1]),
+        "  rule (tree walk)": lambda i: ex.rules.rule(int(ex.rules.apply(X[idx[i] : idx[i] + 1])[0])),
+        "  OOD distance": lambda i: ex.ood.distance(S[idx[i] : idx[i] + 1]),
+        "  scale a clinical state": lambda i: ex.featurizer.scale(C[idx[i] : idx[i] + 1]),
+    }
+    _timed(one, 50)  # warm-up
+    # the parts take turns within each repeat, so a burst of load from other processes
+    # (the machine is shared) hits them alike instead of one part's repeats
+    runs: dict[str, list[tuple[float, float]]] = {name: [] for name in parts}
+    for _ in range(repeats):
+        for name, fn in parts.items():
+            t = np.asarray(_timed(fn, len(idx)))
+            runs[name].append((float(t.mean()), float(np.percentile(t, 95))))
+    out = {}
+    for name, r in runs.items():
+        out[name] = {"mean": statistics.median(m for m, _ in r), "p95": statistics.median(p for _, p in r)}
+    return out
+
+
+def batched(ex, test, repeats: int) -> dict:
+    C, S = test.clinical, test.scaled
+    ex.explain(C[:2000], scaled=S[:2000])  # warm-up
+    rates, rates_dict = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        exps = ex.explain(C, scaled=S)
+        mid = time.perf_counter()
+        for e in exps:
+            e.to_dict()
+        end = time.perf_counter()
+        rates.append(len(C) / (mid - t))
+        rates_dict.append(len(C) / (end - t))
+    return {
+        "n": int(len(C)),
+        "states_per_s": statistics.median(rates),
+        "with_to_dict": statistics.median(rates_dict),
+    }
+
+
+def tree_figures(ex, train, test) -> dict:
+    from cds.explain.rules import fit_rules
+
+    tr = ex.decide(train.clinical, train.scaled)
+    te = ex.decide(test.clinical, test.scaled)
+    Xtr, Xte = ex.rule_inputs(train.clinical, train.scaled), ex.rule_inputs(test.clinical, test.scaled)
+    gap = te.q_values.max(axis=1) - te.q_values.min(axis=1)
+    rows = np.arange(len(Xte))
+    out = {}
+    for viper in (False, True):
+        by_depth = {}
+        for d in range(3, 13):
+            t = time.perf_counter()
+            rs = fit_rules(
+                Xtr, tr.actions, feature_names=ex.ctx.names, q_values=tr.q_values, viper=viper, max_depth=d
+            )
+            fit_s = time.perf_counter() - t
+            pred = rs.predict(Xte)
+            agree = pred == te.actions
+            by_depth[d] = {
+                "fidelity": float(agree.mean()),
+                "weighted": float((agree * gap).sum() / gap.sum()),
+                # Q given up by following the tree instead of the network (the network's own Q)
+                "q_loss": float((te.q_values[rows, te.actions] - te.q_values[rows, pred]).mean()),
+                "leaves": rs.n_leaves,
+                "fit_s": fit_s,
+            }
+        out["viper" if viper else "plain"] = by_depth
+    return out
+
+
+def faithfulness(ex, test, n: int) -> dict:
+    from cds.explain import alignment, deletion_curves
+
+    sub = np.unique(np.linspace(0, len(test.clinical) - 1, min(n, len(test.clinical))).round().astype(int))
+    C, S = test.clinical[sub], test.scaled[sub]
+    return {
+        "deletion": deletion_curves(ex, C, scaled=S),
+        "alignment": alignment(ex, C, scaled=S, ks=(1, 3, 5, 10)),
+    }
+
+
+def zennit_peer(batch: int = 4096, repeats: int = 5) -> dict | None:
+    """Epsilon-LRP of the default-sized MLP Q-network (32 -> 128 -> 128 -> 15): ours vs zennit."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "tests" / "explain"))
+    try:
+        import conftest  # noqa: F401  (stubs torchvision so that zennit imports; see that file)
+        from zennit.attribution import Gradient
+        from zennit.composites import LayerMapComposite
+        from zennit.rules import Epsilon, Pass
+    except Exception as exc:  # noqa: BLE001
+        print(f"zennit unavailable: {exc}", file=sys.stderr)
+        return None
+    from cds.explain import LRPNet
+    from cds.rl.networks import MLPQNetwork
+
+    torch.manual_seed(0)
+    net = MLPQNetwork(32, (128, 128), 15).eval()
+    x = torch.randn(batch, 32)
+    lrp = LRPNet(net)
+    ours = lrp(x.numpy())
+    onehot = torch.zeros(batch, 15).scatter_(1, torch.as_tensor(ours.q_values.argmax(1)).view(-1, 1), 1.0)
+    comp = LayerMapComposite([(torch.nn.ReLU, Pass()), (torch.nn.Linear, Epsilon(epsilon=1e-6))])
+    with Gradient(model=net.head.layers, composite=comp) as attributor:
+        _, theirs = attributor(x.clone(), lambda o: onehot * o)
+        err = float(np.abs(theirs.numpy() - ours.relevance).max())
+        t_z = [_best(lambda: attributor(x.clone(), lambda o: onehot * o)) for _ in range(repeats)]
+    t_o = [_best(lambda: lrp(x.numpy())) for _ in range(repeats)]
+    one = x[:1].numpy()
+    with Gradient(model=net.head.layers, composite=comp) as attributor:
+        t_z1 = statistics.median(_timed(lambda i: attributor(x[:1].clone(), lambda o: onehot[:1] * o), 200))
+    t_o1 = statistics.median(_timed(lambda i: lrp(one), 200))
+    return {
+        "batch": batch,
+        "ours_states_per_s": batch / statistics.median(t_o),
+        "zennit_states_per_s": batch / statistics.median(t_z),
+        "ours_one_ms": t_o1,
+        "zennit_one_ms": t_z1,
+        "max_abs_diff": err,
+    }
+
+
+def _best(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def report(
+    run: Path, lat: dict, bat: dict, trees: dict, faith: dict, peer: dict | None, metrics: dict, args
+) -> str:
+    full = lat["full explanation"]
+    ok_lat = full["mean"] <= 5 and full["p95"] <= 5
+    ok_bat = bat["states_per_s"] >= 5000
+    cmd = COMMAND + (" --run RUN" if args.run else "")
+    how = (
+        "on a run that an earlier `python benchmarks/bench_explain.py` trained"
+        if args.run
+        else "which trains"
+    )
+    L = [
+        f"`{cmd}` ({how}) — a synth_8000 hybrid trained with the default settings "
+        f'(`TrainOptions(cohort="synth_8000", reports=False)`, explanation step wired in), one thread; '
+        f"medians over {args.repeats} repeats.",
+        "",
+    ]
+    L.append(
+        "Targets: one full explanation of one state mean and P95 <= 5 ms — "
+        f"**{'met' if ok_lat else 'missed'}** "
+        f"(mean {full['mean']:.2f} ms, P95 {full['p95']:.2f} ms); batched >= 5,000 states/s — "
+        f"**{'met' if ok_bat else 'missed'}** ({bat['states_per_s']:,.0f} states/s)."
+    )
+    L += [
+        "",
+        f"Latency of one state ({args.states} test states explained one at a time):",
+        "",
+        "| step | mean ms | P95 ms |",
+        "|---|---:|---:|",
+    ]
+    for name, v in lat.items():
+        L.append(
+            f"| {name.strip()}{' (part)' if name.startswith('  ') else ''} "
+            f"| {v['mean']:.3f} | {v['p95']:.3f} |"
+        )
+    L += [
+        "",
+        f"Load average (1 min) on this shared 2-core machine while measuring: {args.load}.",
+        "",
+        f"Batched: all {bat['n']:,} test states in one call: **{bat['states_per_s']:,.0f} states/s** "
+        f"({bat['with_to_dict']:,.0f} states/s including `to_dict()` of every record).",
+        "",
+    ]
+    plain, viper = trees["plain"], trees["viper"]
+    L += [
+        "Fidelity of the tree (share of test states where tree and network agree), by maximum depth; "
+        "'weighted' weights each state by its Q-gap max Q - min Q; 'Q loss' is the mean Q(s, a_net) - "
+        "Q(s, a_tree) under the network's Q:",
+        "",
+        "| depth | fidelity | weighted | Q loss | leaves "
+        "| fidelity (VIPER) | weighted (VIPER) | Q loss (VIPER) | leaves (VIPER) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for d in range(3, 13):
+        p, w = plain[d], viper[d]
+        L.append(
+            f"| {d} | {p['fidelity']:.3f} | {p['weighted']:.3f} | {p['q_loss']:.4f} | {p['leaves']} | "
+            f"{w['fidelity']:.3f} | {w['weighted']:.3f} | {w['q_loss']:.4f} | {w['leaves']} |"
+        )
+    r = metrics.get("rules", {})
+    L += [
+        "",
+        f"The run's final tree (`rules.json`): VIPER weights {'on' if r.get('viper') else 'off'}, depth "
+        f"{r.get('depth')}, {r.get('n_leaves')} leaves, "
+        f"test fidelity {metrics.get('fidelity', float('nan')):.3f} "
+        f"(training fidelity {r.get('fidelity_train', float('nan')):.3f}), "
+        f"fitted in {r.get('fit_s', 0):.1f} s.",
+    ]
+    L += [
+        "",
+        "Fidelity per group (final tree, test states): "
+        + "; ".join(
+            f"{attr}: " + ", ".join(f"{k} {v['fidelity']:.3f} (n={v['n']:,})" for k, v in groups.items())
+            for attr, groups in metrics.get("fidelity_by_group", {}).items()
+        ),
+        "",
+    ]
+    dl = faith["deletion"]
+    L += [
+        f"Deletion ({dl['n_states']:,} test states; the top-k features replaced by their training medians; "
+        f"mean Q(s, a) = {dl['mean_q']:.3f}): mean drop in Q(s, a) / share of changed recommendations:",
+        "",
+        "| k | " + " | ".join(dl["methods"]) + " |",
+        "|---:|" + "---:|" * len(dl["methods"]),
+    ]
+    for i, k in enumerate(dl["k"]):
+        L.append(
+            f"| {k} | "
+            + " | ".join(
+                f"{m['q_drop'][i]:.3f} / {m['action_change'][i]:.2f}" for m in dl["methods"].values()
+            )
+            + " |"
+        )
+    al = faith["alignment"]
+    if al is not None:
+        L += [
+            "",
+            f"Alignment with the simulator's effect drivers ({al['n_states']:,} test states): share of the "
+            "top-k features that drive the recommended treatments, against chance:",
+            "",
+            "| k | LRP (abs) | attention | chance |",
+            "|---:|---:|---:|---:|",
+        ]
+        for i, k in enumerate(al["k"]):
+            L.append(
+                f"| {k} | {al['lrp'][i]:.3f} | {al.get('attention', [float('nan')] * 9)[i]:.3f} | "
+                f"{al['chance'][i]:.3f} |"
+            )
+    lrp = metrics.get("lrp", {})
+    if lrp:
+        L += [
+            "",
+            f"LRP bias share (Q(s, a) - sum of feature relevance, over Q(s, a)): median "
+            f"{lrp['bias_share_median']:.3f}, median |share| {lrp['bias_share_abs_median']:.3f}.",
+        ]
+    if peer is not None:
+        L += [
+            "",
+            f"Peer: epsilon-LRP of an MLP Q-network (32 -> 128 -> 128 -> 15), batch {peer['batch']:,}: ours "
+            f"{peer['ours_states_per_s']:,.0f} states/s, "
+            f"zennit 0.5.1 {peer['zennit_states_per_s']:,.0f} states/s; "
+            f"one state: ours {peer['ours_one_ms']:.3f} ms, zennit {peer['zennit_one_ms']:.3f} ms; "
+            f"max |difference| {peer['max_abs_diff']:.1e}.",
+        ]
+    health = _model_health(run)
+    if health:
+        L += ["", health]
+    L += [
+        "",
+        f"Run: `{run}` "
+        f"({metrics.get('rules', {}).get('n_train_states', '?'):,} training states for the tree).",
+    ]
+    return "\n".join(L)
+
+
+def _model_health(run: Path) -> str:
+    """One line on the explained model itself (explanations of a poor model are still faithful to it)."""
+    try:
+        m = json.loads((run / "metrics.json").read_text())
+        import pandas as pd
+
+        recs = pd.read_parquet(run / "recommendations.parquet")
+    except (OSError, ValueError):
+        return ""
+    q = recs[[c for c in recs.columns if c.startswith("q_")]].to_numpy()
+    a = recs["recommended_action"].to_numpy()
+    surv = m.get("survival", {})
+    algo = next((k for k in surv if k not in ("clinician", "oracle")), None)
+    parts = [f"mean Q(s, a) on the test states {q[np.arange(len(a)), a].mean():.2f}"]
+    if m.get("train", {}).get("msbe_val") is not None:
+        parts.append(f"final validation MSBE {m['train']['msbe_val']:.3g}")
+    if algo:
+        parts.append(
+            f"simulated survival {surv[algo]['value']:.3f} (clinician {surv['clinician']['value']:.3f}, "
+            f"oracle {surv['oracle']['value']:.3f})"
+        )
+    return "The explained model: " + "; ".join(parts) + "."
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", default=None, help="an existing synth_8000 run (default: train one)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--states", type=int, default=500, help="test states explained one at a time")
+    ap.add_argument("--faithfulness-states", type=int, default=5000)
+    ap.add_argument("--no-write", action="store_true", help="print, do not update RESULTS.md")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    run = Path(args.run) if args.run else _train_run()
+    cohort, prep, train, test, ex = _setup(run)
+    print(f"{len(train.clinical)} train / {len(test.clinical)} test states", file=sys.stderr)
+    load = [open("/proc/loadavg").read().split()[0]]
+    lat = latency(ex, test, args.states, args.repeats)
+    load.append(open("/proc/loadavg").read().split()[0])
+    args.load = " → ".join(load)
+    bat = batched(ex, test, args.repeats)
+    print(json.dumps({"latency": lat, "batched": bat}, indent=1), file=sys.stderr)
+    trees = tree_figures(ex, train, test)
+    faith = faithfulness(ex, test, args.faithfulness_states)
+    peer = zennit_peer(repeats=args.repeats)
+    metrics = json.loads((run / "explanation.json").read_text())["explanation"]
+    body = report(run, lat, bat, trees, faith, peer, metrics, args)
+    print(body)
+    (run / "bench_explain.json").write_text(
+        json.dumps(
+            {
+                "latency": lat,
+                "batched": bat,
+                "trees": trees,
+                "faithfulness": faith,
+                "peer": peer,
+                "run": str(run),
+            },
+            indent=1,
+            default=str,
+        )
+    )
+    if not args.no_write:
+        update_section(
+            "explain", "Explanations: latency, fidelity and faithfulness (issue: explanations)", body
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,496 @@
+"""Layer-wise relevance propagation with the epsilon rule (the paper's eq. 7), batched.
+
+For a linear layer z_j = sum_i a_i w_ij + b_j the epsilon rule hands the relevance R_j of
+its outputs back to its inputs in proportion to their contributions:
+
+    R_i = sum_j  a_i w_ij / (z_j + eps * sign(z_j))  R_j          eps = 1e-6, sign(0) = +1
+
+(the stabiliser follows zennit: eps carries the sign of z, so the denominator never
+crosses zero; the paper writes "+ eps"). The relevance at the top is Q(s, a) of the
+chosen action and 0 for the other actions. A bias b_j takes its share b_j / z_j of R_j
+with it, so the input relevance sums to Q(s, a) minus what the biases absorb (reported
+per explanation as ``bias_relevance``); with every bias zero it sums to Q(s, a) up to
+the eps leak (about eps times the summed |gradient|, ~1e-6 relative).
+
+The attention encoder follows the transformer rules of Ali et al. (2022, "XAI for
+Transformers: better explanations through conservative propagation", the AH- and
+LN-rules, also used by AttnLRP): the softmax attention probabilities p and the LayerNorm
+normaliser 1/sigma are treated as constants. What is left is linear in the tokens:
+
+    tokens         e_i = x_i w_i + b_i              a linear layer from x_i to token i: eps rule
+    q/k/v/o, FF    nn.Linear                        eps rule
+    value mixing   ctx_s = sum_t p_st v_t           p constant: linear in v, no bias (LRP-0)
+    LayerNorm      y = gamma (x - mean x)/sigma + beta   sigma constant: linear in x (LRP-0)
+    residual       x + f(x)                         the relevance of a sum splits by share
+    ReLU           passes relevance unchanged (0 where the unit is off)
+
+Queries and keys receive no relevance (their only path is through p). The token of
+feature i sends its relevance back to input i; the [CLS] token is a learned constant and
+absorbs its share like a bias.
+
+How it is computed. Write R_t = t * g_t for every tensor t of the forward pass, with g a
+"modified gradient" propagated backwards. The epsilon rule of a linear layer y = W x + b
+is then g_x = W^T (g_y * y / stab(y)); the constant-p mixing and the constant-sigma
+LayerNorm pass g as their (linear) transposes; a residual sum and a ReLU pass g like an
+ordinary gradient; and R_x = x * g_x at the input. This is the gradient-x-input form of
+LRP (what zennit's hooks compute). The backward pass is written out layer by layer in
+numpy on a snapshot of the weights (``LRPNet``): no autograd graph, a whole batch in one
+pass, and small per-call overhead for one state. The last transformer block is evaluated
+for the [CLS] query only, because only the [CLS] token reaches the Q head.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..rl.networks import AttentionQNetwork, MLPQNetwork
+
+EPSILON = 1e-6
+ERR_UNSUPPORTED = "LRP supports the attention and MLP Q-networks, not {name}"
+ERR_LAYER = "LRP: unsupported layer {name} in {where}; expected Linear, ReLU or Dropout"
+ERR_SHAPE = "LRP: expected states of shape (N, {n}), got {shape}"
+
+
+# The same code runs on numpy arrays (little overhead per call: one state) and on torch
+# tensors (fast kernels: large batches); these helpers dispatch on the array type.
+def _is_np(x) -> bool:
+    return isinstance(x, np.ndarray)
+
+
+def stabilize(z, eps: float = EPSILON):
+    """z + eps * sign(z), with sign(0) = +1 (as zennit's ``stabilize``)."""
+    return (np.where if _is_np(z) else torch.where)(z >= 0, z + eps, z - eps)
+
+
+def _ratio(z, g, eps: float):
+    """g * z / stab(z): the epsilon rule's factor on a linear layer's output."""
+    return g * z / stabilize(z, eps)
+
+
+def _relu(x):
+    return np.maximum(x, 0) if _is_np(x) else torch.relu(x)
+
+
+def _amax(x, axis: int):
+    return x.max(axis=axis, keepdims=True) if _is_np(x) else x.amax(axis=axis, keepdims=True)
+
+
+def _softmax(s, axis: int):
+    s = s - _amax(s, axis)
+    s = np.exp(s) if _is_np(s) else s.exp()
+    return s / s.sum(axis=axis, keepdims=True)
+
+
+def _perm(x, dims):
+    return x.transpose(dims) if _is_np(x) else x.permute(dims)
+
+
+def lrp_linear(
+    a: np.ndarray, weight: np.ndarray, bias: np.ndarray | None, relevance: np.ndarray, eps: float = EPSILON
+) -> np.ndarray:
+    """The epsilon rule of one linear layer, eq. 7 as written.
+
+    ``a`` (B, n_in) inputs, ``weight`` (n_out, n_in), ``relevance`` (B, n_out) at the
+    outputs; returns (B, n_in): R_i = a_i * sum_j w_ji R_j / stab(z_j), z = a W^T + b.
+    """
+    z = a @ weight.T + (0.0 if bias is None else bias)
+    return a * ((relevance / stabilize(z, eps)) @ weight)
+
+
+class _Param:
+    """One weight as a numpy array and a torch tensor sharing its memory."""
+
+    __slots__ = ("n", "t")
+
+    def __init__(self, t: torch.Tensor | None, dtype, transpose: bool = False):
+        if t is None:
+            self.n = self.t = None
+            return
+        a = t.detach().cpu().numpy().astype(dtype, copy=True)
+        self.n = np.ascontiguousarray(a.T) if transpose else a
+        self.t = torch.from_numpy(self.n)
+
+    def of(self, x):
+        return self.n if _is_np(x) else self.t
+
+
+class _Linear:
+    def __init__(self, m: nn.Linear, dtype):
+        self.w, self.wt, self.b = (
+            _Param(m.weight, dtype),
+            _Param(m.weight, dtype, True),
+            _Param(m.bias, dtype),
+        )
+
+    def __call__(self, x):
+        z = x @ self.wt.of(x)
+        if self.b.n is not None:
+            z += self.b.of(x)
+        return z
+
+    def back(self, z, g, eps: float):
+        return _ratio(z, g, eps) @ self.w.of(z)
+
+
+class _LayerNorm:
+    def __init__(self, m: nn.Module, dtype):
+        self.identity = isinstance(m, nn.Identity)
+        if not self.identity:
+            self.gamma, self.beta, self.eps = _Param(m.weight, dtype), _Param(m.bias, dtype), float(m.eps)
+
+    def __call__(self, x):
+        if self.identity:
+            return x, None
+        xc = x - x.mean(axis=-1, keepdims=True)
+        inv = ((xc * xc).mean(axis=-1, keepdims=True) + self.eps) ** -0.5  # 1 / sigma, held constant
+        y = xc * inv
+        if self.gamma.n is not None:
+            y *= self.gamma.of(x)
+        if self.beta.n is not None:
+            y += self.beta.of(x)
+        return y, inv
+
+    def back(self, g, inv):
+        """Transpose of x -> gamma (x - mean x) / sigma: (gamma g - mean(gamma g)) / sigma."""
+        if self.identity:
+            return g
+        u = g * self.gamma.of(g) if self.gamma.n is not None else g
+        return (u - u.mean(axis=-1, keepdims=True)) * inv
+
+
+def _mlp(layers: nn.Sequential, dtype, where: str) -> list:
+    out = []
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            out.append(_Linear(layer, dtype))
+        elif isinstance(layer, nn.ReLU):
+            out.append("relu")
+        elif not isinstance(layer, nn.Dropout):  # dropout: identity in eval mode
+            raise TypeError(ERR_LAYER.format(name=type(layer).__name__, where=where))
+    return out
+
+
+def _mlp_forward(layers: list, h):
+    trace = []
+    for layer in layers:
+        if layer == "relu":
+            trace.append(h)
+            h = _relu(h)
+        else:
+            h = layer(h)
+            trace.append(h)
+    return h, trace
+
+
+def _mlp_backward(layers: list, trace: list, g, eps: float):
+    for layer, t in zip(reversed(layers), reversed(trace)):
+        g = g * (t > 0) if layer == "relu" else layer.back(t, g, eps)
+    return g
+
+
+class _Block:
+    def __init__(self, blk: nn.Module, dtype):
+        if not isinstance(blk.act, nn.ReLU):
+            raise TypeError(ERR_LAYER.format(name=type(blk.act).__name__, where="the feed-forward block"))
+        att = blk.attn
+        self.pre_ln = bool(blk.pre_ln)
+        self.H, self.dk, self.scale = int(att.n_heads), int(att.d_k), float(att.scale)
+        self.q, self.k, self.v, self.o = (_Linear(m, dtype) for m in (att.q, att.k, att.v, att.o))
+        self.ln1, self.ln2 = _LayerNorm(blk.ln1, dtype), _LayerNorm(blk.ln2, dtype)
+        self.ff1, self.ff2 = _Linear(blk.ff1, dtype), _Linear(blk.ff2, dtype)
+
+    # --- multi-head attention with p held constant
+    def attn(self, x, cls_only: bool):
+        B, T, _ = x.shape
+        H, dk = self.H, self.dk
+        k = self.k(x).reshape(B, T, H, dk)
+        v = self.v(x)  # (B, T, H dk)
+        vh = v.reshape(B, T, H, dk)
+        if cls_only:
+            q = self.q(x[:, 0]).reshape(B, 1, H, dk)
+            p = _softmax((q * k).sum(axis=-1) * self.scale, 1)  # (B, T, H): softmax over the T keys
+            c = (p[..., None] * vh).sum(axis=1).reshape(B, 1, H * dk)
+        else:
+            q = _perm(self.q(x).reshape(B, T, H, dk), (0, 2, 1, 3))
+            p = _softmax((q @ _perm(k, (0, 2, 3, 1))) * self.scale, -1)  # (B, H, T, T)
+            c = _perm(p @ _perm(vh, (0, 2, 1, 3)), (0, 2, 1, 3)).reshape(B, T, H * dk)
+        a = self.o(c)
+        return a, (p, v, c, a)
+
+    def attn_back(self, g_a, st, cls_only: bool, eps: float):
+        p, v, c, a = st
+        B, T, _ = v.shape
+        H, dk = self.H, self.dk
+        g_c = self.o.back(a, g_a, eps)  # (B, Tq, H dk)
+        if cls_only:  # p (B, T, H), g_c (B, 1, H dk): g_v[t] = p_t g_c
+            g_v = (p[..., None] * g_c.reshape(B, 1, H, dk)).reshape(B, T, H * dk)
+        else:  # p (B, H, T, T): g_v = p^T g_c per head
+            gh = _perm(g_c.reshape(B, T, H, dk), (0, 2, 1, 3))
+            g_v = _perm(_perm(p, (0, 1, 3, 2)) @ gh, (0, 2, 1, 3)).reshape(B, T, H * dk)
+        return self.v.back(v, g_v, eps)
+
+    @staticmethod
+    def cls_attention(p, cls_only: bool):
+        """(B, T): the CLS row averaged over heads."""
+        return p.mean(axis=2) if cls_only else p[:, :, 0].mean(axis=1)
+
+    # --- the block
+    def forward(self, x, cls_only: bool):
+        res = x[:, :1] if cls_only else x
+        if self.pre_ln:
+            u, inv1 = self.ln1(x)
+            a, ast = self.attn(u, cls_only)
+            x1 = res + a
+            u2, inv2 = self.ln2(x1)
+            z1 = self.ff1(u2)
+            z2 = self.ff2(_relu(z1))
+            return x1 + z2, (inv1, ast, inv2, z1, z2)
+        a, ast = self.attn(x, cls_only)
+        x1, inv1 = self.ln1(res + a)
+        z1 = self.ff1(x1)
+        z2 = self.ff2(_relu(z1))
+        out, inv2 = self.ln2(x1 + z2)
+        return out, (inv1, ast, inv2, z1, z2)
+
+    def ff_back(self, g, z1, z2, eps: float):
+        g_h = self.ff2.back(z2, g, eps)
+        return self.ff1.back(z1, g_h * (z1 > 0), eps)
+
+    def backward(self, g_out, st, cls_only: bool, eps: float):
+        inv1, ast, inv2, z1, z2 = st
+        if self.pre_ln:  # out = x1 + FF(LN2(x1)),  x1 = x + MHA(LN1(x))
+            g_x1 = g_out + self.ln2.back(self.ff_back(g_out, z1, z2, eps), inv2)
+            g_x = self.ln1.back(self.attn_back(g_x1, ast, cls_only, eps), inv1)
+        else:  # out = LN2(x1 + FF(x1)),  x1 = LN1(x + MHA(x))
+            g_s2 = self.ln2.back(g_out, inv2)
+            g_x1 = self.ln1.back(g_s2 + self.ff_back(g_s2, z1, z2, eps), inv1)  # at the sum x + MHA(x)
+            g_x = self.attn_back(g_x1, ast, cls_only, eps)
+        if cls_only:
+            g_x[:, :1] += g_x1
+        else:
+            g_x += g_x1
+        return g_x
+
+
+@dataclass
+class LRPResult:
+    """Batched result (numpy), one row per state."""
+
+    relevance: np.ndarray  # (B, F) relevance of each input feature for Q(s, a)
+    q_values: np.ndarray  # (B, A) Q(s, .) from the same forward pass
+    target: np.ndarray  # (B,) Q(s, a) of the explained action: the relevance put in at the top
+    attention: np.ndarray | None  # (B, F) per-feature attention (CLS row / rollout); None for an MLP
+
+    @property
+    def bias_relevance(self) -> np.ndarray:
+        """(B,) Q(s, a) - sum_i R_i: what the biases, the [CLS] token and eps absorbed."""
+        return self.target - self.relevance.sum(axis=1)
+
+    @property
+    def bias_share(self) -> np.ndarray:
+        """(B,) bias_relevance / Q(s, a) (NaN where Q(s, a) = 0)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.target != 0, self.bias_relevance / self.target, np.nan)
+
+
+class LRPNet:
+    """A snapshot of a Q-network's weights that runs the forward pass and the epsilon-LRP
+    backward pass (see the module docstring). Batches of up to ``NUMPY_MAX_BATCH`` states
+    run in numpy (low overhead per call), larger ones in torch in chunks of ``CHUNK``
+    (faster kernels); both give the same numbers up to float rounding. Take a new
+    snapshot after the weights change."""
+
+    NUMPY_MAX_BATCH = 16
+    CHUNK = 2048
+
+    def __init__(self, net: nn.Module, *, eps: float = EPSILON, dtype=None):
+        first = next(net.parameters())
+        self.dtype = (
+            np.dtype(dtype)
+            if dtype is not None
+            else (np.float64 if first.dtype == torch.float64 else np.float32)
+        )
+        self.eps = float(eps)
+        if isinstance(net, AttentionQNetwork):
+            enc = net.encoder
+            self.kind = "attention"
+            self.w_tok, self.b_tok = (
+                _Param(enc.feature_weight, self.dtype),
+                _Param(enc.feature_bias, self.dtype),
+            )
+            self.cls = _Param(enc.cls.reshape(1, 1, -1), self.dtype)
+            self.blocks = [_Block(b, self.dtype) for b in enc.blocks]
+            self.final_ln = _LayerNorm(enc.final_ln, self.dtype)
+            self.n_features = self.w_tok.n.shape[0]
+        elif isinstance(net, MLPQNetwork):
+            self.kind = "mlp"
+            self.n_features = net.head.layers[0].in_features
+        else:
+            raise TypeError(ERR_UNSUPPORTED.format(name=type(net).__name__))
+        self.head = _mlp(net.head.layers, self.dtype, "the Q head")
+        self.has_attention = self.kind == "attention"
+
+    def __call__(self, x, actions=None, *, attention: bool = True, backend: str = "auto") -> LRPResult:
+        """Epsilon-LRP of Q(s, a): ``x`` (B, F) scaled states, ``actions`` (B,) the actions
+        to explain (None: argmax Q). ``attention``: also the per-feature attention.
+        ``backend``: "auto", "numpy" or "torch"."""
+        return self.relevance(self.forward(x, backend=backend), actions, attention=attention)
+
+    def forward(self, x, *, backend: str = "auto") -> "Forward":
+        """The forward pass alone (Q-values in ``.q_values``), kept for ``relevance``."""
+        x = self._x(x)
+        B = len(x)
+        if backend == "numpy" or (backend == "auto" and B <= self.NUMPY_MAX_BATCH):
+            chunks = [(x, self._forward(x))]
+        else:
+            with torch.inference_mode():
+                chunks = []
+                for i in range(0, max(B, 1), self.CHUNK):
+                    xt = torch.from_numpy(x[i : i + self.CHUNK])
+                    chunks.append((xt, self._forward(xt)))
+        q = [c[1][0] for c in chunks]
+        q = q[0] if _is_np(q[0]) else np.concatenate([t.numpy() for t in q])
+        return Forward(q, chunks)
+
+    def relevance(self, fwd: "Forward", actions=None, *, attention: bool = True) -> LRPResult:
+        """The backward pass for ``actions`` (None: argmax Q) on a kept forward pass."""
+        B = len(fwd.q_values)
+        acts = (
+            fwd.q_values.argmax(axis=1) if actions is None else np.asarray(actions, dtype=np.int64).reshape(B)
+        )
+        parts, start = [], 0
+        with torch.inference_mode():
+            for x, (q, trace) in fwd.chunks:
+                n = x.shape[0]
+                parts.append(self._backward(x, q, trace, acts[start : start + n], attention))
+                start += n
+        if len(parts) == 1 and _is_np(parts[0].relevance):
+            return parts[0]
+        cat = lambda name: np.concatenate([np.asarray(getattr(r, name)) for r in parts])  # noqa: E731
+        return LRPResult(
+            cat("relevance"),
+            cat("q_values"),
+            cat("target"),
+            cat("attention") if attention and self.has_attention else None,
+        )
+
+    def q_values(self, x) -> np.ndarray:
+        """Q(s, .) from this snapshot."""
+        return self.forward(x).q_values
+
+    def _x(self, x) -> np.ndarray:
+        if isinstance(x, torch.Tensor):
+            x = x.detach().cpu().numpy()
+        x = np.ascontiguousarray(x, dtype=self.dtype)
+        if x.ndim != 2 or x.shape[1] != self.n_features:
+            raise ValueError(ERR_SHAPE.format(n=self.n_features, shape=x.shape))
+        return x
+
+    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool) -> LRPResult:
+        rows = np.arange(x.shape[0])
+        g = q * 0
+        g[rows, a] = 1.0  # relevance at the top: Q(s, a) for the explained action only
+        target = q[rows, a]
+        g = _mlp_backward(self.head, fwd["head"], g, self.eps)
+        if self.kind == "mlp":
+            return _result(x * g, q, target, None)
+        g = self.final_ln.back(g, fwd["inv_f"])[:, None, :]  # (B, 1, d): the CLS token
+        last = len(self.blocks) - 1
+        for i in range(last, -1, -1):
+            g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, self.eps)
+        e = fwd["tokens"]
+        g_x = (_ratio(e, g[:, 1:], self.eps) * self.w_tok.of(x)).sum(axis=-1)  # token i -> feature i
+        att = _feature_attention(fwd["cls_rows"], fwd["maps"]) if attention else None
+        return _result(x * g_x, q, target, att)
+
+    def _forward(self, x):
+        if self.kind == "mlp":
+            q, trace = _mlp_forward(self.head, x)
+            return q, {"head": trace}
+        B = x.shape[0]
+        e = x[:, :, None] * self.w_tok.of(x) + self.b_tok.of(x)  # (B, F, d): e_i = x_i w_i + b_i
+        cls = self.cls.of(x)
+        if _is_np(x):
+            h = np.concatenate([np.broadcast_to(cls, (B, 1, cls.shape[-1])), e], axis=1)
+        else:
+            h = torch.cat([cls.expand(B, 1, cls.shape[-1]), e], dim=1)
+        last = len(self.blocks) - 1
+        states, rows, maps = [], [], []
+        for i, blk in enumerate(self.blocks):
+            h, st = blk.forward(h, cls_only=(i == last))
+            states.append(st)
+            p = st[1][0]
+            rows.append(blk.cls_attention(p, i == last))
+            maps.append(None if i == last else p.mean(axis=1))
+        out, inv_f = self.final_ln(h[:, 0])
+        q, trace = _mlp_forward(self.head, out)
+        return q, {
+            "head": trace,
+            "inv_f": inv_f,
+            "blocks": states,
+            "tokens": e,
+            "cls_rows": rows,
+            "maps": maps,
+        }
+
+
+@dataclass
+class Forward:
+    """A kept forward pass of ``LRPNet``: Q-values (numpy) and the per-chunk traces."""
+
+    q_values: np.ndarray  # (B, A)
+    chunks: list = field(repr=False)
+
+
+def _result(relevance, q, target, attention) -> LRPResult:
+    to_np = (lambda t: t) if _is_np(relevance) else (lambda t: None if t is None else t.numpy())
+    return LRPResult(to_np(relevance), to_np(q), to_np(target), to_np(attention))
+
+
+def _feature_attention(cls_rows: list[np.ndarray], maps: list[np.ndarray | None]) -> np.ndarray:
+    """Per-feature attention (B, F).
+
+    One layer: the CLS row averaged over heads, over the feature tokens, renormalised to
+    sum to 1. Several layers: the CLS row of the Abnar & Zuidema (2020) rollout (heads
+    averaged, the skip connection as (A + I) / 2, rows renormalised, A_L ... A_1), over the
+    feature tokens, renormalised. Only the last layer's CLS row enters the rollout's CLS
+    row, so this equals ``cds.rl.networks.feature_rollout`` on the full maps.
+    """
+    row = cls_rows[-1]  # (B, T)
+    if len(cls_rows) > 1:
+        T = row.shape[1]
+        eye = np.eye(T, dtype=row.dtype) if _is_np(row) else torch.eye(T, dtype=row.dtype)
+        row = 0.5 * (row + eye[0])
+        row = row / row.sum(axis=1, keepdims=True)
+        roll = None
+        for a in maps[:-1]:
+            a = 0.5 * (a + eye)
+            a = a / a.sum(axis=-1, keepdims=True)
+            roll = a if roll is None else a @ roll
+        row = (row[:, None, :] @ roll)[:, 0]
+    w = row[:, 1:]
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def lrp_epsilon(
+    net: nn.Module, x, actions=None, *, eps: float = EPSILON, attention: bool = True
+) -> LRPResult:
+    """One-off epsilon-LRP of ``net`` (snapshots its weights; keep an ``LRPNet`` to reuse)."""
+    return LRPNet(net, eps=eps)(x, actions, attention=attention)
+
+
+def zero_biases(net: nn.Module) -> nn.Module:
+    """A copy of ``net`` with every bias set to 0: Linear and LayerNorm biases, the token
+    biases b_i and the [CLS] token (a learned constant input). Its input relevance sums
+    to Q(s, a) up to the eps leak (the conservation check)."""
+    out = copy.deepcopy(net)
+    with torch.no_grad():
+        for name, p in out.named_parameters():
+            if name.endswith("bias") or name.split(".")[-1] == "cls":
+                p.zero_()
+    return out

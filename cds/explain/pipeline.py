@@ -1,0 +1,208 @@
+"""The explanation step of the training pipeline: ``train(opts, after_train=explain_run)``.
+
+``explain_run(run_dir, cohort, prep, policy, opts)``:
+
+1. distils the rules: the network's shielded greedy actions on the training (replay)
+   states, CART on the states in clinical units -> ``rules.json`` and ``rules.txt``;
+2. fits the OOD model on the scaled training states -> ``ood.json``;
+3. measures on the test states: fidelity (overall, per sensitive group, against tree
+   depth 3..12), deletion curves and alignment with the simulator's effect drivers, and
+   the latency of one full explanation and the batched throughput;
+4. writes those figures to ``explanation.json`` as ``{"explanation": {...}}``, ready to be
+   merged into metrics.json, and returns the artifact paths for the manifest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..io import write_json
+from .explanation import Explainer, feature_units
+from .faithfulness import K_MAX, alignment, deletion_curves
+from .ood import QUANTILE, OODModel
+from .rules import MAX_DEPTH, MIN_SAMPLES_SPLIT, fidelity, fidelity_by_depth, fit_rules
+
+ARTIFACTS = {
+    "rules": "rules.json",
+    "rules_text": "rules.txt",
+    "ood": "ood.json",
+    "explanation_metrics": "explanation.json",
+}
+
+
+@dataclass(frozen=True)
+class ExplainOptions:
+    # weight states by max Q - min Q when fitting the tree: on synth_8000 at depth 12 it gave
+    # the same fidelity (+0.3 points), +1.3 points Q-gap-weighted fidelity, 4 % less Q loss
+    # and 13 % fewer leaves (benchmarks/RESULTS.md, docs/explanations.md)
+    viper: bool = True
+    max_depth: int = MAX_DEPTH
+    min_samples_split: int = MIN_SAMPLES_SPLIT
+    depths: tuple[int, ...] = tuple(range(3, MAX_DEPTH + 1))  # fidelity against depth
+    ood_quantile: float = QUANTILE
+    latency_states: int = 200  # explained one at a time for the latency figures
+    faithfulness_states: int = 2000  # test states for deletion and alignment (evenly spaced)
+    k_max: int = K_MAX
+    top_k: int = 5
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["depths"] = list(self.depths)
+        return d
+
+
+@dataclass
+class SplitStates:
+    """One split's states in the row order of the cohort timeline (sorted by stay, step)."""
+
+    stay_id: np.ndarray
+    step: np.ndarray
+    clinical: np.ndarray  # (N, F_clinical)
+    scaled: np.ndarray  # (N, F) the network input
+    attrs: pd.DataFrame  # one row per state: stay_id and the stay's attributes
+
+
+def split_states(cohort, prep, split: str) -> SplitStates:
+    tl = cohort.timeline
+    tl = tl[tl["stay_id"].isin(prep.split.of(split))].sort_values(["stay_id", "step"], kind="stable")
+    tl = tl.reset_index(drop=True)
+    attrs = tl[["stay_id"]].merge(cohort.stays, on="stay_id", how="left")
+    feat = prep.featurizer
+    clinical = feat.clinical(tl)
+    scaled = feat.scale(clinical, attrs if feat.sensitive else None)
+    return SplitStates(
+        tl["stay_id"].to_numpy(np.int64), tl["step"].to_numpy(np.int64), clinical, scaled, attrs
+    )
+
+
+def distill_rules(explainer: Explainer, states: SplitStates, options: ExplainOptions):
+    """The final tree, fitted to the network's recommendations on ``states``."""
+    dec = explainer.decide(states.clinical, states.scaled)
+    X = explainer.rule_inputs(states.clinical, states.scaled)
+    names = explainer.ctx.names
+    rules = fit_rules(
+        X,
+        dec.actions,
+        feature_names=names,
+        units=feature_units(names),
+        action_labels=explainer.ctx.action_labels,
+        q_values=dec.q_values,
+        viper=options.viper,
+        max_depth=options.max_depth,
+        min_samples_split=options.min_samples_split,
+        seed=options.seed,
+    )
+    return rules, X, dec
+
+
+def latency(
+    explainer: Explainer, clinical: np.ndarray, scaled: np.ndarray, *, n: int, warmup: int = 20
+) -> dict:
+    """Wall time of one full explanation (rule + attention + LRP + shield + OOD) of one
+    state, over ``n`` states explained one at a time; and the batched throughput."""
+    idx = np.linspace(0, len(clinical) - 1, min(n, len(clinical))).round().astype(int)
+    for i in idx[:warmup]:
+        explainer.explain(clinical[i : i + 1], scaled=scaled[i : i + 1])
+    times = []
+    for i in idx:
+        t = time.perf_counter()
+        explainer.explain(clinical[i : i + 1], scaled=scaled[i : i + 1])
+        times.append((time.perf_counter() - t) * 1e3)
+    t = time.perf_counter()
+    explainer.explain(clinical, scaled=scaled)
+    batch_s = time.perf_counter() - t
+    times = np.asarray(times)
+    return {
+        "mean": float(times.mean()),
+        "p95": float(np.percentile(times, 95)),
+        "median": float(np.median(times)),
+        "n": int(len(times)),
+        "batched_states_per_s": float(len(clinical) / batch_s),
+        "batched_n": int(len(clinical)),
+    }
+
+
+def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOptions | None = None) -> dict:
+    """The pipeline step (signature of ``train(after_train=...)``); returns artifact paths."""
+    options = options or ExplainOptions()
+    run_dir = Path(run_dir)
+    t0 = time.perf_counter()
+    explainer = Explainer(policy, top_k=options.top_k)
+    train = split_states(cohort, prep, "train")
+    rules, _, _ = distill_rules(explainer, train, options)
+    rules.save(run_dir / ARTIFACTS["rules"], run_dir / ARTIFACTS["rules_text"])
+    ood = OODModel.fit(train.scaled, quantile=options.ood_quantile)
+    ood.save(run_dir / ARTIFACTS["ood"])
+    explainer = Explainer(
+        policy, rules=rules, ood=ood, action_labels=explainer.ctx.action_labels, top_k=options.top_k
+    )
+    fit_s = time.perf_counter() - t0
+
+    test = split_states(cohort, prep, "test")
+    metrics: dict = {
+        "options": options.to_dict(),
+        "rules": {
+            "n_leaves": rules.n_leaves,
+            "depth": rules.depth,
+            "viper": options.viper,
+            "n_train_states": int(len(train.clinical)),
+            "fit_s": round(fit_s, 3),
+            "fidelity_train": rules.meta["train_fidelity"],
+        },
+    }
+    if len(test.clinical):
+        dec = explainer.decide(test.clinical, test.scaled)
+        X_test = explainer.rule_inputs(test.clinical, test.scaled)
+        groups = {a: test.attrs[a].astype(str).to_numpy() for a in cohort.sensitive if a in test.attrs}
+        fid = fidelity(rules.predict(X_test), dec.actions, groups)
+        metrics["fidelity"] = fid["overall"]
+        metrics["fidelity_n"] = fid["n"]
+        metrics["fidelity_by_group"] = fid["by_group"]
+        tr_dec = explainer.decide(train.clinical, train.scaled)
+        by_depth = fidelity_by_depth(
+            explainer.rule_inputs(train.clinical, train.scaled),
+            tr_dec.actions,
+            X_test,
+            dec.actions,
+            depths=options.depths,
+            q_values=tr_dec.q_values,
+            viper=options.viper,
+            feature_names=explainer.ctx.names,
+            seed=options.seed,
+        )
+        metrics["fidelity_by_depth"] = {str(k): v for k, v in by_depth.items()}
+        metrics["ood"] = {
+            "method": "mahalanobis",
+            "quantile": ood.quantile,
+            "threshold": ood.threshold,
+            "rate_test": float(ood.is_ood(test.scaled).mean()),
+        }
+        sub = np.unique(
+            np.linspace(0, len(test.clinical) - 1, min(options.faithfulness_states, len(test.clinical)))
+            .round()
+            .astype(int)
+        )
+        metrics["deletion"] = deletion_curves(
+            explainer, test.clinical[sub], scaled=test.scaled[sub], k_max=options.k_max, seed=options.seed
+        )
+        metrics["alignment"] = alignment(explainer, test.clinical[sub], scaled=test.scaled[sub])
+        lrp = explainer.decide_and_relevance(test.clinical[sub], test.scaled[sub])[1]
+        share = lrp.bias_share
+        metrics["lrp"] = {
+            "epsilon": explainer.eps,
+            "bias_share_median": float(np.nanmedian(share)),
+            "bias_share_abs_median": float(np.nanmedian(np.abs(share))),
+        }
+        lat = latency(explainer, test.clinical, test.scaled, n=options.latency_states)
+        metrics["batched"] = {"states_per_s": lat.pop("batched_states_per_s"), "n": lat.pop("batched_n")}
+        metrics["latency_ms"] = lat
+    metrics["total_s"] = round(time.perf_counter() - t0, 3)
+    write_json(run_dir / ARTIFACTS["explanation_metrics"], {"explanation": metrics})
+    return dict(ARTIFACTS)

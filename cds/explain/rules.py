@@ -1,0 +1,509 @@
+"""Symbolic rules: a CART decision tree distilled from the network's recommendations.
+
+The tree (sklearn's CART, Gini impurity, maximum depth 12, minimum split size 10, as in
+the paper's eq. 5) is fitted on replay states in **clinical units** (mmHg, mmol/L, ...)
+to the network's shielded greedy actions, so every split reads as a bedside threshold.
+With ``viper=True`` each state is weighted by max_a Q(s, a) - min_a Q(s, a) (VIPER,
+Bastani et al. 2018): states where the choice matters most count most.
+
+The rule for a state is its decision path, written as conditions on the features, one
+per feature (a feature split twice on the way becomes a range), then the leaf's action:
+
+    MeanBP <= 62.5 mmHg AND Arterial_lactate > 3.9 mmol/L -> antibiotics level 3, fluid bolus
+
+with the leaf's support (training states that reach it) and purity (the share of them
+whose network action is the leaf's action).
+
+Fidelity = the share of states on which the tree and the network agree.
+
+The tree is stored as JSON (never a pickle): the node arrays (feature, threshold,
+children, class distribution, support, purity) plus feature names, units and action
+labels. ``load_rules`` rebuilds a predictor from the JSON alone; the walk down the tree
+is vectorised numpy and gives sklearn's predictions exactly (inputs are compared as
+float32 against the float64 thresholds, as sklearn does).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ..errors import CdsLoadError
+from ..io import atomic_path, write_json
+
+RULES_FORMAT = "cds-rules"
+RULES_VERSION = 1
+MAX_DEPTH = 12
+MIN_SAMPLES_SPLIT = 10
+LEAF = -1
+
+ERR_RULES_FORMAT = "{path}: not a cds rules JSON (format {got!r}, expected {want!r})"
+ERR_RULES_BAD = "{path}: bad rules JSON: {reason}"
+ERR_RULES_SHAPE = "rules: expected states with {n} columns ({names}), got shape {shape}"
+ERR_FIT_EMPTY = "fit_rules: no states to fit on"
+ERR_FIT_SHAPE = "fit_rules: {what} has {got} rows for {n} states"
+
+
+# ----------------------------------------------------------------------------- one rule
+@dataclass(frozen=True)
+class Condition:
+    """``lower < feature <= upper`` (either bound may be None) in the feature's unit."""
+
+    feature: str
+    unit: str
+    lower: float | None = None
+    upper: float | None = None
+
+    def holds(self, value: float) -> bool:
+        v = float(np.float32(value))
+        return (self.lower is None or v > self.lower) and (self.upper is None or v <= self.upper)
+
+    @cached_property
+    def text(self) -> str:
+        if "=" in self.feature and self.unit == "":  # one-hot column "attr=category"
+            attr, cat = self.feature.split("=", 1)
+            return f"{attr} = {cat}" if self.lower is not None and self.lower >= 0 else f"{attr} ≠ {cat}"
+        u = f" {self.unit}" if self.unit else ""
+        if self.lower is not None and self.upper is not None:
+            return f"{_num(self.lower)} < {self.feature} ≤ {_num(self.upper)}{u}"
+        if self.upper is not None:
+            return f"{self.feature} ≤ {_num(self.upper)}{u}"
+        return f"{self.feature} > {_num(self.lower)}{u}"
+
+    def to_dict(self) -> dict:
+        return {
+            "feature": self.feature,
+            "unit": self.unit,
+            "lower": self.lower,
+            "upper": self.upper,
+            "text": self.text,
+        }
+
+
+@dataclass(frozen=True)
+class Rule:
+    """The decision path of one leaf."""
+
+    leaf: int
+    conditions: tuple[Condition, ...]
+    action: int
+    action_label: str
+    support: int  # training states that reach the leaf
+    purity: float  # share of them whose network action is ``action``
+
+    @cached_property
+    def text(self) -> str:
+        cond = " AND ".join(c.text for c in self.conditions) or "always"
+        return f"{cond} → {self.action_label}"
+
+    def to_dict(self) -> dict:
+        return {
+            "text": self.text,
+            "conditions": [c.to_dict() for c in self.conditions],
+            "action": self.action,
+            "action_label": self.action_label,
+            "support": self.support,
+            "purity": self.purity,
+            "leaf": self.leaf,
+        }
+
+
+def _num(x: float) -> str:
+    x = float(x)
+    if abs(x) >= 1000:
+        return f"{x:.0f}"
+    return f"{x:.4g}"
+
+
+# ----------------------------------------------------------------------------- the tree
+@dataclass
+class RuleSet:
+    """A fitted tree as plain arrays (node i: split ``feature[i] <= threshold[i]`` goes to
+    ``left[i]``, else ``right[i]``; leaves have feature -1)."""
+
+    feature: np.ndarray  # int64 (n_nodes,)
+    threshold: np.ndarray  # float64 (n_nodes,)
+    left: np.ndarray  # int64 (n_nodes,)
+    right: np.ndarray  # int64 (n_nodes,)
+    value: np.ndarray  # float64 (n_nodes, n_classes): (weighted) class distribution at the node
+    classes: np.ndarray  # int64 (n_classes,): the action id of each class column
+    support: np.ndarray  # int64 (n_nodes,): training states at the node
+    purity: np.ndarray  # float64 (n_nodes,): unweighted share of the node's majority action
+    feature_names: tuple[str, ...]
+    units: tuple[str, ...]
+    action_labels: tuple[str, ...]
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._cache: dict[int, Rule] = {}
+        self._leaf_action = self.classes[self.value.argmax(axis=1)]
+        self.depth = self._depth()
+
+    # --- predicting
+    @property
+    def n_leaves(self) -> int:
+        return int((self.feature == LEAF).sum())
+
+    def _depth(self) -> int:
+        depth = np.zeros(len(self.feature), np.int64)
+        for i in range(len(self.feature)):  # parents come before children in sklearn's order
+            if self.feature[i] != LEAF:
+                depth[self.left[i]] = depth[self.right[i]] = depth[i] + 1
+        return int(depth.max(initial=0))
+
+    def _check(self, X) -> np.ndarray:
+        X = np.asarray(X)
+        if X.ndim != 2 or X.shape[1] != len(self.feature_names):
+            raise ValueError(
+                ERR_RULES_SHAPE.format(
+                    n=len(self.feature_names), names=", ".join(self.feature_names), shape=X.shape
+                )
+            )
+        return X.astype(np.float32)  # sklearn compares float32 inputs with float64 thresholds
+
+    def apply(self, X) -> np.ndarray:
+        """The leaf each state reaches: int64 (N,). Vectorised walk, one step per level
+        (a plain loop for a handful of states, where numpy's per-call cost dominates)."""
+        X = self._check(X)
+        if len(X) <= 4:
+            return np.array([self._walk(row) for row in X.tolist()], dtype=np.int64)
+        node = np.zeros(len(X), np.int64)
+        rows = np.arange(len(X))
+        for _ in range(self.depth):
+            f = self.feature[node]
+            inner = f != LEAF
+            if not inner.any():
+                break
+            go_left = X[rows, np.maximum(f, 0)] <= self.threshold[node]
+            node = np.where(inner, np.where(go_left, self.left[node], self.right[node]), node)
+        return node
+
+    def _walk(self, row: list[float]) -> int:
+        if not hasattr(self, "_lists"):
+            self._lists = (
+                self.feature.tolist(),
+                self.threshold.tolist(),
+                self.left.tolist(),
+                self.right.tolist(),
+            )
+        feature, threshold, left, right = self._lists
+        node = 0
+        while feature[node] != LEAF:
+            node = left[node] if row[feature[node]] <= threshold[node] else right[node]
+        return node
+
+    def predict(self, X) -> np.ndarray:
+        """The tree's action for each state: int64 (N,)."""
+        return self._leaf_action[self.apply(X)]
+
+    def rules(self, X) -> list[Rule]:
+        return [self.rule(int(leaf)) for leaf in self.apply(X)]
+
+    def rule(self, leaf: int) -> Rule:
+        """The rule of ``leaf`` (cached): its path's conditions, merged per feature."""
+        r = self._cache.get(leaf)
+        if r is None:
+            r = self._cache[leaf] = self._build_rule(leaf)
+        return r
+
+    def _build_rule(self, leaf: int) -> Rule:
+        parent = self._parents()
+        path = []
+        node = leaf
+        while node != 0:
+            p, went_left = parent[node]
+            path.append((p, went_left))
+            node = p
+        bounds: dict[int, list] = {}
+        for p, went_left in reversed(path):
+            f, t = int(self.feature[p]), float(self.threshold[p])
+            lo_hi = bounds.setdefault(f, [None, None])
+            if went_left:
+                lo_hi[1] = t if lo_hi[1] is None else min(lo_hi[1], t)
+            else:
+                lo_hi[0] = t if lo_hi[0] is None else max(lo_hi[0], t)
+        conds = tuple(
+            Condition(self.feature_names[f], self.units[f], lo, hi) for f, (lo, hi) in bounds.items()
+        )
+        action = int(self._leaf_action[leaf])
+        return Rule(
+            leaf, conds, action, self.label(action), int(self.support[leaf]), float(self.purity[leaf])
+        )
+
+    def _parents(self) -> dict[int, tuple[int, bool]]:
+        if not hasattr(self, "_parent"):
+            self._parent = {}
+            for i in np.flatnonzero(self.feature != LEAF):
+                self._parent[int(self.left[i])] = (int(i), True)
+                self._parent[int(self.right[i])] = (int(i), False)
+        return self._parent
+
+    def label(self, action: int) -> str:
+        return self.action_labels[action] if 0 <= action < len(self.action_labels) else f"action {action}"
+
+    # --- text and JSON
+    def text(self) -> str:
+        """Every leaf's rule, one per line, by support (largest first)."""
+        leaves = np.flatnonzero(self.feature == LEAF)
+        leaves = leaves[np.argsort(-self.support[leaves], kind="stable")]
+        head = (
+            f"# {self.n_leaves} rules (tree depth {self.depth}) "
+            "distilled from the network's recommendations; "
+            f"support = training states at the leaf, purity = share of them with the leaf's action"
+        )
+        lines = [head]
+        for leaf in leaves:
+            r = self.rule(int(leaf))
+            lines.append(f"{r.text}    [support {r.support}, purity {r.purity:.2f}]")
+        return "\n".join(lines) + "\n"
+
+    def to_dict(self) -> dict:
+        return {
+            "format": RULES_FORMAT,
+            "version": RULES_VERSION,
+            "feature_names": list(self.feature_names),
+            "units": list(self.units),
+            "action_labels": list(self.action_labels),
+            "classes": self.classes.tolist(),
+            "feature": self.feature.tolist(),
+            "threshold": self.threshold.tolist(),
+            "left": self.left.tolist(),
+            "right": self.right.tolist(),
+            "value": self.value.tolist(),
+            "support": self.support.tolist(),
+            "purity": self.purity.tolist(),
+            "meta": self.meta,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+    def save(self, path: str | os.PathLike, text_path: str | os.PathLike | None = None) -> Path:
+        """Write the JSON (atomically) and, with ``text_path``, the rules as text."""
+        out = write_json(path, self.to_dict())
+        if text_path is not None:
+            with atomic_path(text_path) as tmp:
+                tmp.write_text(self.text(), encoding="utf-8")
+        return out
+
+
+def load_rules(src: str | os.PathLike | Mapping) -> RuleSet:
+    """A ``RuleSet`` from its JSON: a path, a JSON string or the parsed dict."""
+    label = "rules"
+    if isinstance(src, Mapping):
+        d = src
+    else:
+        text = str(src)
+        if isinstance(src, os.PathLike) or not text.lstrip().startswith("{"):
+            label = text
+            try:
+                text = Path(src).read_text(encoding="utf-8")
+            except OSError as exc:
+                raise CdsLoadError(
+                    ERR_RULES_BAD.format(path=label, reason=exc.strerror or str(exc))
+                ) from None
+            except UnicodeDecodeError:
+                raise CdsLoadError(ERR_RULES_BAD.format(path=label, reason="not UTF-8 text")) from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CdsLoadError(ERR_RULES_BAD.format(path=label, reason=f"not JSON ({exc.msg})")) from None
+    if not isinstance(d, Mapping) or d.get("format") != RULES_FORMAT:
+        got = d.get("format") if isinstance(d, Mapping) else type(d).__name__
+        raise CdsLoadError(ERR_RULES_FORMAT.format(path=label, got=got, want=RULES_FORMAT))
+    try:
+        n = len(d["feature"])
+        arrays = {
+            "feature": np.asarray(d["feature"], np.int64),
+            "threshold": np.asarray(d["threshold"], np.float64),
+            "left": np.asarray(d["left"], np.int64),
+            "right": np.asarray(d["right"], np.int64),
+            "value": np.asarray(d["value"], np.float64).reshape(n, -1),
+            "classes": np.asarray(d["classes"], np.int64),
+            "support": np.asarray(d["support"], np.int64),
+            "purity": np.asarray(d["purity"], np.float64),
+        }
+        names, units, labels = tuple(d["feature_names"]), tuple(d["units"]), tuple(d["action_labels"])
+        meta = dict(d.get("meta", {}))
+    except (KeyError, TypeError, ValueError) as exc:
+        reason = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
+        raise CdsLoadError(ERR_RULES_BAD.format(path=label, reason=reason)) from None
+    for name in ("threshold", "left", "right", "support", "purity"):
+        if len(arrays[name]) != n:
+            raise CdsLoadError(
+                ERR_RULES_BAD.format(
+                    path=label, reason=f"{name} has {len(arrays[name])} entries for {n} nodes"
+                )
+            )
+    f, left, right, idx = arrays["feature"], arrays["left"], arrays["right"], np.arange(n)
+    inner = f != LEAF
+    # children come after their parent (sklearn's order): the walk always ends at a leaf
+    if (
+        n == 0
+        or (f[inner] < 0).any()
+        or (f[inner] >= len(names)).any()
+        or (left[inner] >= n).any()
+        or (right[inner] >= n).any()
+        or (left[inner] <= idx[inner]).any()
+        or (right[inner] <= idx[inner]).any()
+    ):
+        raise CdsLoadError(ERR_RULES_BAD.format(path=label, reason="a node points outside the tree"))
+    if arrays["value"].shape[1] != len(arrays["classes"]) or len(units) != len(names):
+        raise CdsLoadError(
+            ERR_RULES_BAD.format(path=label, reason="value, classes, units and features disagree")
+        )
+    rs = RuleSet(**arrays, feature_names=names, units=units, action_labels=labels, meta=meta)
+    return rs
+
+
+# ----------------------------------------------------------------------------- fitting
+def viper_weights(q_values: np.ndarray) -> np.ndarray:
+    """VIPER sample weights: max_a Q(s, a) - min_a Q(s, a), normalised to mean 1."""
+    q = np.asarray(q_values, dtype=np.float64)
+    w = q.max(axis=1) - q.min(axis=1)
+    m = w.mean()
+    return w / m if m > 0 else np.ones_like(w)
+
+
+def fit_rules(
+    states: np.ndarray,
+    actions: np.ndarray,
+    *,
+    feature_names: Sequence[str],
+    units: Sequence[str] | None = None,
+    action_labels: Sequence[str] | None = None,
+    q_values: np.ndarray | None = None,
+    viper: bool = False,
+    max_depth: int = MAX_DEPTH,
+    min_samples_split: int = MIN_SAMPLES_SPLIT,
+    seed: int = 0,
+) -> RuleSet:
+    """Fit the CART tree to the network's ``actions`` on ``states`` (clinical units).
+
+    ``viper``: weight states by max Q - min Q (needs ``q_values``). Cheap enough (about a
+    second for 50,000 states) to be called periodically during training and at the end.
+    """
+    from sklearn.tree import DecisionTreeClassifier
+
+    X = np.asarray(states, dtype=np.float32)
+    y = np.asarray(actions, dtype=np.int64)
+    if len(X) == 0:
+        raise ValueError(ERR_FIT_EMPTY)
+    if len(y) != len(X):
+        raise ValueError(ERR_FIT_SHAPE.format(what="actions", got=len(y), n=len(X)))
+    weights = None
+    if viper:
+        if q_values is None:
+            raise ValueError("fit_rules: viper=True needs q_values")
+        if len(q_values) != len(X):
+            raise ValueError(ERR_FIT_SHAPE.format(what="q_values", got=len(q_values), n=len(X)))
+        weights = viper_weights(q_values)
+    names = tuple(feature_names)
+    if len(names) != X.shape[1]:
+        raise ValueError(ERR_RULES_SHAPE.format(n=len(names), names=", ".join(names), shape=X.shape))
+    clf = DecisionTreeClassifier(
+        criterion="gini", max_depth=max_depth, min_samples_split=min_samples_split, random_state=seed
+    )
+    clf.fit(X, y, sample_weight=weights)
+    t = clf.tree_
+    classes = clf.classes_.astype(np.int64)
+    value = t.value[:, 0, :].astype(
+        np.float64
+    )  # as sklearn stores it (class shares); predict takes its argmax
+    # unweighted purity: share of each node's training states whose action is the node's majority action
+    majority = classes[value.argmax(axis=1)]
+    purity = _node_purity(clf, X, y, majority, t.node_count)
+    feature = np.where(t.children_left == -1, LEAF, t.feature).astype(np.int64)
+    n_actions = int(max(y.max() + 1, len(action_labels) if action_labels is not None else 0))
+    labels = (
+        tuple(action_labels) if action_labels is not None else tuple(f"action {a}" for a in range(n_actions))
+    )
+    meta = {
+        "criterion": "gini",
+        "max_depth": max_depth,
+        "min_samples_split": min_samples_split,
+        "viper": viper,
+        "n_train": int(len(X)),
+        "seed": seed,
+        "train_fidelity": float((classes[value[clf.apply(X)].argmax(axis=1)] == y).mean()),
+    }
+    return RuleSet(
+        feature=feature,
+        threshold=t.threshold.astype(np.float64),
+        left=t.children_left.astype(np.int64),
+        right=t.children_right.astype(np.int64),
+        value=value,
+        classes=classes,
+        support=t.n_node_samples.astype(np.int64),
+        purity=purity,
+        feature_names=names,
+        units=tuple(units) if units is not None else ("",) * len(names),
+        action_labels=labels,
+        meta=meta,
+    )
+
+
+def _node_purity(clf, X: np.ndarray, y: np.ndarray, majority: np.ndarray, n_nodes: int) -> np.ndarray:
+    path = clf.decision_path(X).tocsc()  # (N, n_nodes): which nodes each state passes
+    hits = np.zeros(n_nodes)
+    counts = np.asarray(path.sum(axis=0)).ravel()
+    rows, cols = path.nonzero()
+    np.add.at(hits, cols, y[rows] == majority[cols])
+    return hits / np.maximum(counts, 1)
+
+
+# ----------------------------------------------------------------------------- fidelity
+def fidelity(
+    tree_actions: np.ndarray, net_actions: np.ndarray, groups: Mapping[str, np.ndarray] | None = None
+) -> dict:
+    """Agreement of tree and network: ``{"overall", "n", "by_group": {attr: {value: {"fidelity", "n"}}}}``."""
+    a, b = np.asarray(tree_actions), np.asarray(net_actions)
+    if a.shape != b.shape:
+        raise ValueError(f"fidelity: {a.shape} tree actions vs {b.shape} network actions")
+    agree = a == b
+    out = {
+        "overall": float(agree.mean()) if len(agree) else float("nan"),
+        "n": int(len(agree)),
+        "by_group": {},
+    }
+    for attr, values in (groups or {}).items():
+        values = np.asarray(values).astype(str)
+        out["by_group"][attr] = {
+            str(v): {"fidelity": float(agree[values == v].mean()), "n": int((values == v).sum())}
+            for v in sorted(set(values))
+        }
+    return out
+
+
+def fidelity_by_depth(
+    train_states,
+    train_actions,
+    test_states,
+    test_actions,
+    *,
+    depths=range(3, MAX_DEPTH + 1),
+    q_values=None,
+    viper: bool = False,
+    feature_names,
+    seed: int = 0,
+) -> dict[int, float]:
+    """Test fidelity of trees fitted with max_depth = each of ``depths`` (the rest as in ``fit_rules``)."""
+    out = {}
+    for d in depths:
+        rs = fit_rules(
+            train_states,
+            train_actions,
+            feature_names=feature_names,
+            q_values=q_values,
+            viper=viper,
+            max_depth=int(d),
+            seed=seed,
+        )
+        out[int(d)] = float((rs.predict(test_states) == np.asarray(test_actions)).mean())
+    return out

@@ -1,0 +1,264 @@
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from cds.cli import cli
+from cds.cohort import validate as v
+from cds.explain import RECORD_KEYS, Explainer, OODModel, drivers_of_action, load_rules
+from cds.explain.faithfulness import ALL_DRIVERS, EFFECT_DRIVERS
+from cds.explain.pipeline import split_states
+from cds.explain.service import ERR_OUT_EXT
+
+
+@pytest.fixture(scope="module")
+def ctx(run_dir):
+    from cds.cohort.store import load_cohort
+    from cds.prepare import prepare
+
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    cohort = load_cohort(manifest["cohort"]["path"])
+    prep = prepare(cohort, seed=42)
+    return {
+        "manifest": manifest,
+        "cohort": cohort,
+        "test": split_states(cohort, prep, "test"),
+        "explainer": Explainer.from_run(run_dir),
+    }
+
+
+def test_record_has_exactly_the_documented_keys(ctx):
+    ex, test = ctx["explainer"], ctx["test"]
+    exps = ex.explain(test.clinical[:20])
+    for e in exps:
+        d = json.loads(json.dumps(e.to_dict()))
+        assert (
+            tuple(d)
+            == RECORD_KEYS
+            == (
+                "action",
+                "action_label",
+                "q_values",
+                "rule",
+                "attention",
+                "relevance",
+                "shield",
+                "ood",
+                "latency_ms",
+            )
+        )
+        assert d["action_label"] == ex.ctx.label(d["action"]) and len(d["q_values"]) == 15
+        assert sum(d["attention"]["weights"].values()) == pytest.approx(1.0, abs=1e-5)
+        rel = d["relevance"]
+        assert rel["q_value"] == pytest.approx(d["q_values"][d["action"]], abs=1e-5)
+        assert rel["sum"] + rel["bias_relevance"] == pytest.approx(rel["q_value"], abs=1e-6)
+        assert set(d["rule"]) >= {"text", "conditions", "action", "support", "purity", "agrees_with_model"}
+        assert d["rule"]["agrees_with_model"] == (d["rule"]["action"] == d["action"])
+        assert set(d["ood"]) >= {"distance", "threshold", "is_ood"} and d["latency_ms"] > 0
+        assert d["shield"]["enabled"] is True and d["shield"]["overridden"] == (
+            d["shield"]["greedy_action"] != d["action"]
+        )
+        assert len(d["relevance"]["top"]) == len(d["attention"]["top"]) == 5
+    assert "recommendation:" in exps[0].text() and "where the model looked" in exps[0].text()
+
+
+def test_explanations_recommend_what_the_policy_recommends(ctx, run_dir):
+    from cds.train import load_policy
+
+    policy, _ = load_policy(run_dir)
+    test = ctx["test"]
+    dec = policy.decide(test.clinical, test.scaled)
+    exps = ctx["explainer"].explain(test.clinical, scaled=test.scaled)
+    assert [e.action for e in exps] == dec.actions.tolist()
+    np.testing.assert_allclose(np.stack([e.q_values for e in exps]), dec.q_values, atol=1e-5)
+    assert [e.shield.overridden for e in exps] == dec.overridden.tolist()
+    recs = pd.read_parquet(run_dir / "recommendations.parquet")
+    assert recs["recommended_action"].tolist() == dec.actions.tolist()  # the same rows, the same order
+
+
+def test_explain_run_writes_rules_ood_and_figures(ctx, run_dir):
+    arts = ctx["manifest"]["artifacts"]
+    for key in ("rules", "rules_text", "ood", "explanation_metrics"):
+        assert (run_dir / arts[key]).is_file(), key
+    rules = load_rules(run_dir / arts["rules"])
+    assert rules.meta["max_depth"] == 12 and rules.depth <= 12
+    assert (run_dir / arts["rules_text"]).read_text(encoding="utf-8").count("→") == rules.n_leaves
+    OODModel.load(run_dir / arts["ood"])
+    m = json.loads((run_dir / arts["explanation_metrics"]).read_text())["explanation"]
+    assert m["latency_ms"]["mean"] > 0 and m["latency_ms"]["p95"] >= m["latency_ms"]["median"]
+    assert 0 <= m["fidelity"] <= 1 and set(m["fidelity_by_group"]) == {"gender", "age_band", "race"}
+    assert list(m["fidelity_by_depth"]) == [str(d) for d in range(3, 13)]
+    assert m["deletion"]["k"] == list(range(1, 11))
+    assert set(m["deletion"]["methods"]) == {"lrp", "lrp_abs", "attention", "random"}
+    assert m["alignment"]["k"] == [1, 3, 5] and len(m["alignment"]["lrp"]) == 3
+    assert m["batched"]["states_per_s"] > 0
+    # the tree's test fidelity, recomputed
+    test, ex = ctx["test"], ctx["explainer"]
+    dec = ex.decide(test.clinical, test.scaled)
+    assert m["fidelity"] == pytest.approx(float((rules.predict(test.clinical) == dec.actions).mean()))
+
+
+def test_ood_model():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(20000, 5))
+    m = OODModel.fit(X)
+    assert m.is_ood(X).mean() == pytest.approx(0.01, abs=0.002)
+    assert m.is_ood(np.full((1, 5), 8.0))[0] and not m.is_ood(np.zeros((1, 5)))[0]
+    m2 = OODModel.from_dict(json.loads(json.dumps(m.to_dict())))
+    np.testing.assert_allclose(m2.distance(X[:100]), m.distance(X[:100]))
+
+
+def test_effect_drivers_follow_the_actions():
+    infection = set(EFFECT_DRIVERS["antibiotics"]["infection"])
+    assert drivers_of_action(3) == infection  # antibiotics level 1, no fluids
+    assert drivers_of_action(12) == infection | set(
+        EFFECT_DRIVERS["antibiotics"]["kidneys_high_dose"]
+    )  # level 4
+    assert drivers_of_action(2) >= {"MeanBP", "SpO2"} and "Temp_C" not in drivers_of_action(2)  # bolus only
+    assert drivers_of_action(0) == ALL_DRIVERS
+
+
+# ----------------------------------------------------------------------------- CLI
+def _stay_with_steps(ctx, n=3):
+    tl = ctx["cohort"].timeline
+    counts = tl[tl["stay_id"].isin(ctx["test"].stay_id)].groupby("stay_id").size()
+    return int(counts[counts >= n].index[0])
+
+
+def test_cli_explain_one_stay(ctx, run_dir):
+    stay = _stay_with_steps(ctx)
+    runner = CliRunner()
+    r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", str(stay)])
+    assert r.exit_code == 0, r.output
+    assert r.output.count("recommendation:") >= 3 and f"stay {stay}, step 1" in r.output
+    r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", str(stay), "--step", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    rec = json.loads(r.output)
+    assert rec["stay_id"] == stay and rec["step"] == 1 and tuple(rec["explanation"]) == RECORD_KEYS
+    r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", str(stay), "--json"])
+    assert isinstance(json.loads(r.output), list)
+    r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", "12345"])
+    assert r.exit_code == 2 and r.stderr == "error: stay 12345 is not in the run's cohort 'synth_200'\n"
+    r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", str(stay), "--step", "999"])
+    assert r.exit_code == 2 and r.stderr.startswith(f"error: stay {stay} has no step 999; its steps are 0..")
+
+
+def _input_table(ctx, stays=4) -> pd.DataFrame:
+    tl = ctx["cohort"].timeline
+    keep = tl["stay_id"].isin(np.unique(ctx["test"].stay_id)[:stays])
+    return tl.loc[keep, ["stay_id", "step", *ctx["explainer"].featurizer.features]].reset_index(drop=True)
+
+
+def test_cli_recommend_batch(ctx, run_dir, tmp_path):
+    df = _input_table(ctx)
+    df.to_csv(tmp_path / "in.csv", index=False)
+    r = CliRunner().invoke(cli, ["recommend", "--run", str(run_dir), "--input", str(tmp_path / "in.csv")])
+    assert r.exit_code == 0, r.output
+    lines = [json.loads(x) for x in r.output.splitlines()]
+    assert len(lines) == len(df) and [x["step"] for x in lines] == df["step"].tolist()
+    # the same recommendation as explaining the cohort's timeline (carried forward the same way)
+    test = ctx["test"]
+    want = ctx["explainer"].decide(test.clinical, test.scaled).actions
+    got = {(x["stay_id"], x["step"]): x["recommended_action"] for x in lines}
+    idx = [i for i, k in enumerate(zip(test.stay_id.tolist(), test.step.tolist())) if k in got]
+    assert [got[(int(test.stay_id[i]), int(test.step[i]))] for i in idx] == want[idx].tolist()
+    # rows of different stays interleaved: still carried forward within each stay, output in input order
+    shuffled = df.sample(frac=1.0, random_state=0).sort_values("step", kind="stable").reset_index(drop=True)
+    shuffled.to_parquet(tmp_path / "in.parquet", index=False)
+    r = CliRunner().invoke(
+        cli,
+        [
+            "recommend",
+            "--run",
+            str(run_dir),
+            "--input",
+            str(tmp_path / "in.parquet"),
+            "--out",
+            str(tmp_path / "out.parquet"),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert r.output.strip() == f"recommendations: {tmp_path / 'out.parquet'}"
+    out = pd.read_parquet(tmp_path / "out.parquet")
+    assert out[["stay_id", "step"]].values.tolist() == shuffled[["stay_id", "step"]].values.tolist()
+    assert [got[(s, t)] for s, t in zip(out.stay_id, out.step)] == out["recommended_action"].tolist()
+    assert tuple(json.loads(out["explanation"].iloc[0])) == RECORD_KEYS
+    r = CliRunner().invoke(
+        cli,
+        [
+            "recommend",
+            "--run",
+            str(run_dir),
+            "--input",
+            str(tmp_path / "in.csv"),
+            "--out",
+            str(tmp_path / "out.jsonl"),
+        ],
+    )
+    assert r.exit_code == 0 and len((tmp_path / "out.jsonl").read_text().splitlines()) == len(df)
+
+
+def test_cli_recommend_hostile_input(ctx, run_dir, tmp_path):
+    df = _input_table(ctx, stays=2)
+    f = str(tmp_path / "bad.csv")
+    features = ctx["explainer"].featurizer.features
+    expected = f"stay_id, step and the model's 32 features ({', '.join(features)})"
+    text = df.astype({"MeanBP": object})
+    text.loc[2, "MeanBP"] = "low"
+    nan_stay = df.astype({"stay_id": float})
+    nan_stay.loc[1, "stay_id"] = np.nan
+    cases = [
+        (
+            df.drop(columns=["HR", "SpO2"]),
+            v.ERR_MISSING_COLUMNS.format(file=f, cols="'HR', 'SpO2'", expected=expected),
+        ),
+        (text, v.ERR_NOT_NUMERIC.format(file=f, col="MeanBP", rows="row 2 (0-based)", example="'low'")),
+        (nan_stay, v.ERR_MISSING_VALUES.format(file=f, col="stay_id", rows="row 1 (0-based)")),
+        (
+            df.rename(columns={"Temp_C": "temp_c"}),
+            "{f}: unknown column 'temp_c'; did you mean 'Temp_C'?".format(f=f),
+        ),
+        (
+            df.assign(HR=np.where(df.index == 0, 400.0, df["HR"])),
+            v.ERR_LIMITS.format(
+                file=f, col="HR", lo="0", hi="300", unit=" bpm", rows="row 0 (0-based)", example="400"
+            ),
+        ),
+    ]
+    out = tmp_path / "out.parquet"
+    for bad, msg in cases:
+        bad.to_csv(f, index=False)
+        r = CliRunner().invoke(cli, ["recommend", "--run", str(run_dir), "--input", f, "--out", str(out)])
+        assert r.exit_code == 2, r.output
+        assert r.stderr == f"error: {msg}\n"
+        assert not out.exists() and r.stdout == ""
+    df.to_csv(f, index=False)
+    r = CliRunner().invoke(
+        cli, ["recommend", "--run", str(run_dir), "--input", f, "--out", str(tmp_path / "o.txt")]
+    )
+    assert (
+        r.exit_code == 2 and r.stderr == f"error: {ERR_OUT_EXT.format(file=tmp_path / 'o.txt', ext='.txt')}\n"
+    )
+    r = CliRunner().invoke(cli, ["recommend", "--run", str(run_dir), "--input", str(tmp_path / "none.csv")])
+    assert r.exit_code == 2 and r.stderr == f"error: {tmp_path / 'none.csv'}: no such file\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]
+
+
+def test_mlp_policy_is_explained_without_attention(ctx):
+    from cds.explain.ood import OODModel
+    from cds.policy import ModelPolicy
+    from cds.rl.config import LearnerConfig
+    from cds.rl.learner import Learner
+
+    feat = ctx["explainer"].featurizer
+    learner = Learner(LearnerConfig(algo="ddqn"), feat.n_features, 15)
+    ex = Explainer(ModelPolicy(learner, feat), ood=OODModel.fit(ctx["test"].scaled))
+    e = ex.explain(ctx["test"].clinical[:3])[0]
+    d = e.to_dict()
+    assert tuple(d) == RECORD_KEYS and d["attention"] is None and d["rule"] is None
+    assert "where the model looked" not in e.text() and "rule: (no rules.json in this run)" in e.text()
+    assert d["relevance"]["sum"] + d["relevance"]["bias_relevance"] == pytest.approx(
+        d["relevance"]["q_value"]
+    )

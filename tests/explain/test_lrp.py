@@ -1,0 +1,201 @@
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cds.explain.lrp import EPSILON, LRPNet, lrp_epsilon, lrp_linear, stabilize, zero_biases
+from cds.rl.config import NetworkConfig
+from cds.rl.networks import MLPQNetwork, build_network, feature_attention, feature_rollout
+
+ARCHS = [("post", 1), ("pre", 1), ("post", 2), ("pre", 2)]
+
+
+def _net(norm="post", layers=1, n_features=9, n_actions=5, seed=0, dtype=torch.float64):
+    torch.manual_seed(seed)
+    cfg = NetworkConfig(norm=norm, n_layers=layers, d_model=16, n_heads=2, d_k=8, d_ff=24, fc_hidden=(32, 16))
+    net = build_network(cfg, n_features, n_actions).eval().to(dtype)
+    with torch.no_grad():  # non-trivial biases everywhere (LayerNorm starts at beta = 0)
+        for name, p in net.named_parameters():
+            if name.endswith("bias"):
+                p.normal_(0.0, 0.3)
+    return net
+
+
+def _states(n=40, f=9, seed=1, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(n, f, generator=g, dtype=dtype)
+
+
+# ----------------------------------------------------------------------------- by hand
+def test_epsilon_rule_of_one_linear_layer_by_hand():
+    a = np.array([[1.0, 2.0]])
+    W = np.array([[1.0, -1.0], [0.5, 0.5]])  # z_0 = a0 - a1 = -1, z_1 = 0.5 a0 + 0.5 a1 = 1.5
+    b = np.array([0.0, 0.5])  # z = (-1, 2)
+    R = np.array([[3.0, 4.0]])
+    # R_i = a_i sum_j w_ji R_j / (z_j + eps sign z_j)
+    expect = np.array(
+        [[1 * (1 * 3 / -1.000001 + 0.5 * 4 / 2.000001), 2 * (-1 * 3 / -1.000001 + 0.5 * 4 / 2.000001)]]
+    )
+    np.testing.assert_allclose(lrp_linear(a, W, b, R), expect, rtol=1e-12)
+    # the bias takes b_j / z_j of R_j: 0.5 / 2 of 4 = 1; the inputs keep the rest (up to eps)
+    assert lrp_linear(a, W, b, R).sum() == pytest.approx(3 + 4 - 1, rel=1e-5)
+    assert stabilize(np.array([0.0, -2.0, 3.0]), 0.5).tolist() == [0.5, -2.5, 3.5]  # sign(0) = +1
+
+
+# ----------------------------------------------------------------------------- an independent reference
+class _EpsGate(torch.autograd.Function):
+    """Identity forward; backward multiplies by z / stab(z): the epsilon rule of the linear
+    map that produced z, in gradient-x-input form."""
+
+    @staticmethod
+    def forward(ctx, z, eps):
+        ctx.save_for_backward(z)
+        ctx.eps = eps
+        return z.clone()
+
+    @staticmethod
+    def backward(ctx, g):
+        (z,) = ctx.saved_tensors
+        return g * z / (z + torch.where(z >= 0, ctx.eps, -ctx.eps)), None
+
+
+def _reference_lrp(net, x, actions, eps=EPSILON):
+    """Autograd on a forward pass with softmax and the LayerNorm scale detached and an
+    epsilon gate after every linear layer; all tokens computed in every block."""
+    gate = lambda z: _EpsGate.apply(z, eps)  # noqa: E731
+    lin = lambda m, h: gate(F.linear(h, m.weight, m.bias))  # noqa: E731
+
+    def ln(m, h):
+        if isinstance(m, torch.nn.Identity):
+            return h
+        c = h - h.mean(-1, keepdim=True)
+        sigma = (c.pow(2).mean(-1, keepdim=True) + m.eps).sqrt().detach()
+        return c / sigma * m.weight + m.bias
+
+    def mha(att, h):
+        B, T, _ = h.shape
+        q = lin(att.q, h).view(B, T, att.n_heads, att.d_k).transpose(1, 2)
+        k = lin(att.k, h).view(B, T, att.n_heads, att.d_k).transpose(1, 2)
+        v = lin(att.v, h).view(B, T, att.n_heads, att.d_k).transpose(1, 2)
+        p = torch.softmax(q @ k.transpose(-2, -1) * att.scale, dim=-1).detach()
+        return lin(att.o, (p @ v).transpose(1, 2).reshape(B, T, -1))
+
+    def ff(blk, h):
+        return lin(blk.ff2, torch.relu(lin(blk.ff1, h)))
+
+    x = x.clone().requires_grad_(True)
+    enc = net.encoder
+    e = gate(enc.feature_bias + x.unsqueeze(-1) * enc.feature_weight)
+    h = torch.cat([enc.cls.expand(len(x), 1, -1), e], dim=1)
+    for blk in enc.blocks:
+        if blk.pre_ln:
+            h = h + mha(blk.attn, ln(blk.ln1, h))
+            h = h + ff(blk, ln(blk.ln2, h))
+        else:
+            h = ln(blk.ln1, h + mha(blk.attn, h))
+            h = ln(blk.ln2, h + ff(blk, h))
+    out = ln(enc.final_ln, h[:, 0])
+    for layer in net.head.layers:
+        out = lin(layer, out) if isinstance(layer, torch.nn.Linear) else torch.relu(out)
+    onehot = torch.zeros_like(out).scatter_(1, torch.as_tensor(actions).view(-1, 1), 1.0)
+    (g,) = torch.autograd.grad((out * onehot).sum(), x)
+    return (x * g).detach().numpy()
+
+
+@pytest.mark.parametrize("norm,layers", ARCHS)
+def test_attention_lrp_matches_the_autograd_reference(norm, layers):
+    net, x = _net(norm, layers), _states()
+    actions = np.arange(len(x)) % 5
+    r = lrp_epsilon(net, x, actions)
+    np.testing.assert_allclose(r.relevance, _reference_lrp(net, x, actions), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("norm,layers", ARCHS)
+def test_forward_q_values_and_attention_match_the_network(norm, layers):
+    net, x = _net(norm, layers, dtype=torch.float32), _states(dtype=torch.float32)
+    r = lrp_epsilon(net, x)
+    with torch.no_grad():
+        q, maps = net(x, return_attention=True)
+    np.testing.assert_allclose(r.q_values, q.numpy(), atol=1e-5)
+    want = feature_rollout(maps) if layers > 1 else feature_attention(maps)
+    np.testing.assert_allclose(r.attention, want.numpy(), atol=1e-6)
+    np.testing.assert_allclose(r.attention.sum(axis=1), 1.0, atol=1e-6)
+    assert (r.attention >= 0).all()
+    np.testing.assert_array_equal(r.target, r.q_values.max(axis=1))  # default: the greedy action
+
+
+@pytest.mark.parametrize("norm,layers", ARCHS)
+def test_numpy_and_torch_backends_agree(norm, layers):
+    lrp = LRPNet(_net(norm, layers, dtype=torch.float32))
+    x = _states(n=50, dtype=torch.float32).numpy()
+    a, b = lrp(x, backend="numpy"), lrp(x, backend="torch")
+    np.testing.assert_allclose(a.relevance, b.relevance, atol=1e-5, rtol=1e-4)
+    np.testing.assert_allclose(a.attention, b.attention, atol=1e-6)
+    lrp.CHUNK = 7  # chunked torch passes give the same rows
+    np.testing.assert_allclose(lrp(x, backend="torch").relevance, b.relevance, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- conservation
+@pytest.mark.parametrize("norm,layers", ARCHS)
+def test_conservation_with_biases_zeroed_is_exact_without_eps(norm, layers):
+    net, x = zero_biases(_net(norm, layers)), _states()
+    r = lrp_epsilon(net, x, eps=0.0)
+    np.testing.assert_allclose(r.relevance.sum(axis=1), r.target, rtol=1e-10)
+    full = lrp_epsilon(_net(norm, layers), x)  # with biases: they absorb a share, reported
+    np.testing.assert_allclose(full.relevance.sum(axis=1) + full.bias_relevance, full.target, rtol=1e-12)
+    assert np.abs(full.bias_relevance).max() > 1e-3
+
+
+def _conservation_error(net, x):
+    r = lrp_epsilon(zero_biases(net).double(), x.double())
+    # eps leaks about eps * sum|gradient| in absolute terms, so the relative error grows as
+    # Q(s, a) -> 0; the check is on states whose |Q(s, a)| is not tiny
+    keep = np.abs(r.target) >= 0.05
+    assert keep.sum() >= 10
+    return (np.abs(r.relevance.sum(axis=1) - r.target) / np.abs(r.target))[keep]
+
+
+def test_conservation_with_biases_zeroed_trained_attention_network(run_dir):
+    from cds.train import load_policy
+
+    policy, _ = load_policy(run_dir)
+    obs = np.random.default_rng(0).normal(size=(300, policy.featurizer.n_features))
+    assert _conservation_error(policy.learner.online, torch.as_tensor(obs)).max() <= 1e-4
+
+
+def test_conservation_with_biases_zeroed_mlp():
+    torch.manual_seed(3)
+    net = MLPQNetwork(9, (64, 64), 5).double().eval()
+    assert _conservation_error(net, _states(200) * 3).max() <= 1e-4
+
+
+# ----------------------------------------------------------------------------- zennit
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_mlp_relevance_matches_zennit_epsilon(dtype):
+    from zennit.attribution import Gradient
+    from zennit.composites import LayerMapComposite
+    from zennit.rules import Epsilon, Pass
+
+    torch.manual_seed(5)
+    net = MLPQNetwork(9, (32, 16), 5).to(dtype).eval()
+    x = _states(64, dtype=dtype)
+    actions = np.arange(64) % 5
+    ours = lrp_epsilon(net, x, actions)
+    composite = LayerMapComposite([(torch.nn.ReLU, Pass()), (torch.nn.Linear, Epsilon(epsilon=1e-6))])
+    onehot = torch.zeros(64, 5, dtype=dtype).scatter_(1, torch.as_tensor(actions).view(-1, 1), 1.0)
+    with Gradient(
+        model=net.head.layers, composite=composite
+    ) as attributor:  # the Sequential: module hooks fire
+        _, theirs = attributor(x.clone(), lambda out: onehot * out)  # relevance at the top: Q(s, a)
+    np.testing.assert_allclose(ours.relevance, theirs.detach().numpy(), atol=1e-5, rtol=1e-5)
+    assert ours.attention is None
+
+
+def test_unsupported_network_is_refused():
+    from cds.rl.networks import ConvQNetwork, ConvTrunk, QHead
+
+    net = ConvQNetwork(ConvTrunk(3, (4,)), QHead(4, (8,), 2))
+    with pytest.raises(TypeError, match="not ConvQNetwork"):
+        LRPNet(net)
+    with pytest.raises(ValueError, match=r"expected states of shape \(N, 9\)"):
+        LRPNet(_net())(np.zeros((2, 4)))

@@ -41,12 +41,12 @@ def _data():
 
 
 def ours_steps_per_s(prep, preset: str, algo: str, steps: int) -> float:
-    from cds.rl.config import PRESETS
+    from cds.rl.config import preset as make_preset
     from cds.rl.learner import train_offline
 
     stamps = []
-    cfg = PRESETS[preset].replace(algo=algo, max_steps=steps, steps_per_epoch=steps, early_stop_patience=0,
-                                  eval_max_transitions=1)
+    cfg = make_preset(preset, algo, max_steps=steps, steps_per_epoch=steps, early_stop_patience=0,
+                      eval_max_transitions=1)
 
     def cb(step, total, info):
         stamps.append((step, time.perf_counter()))
@@ -101,7 +101,7 @@ def quality(args) -> None:
     from cds.evaluate.d3rlpy_baselines import D3rlpyPolicy, fit
     from cds.evaluate.survival import replay, rollout_summary
     from cds.policy import ModelPolicy, SimulatorPolicy
-    from cds.rl.config import PRESETS
+    from cds.rl.config import PRESETS, preset
     from cds.rl.learner import train_offline
     from cds.simulator.admissions import admissions
     from cds.simulator.policies import ClinicianPolicy, OraclePolicy
@@ -112,16 +112,18 @@ def quality(args) -> None:
     pols, train_s = {}, {}
     for algo in ("hybrid", "ddqn", "dqn"):
         t = time.perf_counter()
-        cfg = PRESETS["default"].replace(algo=algo, max_steps=steps)
+        cfg = preset("default", algo, max_steps=steps)
         learner, _ = train_offline(prep.train, cfg, val=prep.val, n_actions=15)
         train_s[algo] = time.perf_counter() - t
         pols[algo] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=algo == "hybrid"))
         if algo == "hybrid":
             pols["hybrid (no shield)"] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=False))
-    for extra, kw in (("hybrid + CQL (alpha 0.5)", {"cql_alpha": 0.5}), ("hybrid + BCQ (threshold 0.3)", {"bcq_threshold": 0.3})):
+    variants = (("hybrid without the BCQ constraint", {"bcq_threshold": None}),
+                ("hybrid without BCQ, with CQL (alpha 1)", {"bcq_threshold": None, "cql_alpha": 1.0}))
+    for extra, kw in variants:
         if args.variants:
             t = time.perf_counter()
-            learner, _ = train_offline(prep.train, PRESETS["default"].replace(max_steps=steps, **kw), n_actions=15)
+            learner, _ = train_offline(prep.train, preset("default", "hybrid", max_steps=steps, **kw), n_actions=15)
             train_s[extra] = time.perf_counter() - t
             pols[extra] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer))
     t = time.perf_counter()

@@ -24,7 +24,7 @@ from .io import atomic_path, write_json
 from .policy import ModelPolicy, SimulatorPolicy
 from .prepare import Featurizer, Prepared, prepare
 from .prepare.split import Split
-from .rl.config import ALGOS, PRESETS, LearnerConfig
+from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
 from .rl.learner import load_model, save_model, train_offline
 from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
 
@@ -61,7 +61,7 @@ class TrainOptions:
             raise CdsInputError(f"--steps must be at least 1, got {self.steps}")
 
     def learner_config(self) -> LearnerConfig:
-        changes = {"algo": self.algo, "seed": self.seed}
+        changes = {"seed": self.seed}
         if self.steps is not None:
             changes["max_steps"] = self.steps
             changes["steps_per_epoch"] = min(PRESETS[self.preset].steps_per_epoch, max(1, self.steps // 10))
@@ -70,7 +70,7 @@ class TrainOptions:
         if self.bcq_threshold is not None:
             changes["bcq_threshold"] = self.bcq_threshold
         try:
-            return PRESETS[self.preset].replace(**changes)
+            return preset(self.preset, self.algo, **changes)
         except ValueError as exc:
             raise CdsInputError(str(exc)) from None
 

@@ -23,29 +23,38 @@ give the number of transformer blocks, the feed-forward width or a step budget: 
 1 block, d_ff = 2 d and 1000 steps per epoch, 200 epochs at most.
 
 ``default``: small enough to train in minutes on 2 CPU cores: d = 32, h = 4, d_k = 8,
-1 post-LN block, d_ff = 64, FC 128-128, no dropout, lr 1e-3, 500 steps per epoch,
-50 000 steps at most (about 2-3 minutes at the speed below).
+1 post-LN block, d_ff = 64, FC 128-128, no dropout, lr 3e-4, 500 steps per epoch,
+20 000 steps at most (about a minute at the speed below), and for the hybrid the
+BCQ-style behaviour constraint at threshold 0.3 with a 64-unit behaviour-cloning MLP.
+On synth_8000 (20 000 steps, 1200 test patients x 5 rollouts) the constraint raised the
+hybrid's survival from 0.861 to 0.882 (clinicians 0.822; CQL alpha 0.5/1/2 gave
+0.871/0.871/0.871); benchmarks/RESULTS.md has the current figures.
 
 Measured on this project's 2-core CPU machine (shared with other jobs, so every figure
 moved by +-30 % from minute to minute; the ratios were steadier), torch 2.13 CPU,
 ``torch.set_num_threads(1)``, batch 64, 32 features, 15 actions, N = 20 000, d3rlpy
 DoubleDQN (its defaults) run back to back in the same process:
 
-* speed (gradient steps/s through ``train_offline``, median of 4 runs of 2000 steps):
-  hybrid 416, ddqn 800, d3rlpy DoubleDQN 273 (hybrid / d3rlpy = 1.5; with the machine
-  quiet, d3rlpy reached ~315/s and the hybrid ~450-480/s). Two threads were slower
-  than one for these small matrices. What it took: one flat parameter buffer per net
-  (Adam, clipping and the soft update are single kernels), a closed form for the
-  one-block attention (``FeatureTokenAttention._single_block_cls``), and a
-  hand-derived gradient for that network (fastpath.py; ~270 -> ~170 tensor ops per
-  step), a fan-out-32 sum tree (find + update of 64 items: ~130 us vs ~420 us binary).
+* speed (gradient steps/s through ``train_offline``, median of 4 runs of 2000 steps, two
+  sessions): hybrid 416 and 368, ddqn 800 and 730, d3rlpy DoubleDQN 273 and 264, i.e.
+  hybrid / d3rlpy = 1.5 and 1.4 (d3rlpy reached ~315/s when the machine was quiet).
+  Counting the per-epoch MSBE evaluation, the hybrid's wall-clock rate was ~10 % lower.
+  Two threads were slower than one for these small matrices. What it took: one flat
+  parameter buffer per net (Adam, clipping and the soft update are single kernels), a
+  closed form for the one-block attention (``FeatureTokenAttention._single_block_cls``),
+  a hand-derived gradient for that network (fastpath.py: 273 -> 210 tensor ops per
+  step and no autograd graph), and a fan-out-32 sum tree (find + update of 64 items:
+  ~130 us vs ~420 us for a binary tree).
 * lr: on a 15-action contextual bandit with a nonlinear teacher (32 features, truth sd
   2.4), RMSE of Q after 3000 steps was 2.29 with lr 3e-5 (the paper's; it has barely
   moved), 0.91 with 3e-4 and 0.76 with 1e-3; after 10 000 steps 0.65 (3e-4) vs 0.53
   (1e-3). On a 40-state random MDP with gamma = 0.9 (bootstrapped targets, truth sd 4.8)
   after 15 000 steps: RMSE 0.22 (3e-4) vs 0.12 (1e-3), greedy agreement with Q* 0.90
-  vs 0.88; no instability at 1e-3. Hence 1e-3, with the per-epoch decay 0.95 on top.
-  (The ddqn baseline behaved alike: 0.62 vs 0.37 on the bandit, 0.24 vs 0.16 on the MDP.)
+  vs 0.88; no instability at 1e-3 there. (The ddqn baseline behaved alike: 0.62 vs 0.37
+  on the bandit, 0.24 vs 0.16 on the MDP.) On the 2-state test MDP every lr from 3e-5 to
+  1e-3 recovers Q* within 1e-3 after 3000 steps, so it does not tell them apart. But 1e-3
+  diverged on the synth_8000 cohort (gamma = 0.99; docs/training.md), so the default is
+  3e-4: 10x the paper's 3e-5, which barely moves in a CPU-sized budget.
 * head: FC (128,) instead of (128, 128) was ~5-10 % faster with the same bandit RMSE
   (0.54 vs 0.53); we kept (128, 128) because the ddqn/dqn baselines share the head and a
   one-layer MLP would be a weak baseline.
@@ -103,6 +112,7 @@ class NetworkConfig:
     d_ff: int = 64  # feed-forward width inside a block
     norm: str = "post"  # post-LN (Vaswani 2017) or pre-LN blocks
     fc_hidden: tuple[int, ...] = (128, 128)  # Q-head MLP
+    bc_hidden: tuple[int, ...] = (64,)  # behaviour-cloning MLP of the BCQ constraint
     dropout: float = 0.0  # Q-head dropout
     conv_filters: tuple[int, ...] = (512, 256, 128, 64, 32, 16)  # image trunk (encoder="conv")
     conv_kernel: int = 3
@@ -114,7 +124,7 @@ class NetworkConfig:
         for name in ("d_model", "n_heads", "d_k", "n_layers", "d_ff", "conv_kernel"):
             v = getattr(self, name)
             _rule(c, name, v, _is_int(v) and v >= 1, "must be an integer >= 1")
-        for name in ("fc_hidden", "conv_filters"):
+        for name in ("fc_hidden", "bc_hidden", "conv_filters"):
             v = getattr(self, name)
             if isinstance(v, list):
                 object.__setattr__(self, name, tuple(v))
@@ -143,6 +153,7 @@ class NetworkConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["fc_hidden"] = list(self.fc_hidden)
+        d["bc_hidden"] = list(self.bc_hidden)
         d["conv_filters"] = list(self.conv_filters)
         return d
 
@@ -295,5 +306,20 @@ PRESETS: dict[str, LearnerConfig] = {
             dropout=0.3,
         ),
     ),
-    "default": LearnerConfig(),
+    "default": LearnerConfig(bcq_threshold=0.3),
 }
+
+
+def preset(name: str, algo: str = "hybrid", **changes) -> LearnerConfig:
+    """The preset ``name`` for ``algo``, with ``changes``.
+
+    The default preset's behaviour constraint (BCQ-style, threshold 0.3) belongs to the
+    hybrid; the ``ddqn`` and ``dqn`` baselines are the plain algorithms unless a threshold
+    is asked for explicitly.
+    """
+    if name not in PRESETS:
+        raise ValueError(ERR_BAD_CHOICE.format(cls="preset", name="name", value=name, choices=", ".join(PRESETS)))
+    cfg = PRESETS[name].replace(algo=algo)
+    if algo != "hybrid":
+        cfg = cfg.replace(bcq_threshold=None)
+    return cfg.replace(**changes) if changes else cfg

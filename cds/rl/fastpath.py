@@ -42,7 +42,7 @@ def supports(net: nn.Module) -> bool:
 class _Linear:
     """Plain references to a Linear's tensors (Module attribute lookups are slow)."""
 
-    __slots__ = ("w", "b", "wt", "gw", "gb")
+    __slots__ = ("b", "gb", "gw", "w", "wt")
 
     def __init__(self, m: nn.Linear):
         with torch.no_grad():  # a transposed view of the weight: it follows in-place updates
@@ -62,7 +62,9 @@ class HybridKernel:
         if not supports(net):
             raise ValueError("HybridKernel: unsupported network (needs one post-LN block and a ReLU head)")
         if backward and any(p.grad is None for p in net.parameters()):
-            raise ValueError("HybridKernel: parameters need gradient buffers (see learner._flatten_parameters)")
+            raise ValueError(
+                "HybridKernel: parameters need gradient buffers (see learner._flatten_parameters)"
+            )
         enc = net.encoder
         blk = enc.blocks[0]
         att = blk.attn

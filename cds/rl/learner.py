@@ -45,8 +45,8 @@ from safetensors.torch import save_file
 
 from ..errors import CdsLoadError
 from ..io import atomic_path, write_json
-from .config import LearnerConfig
 from . import fastpath
+from .config import LearnerConfig
 from .networks import FeatureTokenAttention, build_bc_network, build_network
 from .replay import PrioritizedReplay, UniformReplay
 from .targets import bcq_mask, cql_penalty, double_dqn_target, dqn_target
@@ -164,26 +164,31 @@ class Learner:
             _t(terminal, torch.float32),
             _t(weights, torch.float32),
         )
-        B = obs.shape[0]
         if not self.online.training:  # (Module.train() walks all submodules: skip when not needed)
             self.online.train()
 
         kernel = self._kernel
         with torch.no_grad():
-            q_next_target = self.target(next_obs) if kernel is None else self._target_kernel.forward(next_obs)[0]
+            q_next_target = (
+                self.target(next_obs) if kernel is None else self._target_kernel.forward(next_obs)[0]
+            )
             mask = None if next_mask is None else _t(next_mask, torch.bool)
-            if self.bc is not None:
-                if self.bc.training:
-                    self.bc.eval()
-                m = bcq_mask(torch.softmax(self.bc(next_obs), dim=1), cfg.bcq_threshold)
-                mask = m if mask is None else (mask & m)
+        bc_logits = None
+        if self.bc is not None:
+            # one forward of the behaviour net on [s; s']: logits on s train it (below),
+            # detached probabilities on s' give the BCQ mask of the target
+            bc_logits = self.bc(torch.cat([obs, next_obs], dim=0))
+            m = bcq_mask(torch.softmax(bc_logits[obs.shape[0]:].detach(), dim=1), cfg.bcq_threshold)
+            mask = m if mask is None else (mask & m)
 
         if kernel is not None:
-            out, td, loss, td_loss = self._kernel_step(obs, actions, rewards, next_obs, terminal, weights, mask,
-                                                       q_next_target)
+            out, td, loss, td_loss = self._kernel_step(
+                obs, actions, rewards, next_obs, terminal, weights, mask, q_next_target
+            )
         else:
-            out, td, loss, td_loss = self._autograd_step(obs, actions, rewards, next_obs, terminal, weights, mask,
-                                                         q_next_target)
+            out, td, loss, td_loss = self._autograd_step(
+                obs, actions, rewards, next_obs, terminal, weights, mask, q_next_target
+            )
         _clip_grad_norm(self._flat_grad, cfg.grad_clip)
         self.optimizer.step()
         with torch.no_grad():  # theta^- <- tau theta + (1 - tau) theta^-  ==  lerp(theta^-, theta, tau)
@@ -193,9 +198,8 @@ class Learner:
             for dst, src in zip(self._copy_dst, self._copy_src):
                 dst.copy_(src)
 
-        if self.bc is not None:
-            self.bc.train()  # (it was put in eval mode above for the mask)
-            bc_loss = torch.nn.functional.cross_entropy(self.bc(obs), actions)
+        if bc_logits is not None:
+            bc_loss = torch.nn.functional.cross_entropy(bc_logits[: obs.shape[0]], actions)
             self._bc_flat_grad.zero_()
             bc_loss.backward()
             _clip_grad_norm(self._bc_flat_grad, cfg.grad_clip)

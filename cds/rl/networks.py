@@ -324,13 +324,13 @@ def build_network(
 
 
 def build_bc_network(config: LearnerConfig, n_features: int, n_actions: int) -> nn.Module:
-    """Behaviour-cloning classifier for the BCQ constraint: an MLP on the features with the
-    Q-head widths (logits over actions), or the conv trunk for images."""
+    """Behaviour-cloning classifier for the BCQ constraint: an MLP on the features of widths
+    ``bc_hidden`` (logits over actions), or the conv trunk for images."""
     net = config.network
     if config.encoder == "conv":
         trunk = ConvTrunk(n_features, net.conv_filters, net.conv_kernel)
         return ConvQNetwork(trunk, QHead(trunk.out_dim, net.fc_hidden, n_actions, 0.0))
-    return MLPQNetwork(n_features, net.fc_hidden, n_actions, 0.0)
+    return MLPQNetwork(n_features, net.bc_hidden, n_actions, 0.0)
 
 
 # ------------------------------------------------------------------ reading attention maps

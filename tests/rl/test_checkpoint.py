@@ -117,7 +117,9 @@ def test_checkpoint_files_and_resume_of_a_finished_run(tmp_path):
     "changes",
     [
         {"algo": "ddqn", "bcq_threshold": 0.3, "cql_alpha": 0.1},  # autograd path, BC net, uniform replay
-        {"network": NetworkConfig(d_model=8, n_heads=2, d_k=4, d_ff=16, fc_hidden=(16,))},  # hand-derived gradient
+        {
+            "network": NetworkConfig(d_model=8, n_heads=2, d_k=4, d_ff=16, fc_hidden=(16,))
+        },  # hand-derived gradient
     ],
 )
 def test_resume_without_checkpoint_starts_fresh_and_in_process_resume_matches(tmp_path, changes):

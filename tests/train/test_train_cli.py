@@ -59,9 +59,14 @@ def test_recommendations_table(trained):
                 "q_0", "q_14", "shield_overridden", "outcome"):
         assert col in recs.columns, col
     q = recs[[f"q_{j}" for j in range(15)]].to_numpy()
-    # the recommendation is the best action that the shield allows
-    assert (q[np.arange(len(q)), recs.recommended_action] <= q.max(axis=1) + 1e-6).all()
-    assert not recs.loc[~recs.shield_overridden, "recommended_action"].ne(q.argmax(axis=1)[~recs.shield_overridden]).any()
+    # the greedy action is the best one the behaviour constraint allows; the shield changes it only when flagged
+    rows = np.arange(len(q))
+    assert (q[rows, recs.greedy_action] <= q.max(axis=1) + 1e-6).all()
+    assert (recs.loc[~recs.shield_overridden, "recommended_action"] == recs.loc[~recs.shield_overridden, "greedy_action"]).all()
+    assert (recs.loc[recs.shield_overridden, "recommended_action"] != recs.loc[recs.shield_overridden, "greedy_action"]).all()
+    m = json.loads((run / "config.json").read_text())["learner"]
+    if m["bcq_threshold"] is None:
+        assert (recs.greedy_action == q.argmax(axis=1)).all()
     assert not recs["recommended_unsafe"].any() or recs["recommended_unsafe"].mean() < 0.01
 
 

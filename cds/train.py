@@ -149,6 +149,9 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
 
     log(f"training {opts.algo} ({opts.preset} preset) on {cohort.name}: {len(prep.train)} train / "
         f"{len(prep.val)} val transitions, {prep.featurizer.n_features} features, {cohort.n_actions} actions")
+    from .explain.pipeline import RuleRefitter
+
+    refit = RuleRefitter(cohort, prep, shield=opts.shield)  # Algorithm 1, step 12, every 10 epochs
     t = time.perf_counter()
     import torch
 
@@ -157,7 +160,8 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     try:
         learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
                                          checkpoint_every=opts.checkpoint_every, resume=resume is not None,
-                                         progress=_Progress(progress), n_actions=cohort.n_actions)
+                                         progress=_Progress(progress), n_actions=cohort.n_actions,
+                                         on_epoch=refit)
     finally:
         torch.set_num_threads(threads)
     timings["train_s"] = time.perf_counter() - t
@@ -191,6 +195,7 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     log("explanations: rules, attention and LRP; fidelity, faithfulness and latency")
     artifacts.update(explain_run(run_dir, cohort, prep, policy, opts))
     metrics["explanation"] = json.loads((run_dir / artifacts["explanation_metrics"]).read_text())["explanation"]
+    metrics["explanation"]["rules_during_training"] = refit.records
     timings["explain_s"] = time.perf_counter() - t
     write_json(run_dir / "metrics.json", metrics)
 

@@ -206,3 +206,44 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
     metrics["total_s"] = round(time.perf_counter() - t0, 3)
     write_json(run_dir / ARTIFACTS["explanation_metrics"], {"explanation": metrics})
     return dict(ARTIFACTS)
+
+
+class RuleRefitter:
+    """Algorithm 1, step 12: refit the tree on replay states every ``every`` epochs of training.
+
+    Passed to ``train_offline(on_epoch=...)``. Each refit distils the network's current
+    (shielded) recommendations on a fixed sample of training states and records the tree's
+    fidelity on a fixed sample of validation states. It reads the weights and draws no
+    random numbers, so training (and resuming) gives the same weights with or without it.
+    """
+
+    def __init__(self, cohort, prep, *, shield: bool, every: int = 10, n_states: int = 5000,
+                 options: ExplainOptions | None = None):
+        self.featurizer, self.shield, self.every = prep.featurizer, shield, every
+        self.options = options or ExplainOptions()
+        rng = np.random.default_rng(self.options.seed)
+        self.train = _sample_states(split_states(cohort, prep, "train"), n_states, rng)
+        self.val = _sample_states(split_states(cohort, prep, "val"), n_states, rng)
+        self.records: list[dict] = []
+
+    def __call__(self, learner, record: dict) -> None:
+        if (record["epoch"] + 1) % self.every:
+            return
+        from ..policy import ModelPolicy
+
+        t = time.perf_counter()
+        explainer = Explainer(ModelPolicy(learner, self.featurizer, shield=self.shield), top_k=self.options.top_k)
+        rules, _, _ = distill_rules(explainer, self.train, self.options)
+        dec = explainer.decide(self.val.clinical, self.val.scaled)
+        tree = rules.predict(explainer.rule_inputs(self.val.clinical, self.val.scaled))
+        self.records.append({"epoch": record["epoch"], "step": record["step"], "n_leaves": rules.n_leaves,
+                             "fidelity_val": float(np.mean(tree == dec.actions)),
+                             "refit_s": round(time.perf_counter() - t, 3)})
+
+
+def _sample_states(states: SplitStates, n: int, rng: np.random.Generator) -> SplitStates:
+    if len(states.clinical) <= n:
+        return states
+    idx = np.sort(rng.choice(len(states.clinical), n, replace=False))
+    return SplitStates(states.stay_id[idx], states.step[idx], states.clinical[idx], states.scaled[idx],
+                       states.attrs.iloc[idx].reset_index(drop=True))

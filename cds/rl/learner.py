@@ -445,6 +445,7 @@ def train_offline(
     progress: Callable[[int, int, dict], None] | None = None,
     progress_every: int | None = None,
     n_actions: int | None = None,
+    on_epoch: Callable[["Learner", dict], None] | None = None,
 ) -> tuple[Learner, list[dict]]:
     """Train on ``transitions`` for up to ``config.max_steps`` gradient steps.
 
@@ -532,6 +533,8 @@ def train_offline(
                 "elapsed_s": now - t_start,
             }
             history.append(record)
+            if on_epoch is not None:  # e.g. refit the rules (Algorithm 1, step 12); must not draw random numbers
+                on_epoch(learner, record)
             learner.scheduler.step()  # lr decay once per epoch
             prev = loop["prev_loss"]
             if prev is not None and abs(mean_loss - prev) < config.early_stop_delta:

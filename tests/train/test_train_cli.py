@@ -47,6 +47,10 @@ def test_run_directory_contract(trained):
         s = metrics["survival"][pol]
         assert 0 <= s["ci"][0] <= s["value"] <= s["ci"][1] <= 1
     assert metrics["train"]["msbe_val"] is not None and metrics["shield"]["enabled"] is True
+    # the rules were refitted during training (Algorithm 1, step 12) and at the end
+    refits = metrics["explanation"]["rules_during_training"]
+    assert refits and all(0 <= r["fidelity_val"] <= 1 for r in refits)
+    assert (run / m["artifacts"]["rules"]).exists()
 
 
 def test_recommendations_table(trained):

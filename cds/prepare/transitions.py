@@ -24,20 +24,20 @@ def build_transitions(timeline: pd.DataFrame, featurizer: Featurizer, stays: pd.
     if featurizer.sensitive:
         attrs = tl[["stay_id"]].merge(stays, on="stay_id", how="left")
     obs = featurizer.transform(tl, attrs)
-    stay = tl["stay_id"].to_numpy(np.int64)
+    stay = np.array(tl["stay_id"], dtype=np.int64)  # own, writable copies (Parquet buffers are read-only)
     last = np.r_[stay[1:] != stay[:-1], True]
     nxt = np.minimum(np.arange(len(tl)) + 1, len(tl) - 1)
     next_obs = np.where(last[:, None], obs, obs[nxt])
     return Transitions(
         obs=obs,
-        action=tl["action"].to_numpy(np.int64),
-        reward=tl["reward"].to_numpy(np.float32),
+        action=np.array(tl["action"], dtype=np.int64),
+        reward=np.array(tl["reward"], dtype=np.float32),
         next_obs=next_obs.astype(np.float32),
-        terminal=tl["terminal"].to_numpy(bool).astype(np.float32),
-        timeout=tl["timeout"].to_numpy(bool),
-        behaviour_prob=tl["behaviour_prob"].to_numpy(np.float32),
+        terminal=np.array(tl["terminal"], dtype=bool).astype(np.float32),
+        timeout=np.array(tl["timeout"], dtype=bool),
+        behaviour_prob=np.array(tl["behaviour_prob"], dtype=np.float32),
         stay_id=stay,
-        step=tl["step"].to_numpy(np.int64),
+        step=np.array(tl["step"], dtype=np.int64),
     )
 
 

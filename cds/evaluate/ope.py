@@ -9,43 +9,38 @@ logistic regression fitted on the training split estimates them.
 from __future__ import annotations
 
 import numpy as np
-import pandas as pd
 
 EPS = 0.01
 
 
-def episode_returns(stay_id: np.ndarray, reward: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
-    """(start index of each episode, discounted return of each episode); rows sorted by stay, step."""
+def _per_episode(stay_id, reward, log_ratio, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """(discounted return G_i, log importance weight log w_i) of each episode; rows sorted by stay, step."""
+    stay_id = np.asarray(stay_id)
     starts = np.r_[0, np.flatnonzero(stay_id[1:] != stay_id[:-1]) + 1]
     ep = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(stay_id)]))
     t = np.arange(len(stay_id)) - starts[ep]
-    return starts, np.bincount(ep, weights=reward * gamma**t)
+    G = np.bincount(ep, weights=np.asarray(reward, float) * gamma**t)
+    return G, np.bincount(ep, weights=np.asarray(log_ratio, float))
+
+
+def _wis(G: np.ndarray, logw: np.ndarray) -> tuple[float, np.ndarray]:
+    w = np.exp(logw - logw.max())
+    return float((w * G).sum() / w.sum()), w
 
 
 def wis(stay_id, reward, pi_e, pi_b, gamma: float = 0.99) -> dict:
     """Trajectory-wise WIS: sum_i w_i G_i / sum_i w_i with w_i = prod_t pi_e / pi_b."""
-    stay_id = np.asarray(stay_id)
-    starts, G = episode_returns(stay_id, np.asarray(reward, float), gamma)
-    ep = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(stay_id)]))
-    logw = np.bincount(ep, weights=np.log(np.asarray(pi_e, float)) - np.log(np.asarray(pi_b, float)))
-    w = np.exp(logw - logw.max())
-    est = float((w * G).sum() / w.sum())
-    ess = float(w.sum() ** 2 / (w**2).sum())
-    return {"wis": est, "ess": ess, "episodes": int(len(G)), "behaviour_return": float(G.mean()),
-            "max_weight_share": float(w.max() / w.sum())}
+    G, logw = _per_episode(stay_id, reward, np.log(pi_e) - np.log(pi_b), gamma)
+    est, w = _wis(G, logw)
+    return {"wis": est, "ess": float(w.sum() ** 2 / (w**2).sum()), "episodes": int(len(G)),
+            "behaviour_return": float(G.mean()), "max_weight_share": float(w.max() / w.sum())}
 
 
 def wis_bootstrap(stay_id, reward, pi_e, pi_b, gamma: float = 0.99, n_boot: int = 1000, seed: int = 0) -> dict:
-    stay_id = np.asarray(stay_id)
+    """WIS with a 95% percentile interval from resampling episodes."""
     base = wis(stay_id, reward, pi_e, pi_b, gamma)
-    starts = np.r_[0, np.flatnonzero(stay_id[1:] != stay_id[:-1]) + 1]
-    bounds = np.r_[starts, len(stay_id)]
-    ep = np.repeat(np.arange(len(starts)), np.diff(bounds))
-    t = np.arange(len(stay_id)) - starts[ep]
-    G = np.bincount(ep, weights=np.asarray(reward, float) * gamma**t)
-    logw = np.bincount(ep, weights=np.log(pi_e) - np.log(pi_b))
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(G), (n_boot, len(G)))
+    G, logw = _per_episode(stay_id, reward, np.log(pi_e) - np.log(pi_b), gamma)
+    idx = np.random.default_rng(seed).integers(0, len(G), (n_boot, len(G)))
     lw = logw[idx]
     w = np.exp(lw - lw.max(axis=1, keepdims=True))
     est = (w * G[idx]).sum(axis=1) / w.sum(axis=1)
@@ -82,4 +77,3 @@ def wis_summary(prep, policy, cohort, split: str = "test", gamma: float = 0.99) 
     return out
 
 
-__all__ = ["wis", "wis_bootstrap", "wis_summary", "episode_returns", "behaviour_probs", "pd"]

@@ -47,7 +47,8 @@ class StepExplanation:
     explanation: Explanation
 
     def to_dict(self) -> dict:
-        return {"stay_id": self.stay_id, "step": self.step, "explanation": self.explanation.to_dict()}
+        """The record's nine keys at the top level (scripts rely on them), then stay_id and step."""
+        return {**self.explanation.to_dict(), "stay_id": self.stay_id, "step": self.step}
 
     def text(self) -> str:
         return f"stay {self.stay_id}, step {self.step}\n{self.explanation.text()}"

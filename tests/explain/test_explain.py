@@ -136,7 +136,8 @@ def test_cli_explain_one_stay(ctx, run_dir):
     r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", str(stay), "--step", "1", "--json"])
     assert r.exit_code == 0, r.output
     rec = json.loads(r.output)
-    assert rec["stay_id"] == stay and rec["step"] == 1 and tuple(rec["explanation"]) == RECORD_KEYS
+    assert rec["stay_id"] == stay and rec["step"] == 1
+    assert tuple(k for k in rec if k not in ("stay_id", "step")) == RECORD_KEYS
     r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", str(stay), "--json"])
     assert isinstance(json.loads(r.output), list)
     r = runner.invoke(cli, ["explain", "--run", str(run_dir), "--stay", "12345"])

@@ -298,7 +298,7 @@ def simulator_metrics(cohort, split: Split, policy: ModelPolicy, opts: TrainOpti
         "survival": {k: s["survival"] for k, s in summaries.items()},
         "simulator": {k: {m: s[m] for m in ("tcr", "ss", "er", "mean_return", "episodes")} for k, s in summaries.items()},
         "evaluation": {"patients": int(len(adm)), "repeats": opts.eval_repeats,
-                       "note": "counterfactual rollouts of the test patients; common random numbers across policies"},
+                       "note": "counterfactual rollouts of the test patients, same admissions and seed for every policy"},
     }
 
 

@@ -1,7 +1,10 @@
 """Survival of policies on the same test patients, by counterfactual rollouts.
 
-Every policy is replayed from the same admissions with the same random stream (common
-random numbers), ``repeats`` times per patient. Proportions get 95% Wilson intervals.
+Every policy is replayed from the same admissions, ``repeats`` times per patient, with a
+generator started from the same seed; policies that draw random numbers (the clinician)
+shift the stream, so the noise is shared only until their first draw. Proportions get 95%
+Wilson intervals over episodes (episodes of one patient are correlated: the intervals are
+optimistic about the patient population).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
     python benchmarks/bench_explain.py [--run RUN] [--repeats 5] [--states 500]
 
 Without --run it trains a synth_8000 hybrid with the default settings (a few minutes) and
-the explanation step wired in (``train(opts, after_train=explain_run)``), in a temporary
+the explanation step run by training itself, in a temporary
 folder. One thread (``torch.set_num_threads(1)``). Medians over ``repeats``:
 
 - latency: one full explanation (decision + shield + rule + attention + LRP + OOD) of one
@@ -34,7 +34,6 @@ COMMAND = "python benchmarks/bench_explain.py"
 
 
 def _train_run() -> Path:
-    from cds.explain.pipeline import explain_run
     from cds.train import TrainOptions, train
 
     out = Path(tempfile.mkdtemp(prefix="bench_explain_"))
@@ -42,7 +41,6 @@ def _train_run() -> Path:
     run = train(
         TrainOptions(cohort="synth_8000", reports=False, out=str(out)),
         progress=False,
-        after_train=explain_run,
     )
     print(f"trained {run} in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     return run

@@ -12,8 +12,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
-
 import numpy as np
 import pandas as pd
 
@@ -120,8 +118,7 @@ def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: bool = True,
-          after_train: Callable | None = None) -> Path:
+def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: bool = True) -> Path:
     """Run the whole job; returns the run directory (its manifest.json is written last)."""
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
@@ -199,8 +196,6 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     timings["explain_s"] = time.perf_counter() - t
     write_json(run_dir / "metrics.json", metrics)
 
-    if after_train is not None:  # later pipeline steps (explanations, reports, audit) add artifacts
-        artifacts.update(after_train(run_dir, cohort, prep, policy, opts) or {})
     timings["total_s"] = time.perf_counter() - t0
     cmeta = read_meta(cohort.path)[1]
     manifest = {

@@ -1,4 +1,4 @@
-"""The explanation step of the training pipeline: ``train(opts, after_train=explain_run)``.
+"""The explanation step of the training pipeline (``cds.train.train`` calls ``explain_run``).
 
 ``explain_run(run_dir, cohort, prep, policy, opts)``:
 
@@ -130,7 +130,7 @@ def latency(
 
 
 def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOptions | None = None) -> dict:
-    """The pipeline step (signature of ``train(after_train=...)``); returns artifact paths."""
+    """The pipeline step that ``cds.train.train`` runs after evaluation; returns artifact paths."""
     options = options or ExplainOptions()
     run_dir = Path(run_dir)
     t0 = time.perf_counter()

@@ -10,7 +10,7 @@ The equations are written out in docs/simulator.md; the code below is the refere
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -270,7 +270,3 @@ def sofa_score(v: dict[str, np.ndarray]) -> np.ndarray:
 
 
 OBSERVED = tuple(n for n in VARIABLE_NAMES if n != "SOFA")
-
-
-def with_state(s: LatentState, **kw) -> LatentState:
-    return replace(s, **kw)

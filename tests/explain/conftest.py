@@ -39,19 +39,9 @@ def _stub_torchvision() -> None:
 _stub_torchvision()
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small nets run fastest (and most reproducibly) on one thread."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="session")
 def run_dir(tmp_path_factory) -> Path:
     """One small trained run (synth_200, 300 steps) with the explanation step wired in."""
-    from cds.explain.pipeline import explain_run
     from cds.train import TrainOptions, train
 
     home = tmp_path_factory.mktemp("explain")
@@ -62,6 +52,6 @@ def run_dir(tmp_path_factory) -> Path:
             opts = TrainOptions(
                 cohort="synth_200", steps=300, reports=False, eval_repeats=1, out=str(home / "runs")
             )
-            return train(opts, progress=False, after_train=explain_run)
+            return train(opts, progress=False)
         finally:
             torch.set_num_threads(old)

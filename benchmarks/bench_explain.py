@@ -413,7 +413,7 @@ def main() -> None:
     )
     if not args.no_write:
         update_section(
-            "explain", "Explanations: latency, fidelity and faithfulness (issue: explanations)", body
+            "explain", "Explanations: latency, fidelity and faithfulness", body
         )
 
 

@@ -90,7 +90,7 @@ def throughput(args) -> None:
             + f"\n\nGoal: default hybrid / d3rlpy DoubleDQN >= 1.0 — **{goal}** "
               f"({med['hybrid (default)'] / peer:.2f}).")
     print(body)
-    update_section("train-throughput", "Training throughput vs d3rlpy (issue: training)", body)
+    update_section("train-throughput", "Training throughput vs d3rlpy", body)
 
 
 def quality(args) -> None:
@@ -155,7 +155,7 @@ def quality(args) -> None:
             "95% Wilson intervals over episodes (episodes of one patient are correlated, so they are optimistic).\n\n"
             + "\n".join(lines) + "\n\n" + "\n".join(f"- {g}: **{'met' if ok else 'NOT met'}** ({txt})" for g, ok, txt in goals))
     print(body)
-    update_section("train-quality", "Policy quality on synth_8000 (issue: training)", body)
+    update_section("train-quality", "Policy quality on synth_8000", body)
 
 
 def e2e(args) -> None:
@@ -177,7 +177,7 @@ def e2e(args) -> None:
             f"(goal ≤ 600 s: **{'met' if wall <= 600 else 'NOT met'}**). Stages: {timings}.\n\n"
             f"Test-split survival written to metrics.json: {surv}.")
     print(body)
-    update_section("train-e2e", "`cds train --cohort synth_8000` end to end (issue: training)", body)
+    update_section("train-e2e", "`cds train --cohort synth_8000` end to end", body)
 
 
 def main() -> None:

@@ -127,16 +127,21 @@ def cohort_validate(file: str, fmt: str, descriptor: str | None) -> None:
               help="Counterfactual rollouts per test patient.")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=2000, show_default=True,
               help="Write a checkpoint every N gradient steps.")
+@click.option("--fairness-reweight", is_flag=True,
+              help="Adaptive re-weighting of the TD loss across patient groups (see docs/audit.md).")
+@click.option("--fairness-attribute", default=None,
+              help="The sensitive attribute whose groups are re-weighted (default: race, else the first).")
 @handle_errors
 def train_cmd(cohort_name, preset, algo, seed, steps, out, resume, no_reports, with_sensitive, no_shield,
-              cql_alpha, bcq_threshold, eval_repeats, checkpoint_every) -> None:
+              cql_alpha, bcq_threshold, eval_repeats, checkpoint_every, fairness_reweight, fairness_attribute) -> None:
     """Train on a cohort and write an evaluated run directory; the last line is `run: <path>`."""
     from .train import TrainOptions, train
 
     opts = TrainOptions(cohort=cohort_name, preset=preset, algo=algo, seed=seed, steps=steps, out=out,
                         include_sensitive=with_sensitive, shield=not no_shield, cql_alpha=cql_alpha,
                         bcq_threshold=bcq_threshold, eval_repeats=eval_repeats, reports=not no_reports,
-                        checkpoint_every=checkpoint_every)
+                        checkpoint_every=checkpoint_every, fairness_reweight=fairness_reweight,
+                        fairness_attribute=fairness_attribute)
     run_dir = train(opts, resume=resume)
     click.echo(f"run: {run_dir}")
 
@@ -165,6 +170,45 @@ def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: 
     else:
         click.echo(f"audit: {result.json_path}")
         click.echo(f"pdf: {result.pdf_path}")
+
+
+# ----------------------------------------------------------------------------- evaluate
+@cli.command("evaluate")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--episodes", type=click.IntRange(min=1), default=20_000, show_default=True,
+              help="Simulator episodes per policy, resampled from the test-split patients.")
+@click.option("--noise", default="0,0.05,0.1,0.2", show_default=True,
+              help="Comma-separated observation-noise levels in [0, 1] (0 is always included).")
+@click.option("--baselines", default=None,
+              help="Comma-separated policies to compare with the run's model (default: all of hybrid, ddqn, dqn, "
+                   "clinician, random, oracle, d3rlpy_dqn, d3rlpy_doubledqn, d3rlpy_cql, d3rlpy_bcq, d3rlpy_bc).")
+@click.option("--sweep", type=click.Path(dir_okay=False), default=None,
+              help="A `cds sweep` results.json for the sensitivity section.")
+@click.option("--no-ope", is_flag=True, help="Skip the off-policy estimates (WIS, FQE, DR).")
+@click.option("--no-pdf", is_flag=True, help="Write evaluation.json only.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--fqe-steps", type=click.IntRange(min=1), default=5000, show_default=True,
+              help="Gradient steps of fitted Q evaluation.")
+@click.option("--n-boot", type=click.IntRange(min=1), default=1000, show_default=True,
+              help="Bootstrap resamples for the OPE and value intervals.")
+@click.option("--latency-states", type=click.IntRange(min=1), default=200, show_default=True,
+              help="Test states timed one at a time per policy.")
+@click.option("--json", "as_json", is_flag=True, help="Print the evaluation JSON on stdout.")
+@handle_errors
+def evaluate_cmd(run, episodes, noise, baselines, sweep, no_ope, no_pdf, seed, fqe_steps, n_boot, latency_states,
+                 as_json) -> None:
+    """Evaluate a run against its baselines: simulator rollouts, Table 2 statistics, noise, OPE, PDF."""
+    from .evaluate.evaluate import EvaluateOptions, evaluate_run, parse_baselines, parse_noise
+
+    opts = EvaluateOptions(episodes=episodes, noise=parse_noise(noise), baselines=parse_baselines(baselines),
+                           ope=not no_ope, sweep=sweep, seed=seed, fqe_steps=fqe_steps, n_boot=n_boot,
+                           latency_states=latency_states, pdf=not no_pdf)
+    result = evaluate_run(run, options=opts)
+    if as_json:
+        echo_json(result.evaluation)
+    click.echo(f"evaluation: {result.json_path}", err=as_json)
+    if result.pdf_path is not None:
+        click.echo(f"pdf: {result.pdf_path}", err=as_json)
 
 
 # ----------------------------------------------------------------------------- explain / recommend
@@ -201,6 +245,166 @@ def recommend_cmd(run: str, input_file: str, out: str | None) -> None:
             click.echo(line)
     else:
         click.echo(f"recommendations: {recommend_file(run, input_file, out)}")
+
+
+# ----------------------------------------------------------------------------- report
+@cli.command("report")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--stay", "stays", type=int, multiple=True, help="Stay id to report on (repeatable).")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
+              help="Every stay of this split of the run (default: test).")
+@click.option("--all", "all_stays", is_flag=True, help="Every stay of the run's cohort.")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output folder (default: <run>/reports/patients).")
+@click.option("--jobs", type=click.IntRange(min=1), default=None, help="Worker processes (default: CPU cores).")
+@click.option("--json", "as_json", is_flag=True, help="Print the list of written reports as JSON on stdout.")
+@handle_errors
+def report_cmd(run: str, stays: tuple[int, ...], split: str | None, all_stays: bool, out: str | None,
+               jobs: int | None, as_json: bool) -> None:
+    """Per-patient explanation PDFs: header, model facts, timeline, decision steps and their reasons."""
+    from .reports.patient import write_patient_reports
+
+    result = write_patient_reports(run, stays=list(stays) or None, split=split, all_stays=all_stays, out=out,
+                                   jobs=jobs)
+    if as_json:
+        echo_json({"out_dir": str(result.out_dir), "index": str(result.index_path), "seconds": result.seconds,
+                   "reports": [str(p) for p in result.paths]})
+    else:
+        click.echo(f"{len(result.paths)} reports in {result.seconds:.1f} s ({result.per_second:.1f}/s)")
+        click.echo(f"reports: {result.out_dir}")
+
+
+# ----------------------------------------------------------------------------- vehicle
+@cli.group()
+def vehicle() -> None:
+    """The vehicle domain: highway-env driving with the same learner, explainer and reports."""
+
+
+@vehicle.command("train")
+@click.option("--env", "env_id", type=click.Choice(["highway-fast-v0", "highway-v0"]), default="highway-fast-v0",
+              show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Environment steps (online) or gradient steps (--offline); default: the preset's.")
+@click.option("--preset", type=click.Choice(["default", "paper"]), default="default", show_default=True)
+@click.option("--seed", type=click.IntRange(0, 2**31 - 1), default=42, show_default=True)
+@click.option("--algo", type=click.Choice(["hybrid", "ddqn", "dqn", "sb3_dqn"]), default="hybrid", show_default=True,
+              help="sb3_dqn: the Stable-Baselines3 peer with highway-env's documented settings.")
+@click.option("--offline", "offline", type=click.Path(dir_okay=False), default=None,
+              help="Train offline on transitions logged by `cds vehicle collect`.")
+@click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False))
+@handle_errors
+def vehicle_train(env_id, steps, preset, seed, algo, offline, out) -> None:
+    """Train a driving policy; prints `run: <path>` last."""
+    if algo == "sb3_dqn":
+        if offline is not None:
+            raise click.UsageError("--algo sb3_dqn trains online only")
+        from .vehicle.policies import train_sb3_run
+
+        path = train_sb3_run(steps=steps, seed=seed, env_id=env_id, out=out)
+    else:
+        from .vehicle.train import train_run
+
+        path = train_run(preset=preset, algo=algo, steps=None if offline else steps, seed=seed, env_id=env_id,
+                         out=out, offline=offline, offline_steps=steps if offline else None)
+    click.echo(f"run: {path}")
+
+
+@vehicle.command("collect")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output file (.safetensors).")
+@click.option("--steps", type=click.IntRange(min=1), default=5000, show_default=True)
+@click.option("--behaviour", default="idm", show_default=True,
+              help="`idm` (highway-env's IDM/MOBIL as meta-actions), `random`, or a vehicle run directory.")
+@click.option("--epsilon", type=click.FloatRange(0, 1), default=0.1, show_default=True)
+@click.option("--seed", type=click.IntRange(0, 2**31 - 1), default=0, show_default=True)
+@click.option("--env", "env_id", type=click.Choice(["highway-fast-v0", "highway-v0"]), default="highway-fast-v0")
+@handle_errors
+def vehicle_collect(out, steps, behaviour, epsilon, seed, env_id) -> None:
+    """Log transitions with an epsilon-greedy behaviour policy."""
+    from .vehicle.train import collect_to_file
+
+    click.echo(f"data: {collect_to_file(out=out, steps=steps, behaviour=behaviour, epsilon=epsilon, seed=seed, env_id=env_id)}")
+
+
+@vehicle.command("evaluate")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--peer", "peers", multiple=True, help="Another vehicle run to compare (ddqn, dqn, sb3_dqn); repeatable.")
+@click.option("--episodes", type=click.IntRange(min=1), default=1000, show_default=True)
+@click.option("--noise", default="0,0.05,0.1,0.2", show_default=True, help="Sensor-noise levels (relative).")
+@click.option("--noise-episodes", type=click.IntRange(min=1), default=None,
+              help="Episodes per noise level > 0 (default: --episodes).")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
+@handle_errors
+def vehicle_evaluate(run, peers, episodes, noise, noise_episodes, workers, as_json) -> None:
+    """TCR, SS, ER, latency, return and speed with 95% CIs, against random and IDM driving."""
+    from .vehicle.evaluate import compare, parse_noise
+
+    levels = parse_noise(noise)
+    res = compare([run, *peers], episodes=episodes, noise_levels=levels, noise_episodes=noise_episodes,
+                  workers=workers, progress=None if as_json else click.echo)
+    if as_json:
+        echo_json(res)
+        return
+    for name, m in res["policies"].items():
+        click.echo(f"{name:>8}: TCR {m['tcr']:.3f} {m['ci']['tcr']}  SS {m['ss']:.3f}  ER {m['er']:.4f}  "
+                   f"return {m['return']:.2f}  speed {m['speed']:.2f} m/s  latency P95 {m['latency_ms']['p95']:.2f} ms")
+
+
+@vehicle.command("explain")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--episode", type=int, required=True, help="Evaluation episode (seed 100000 + episode).")
+@click.option("--step", type=int, default=None, help="Only this step (default: every step).")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
+@handle_errors
+def vehicle_explain(run, episode, step, as_json) -> None:
+    """Replay an evaluation episode and explain each recommendation."""
+    from .vehicle.explain import explain_episode
+
+    res = explain_episode(run, episode=episode, step=step)
+    if as_json:
+        echo_json({"episode": res["episode"], "seed": res["seed"], "outcome": res["outcome"],
+                   "steps": [s.to_dict() for s in res["steps"]]})
+        return
+    o = res["outcome"]
+    click.echo(f"episode {episode} (seed {res['seed']}): {o['length']} steps, return {o['return']:.3f}, "
+               + ("collision" if o["crashed"] else "no collision"))
+    for s in res["steps"]:
+        click.echo(s.text())
+
+
+@vehicle.command("report")
+@click.option("--run", "run", required=True, help="Run directory, or `latest`.")
+@click.option("--episode", type=int, required=True)
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="PDF path (default: <run>/reports/).")
+@handle_errors
+def vehicle_report(run, episode, out) -> None:
+    """The per-episode PDF: every recommendation with its rule, attention and relevance."""
+    from .vehicle.report import episode_report
+
+    click.echo(f"pdf: {episode_report(run, episode=episode, out=out)}")
+
+
+# ----------------------------------------------------------------------------- sweep
+@cli.command("sweep")
+@click.argument("config", type=click.Path(dir_okay=False))
+@click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for the sweep directory (sweep-<id>/ with results.json and the trials' runs).")
+@click.option("--address", default=None,
+              help="Run the trials on this Ray cluster through Ray Tune (`local` starts one here); needs cds[sweep].")
+@click.option("--json", "as_json", is_flag=True, help="Print results.json on stdout.")
+@handle_errors
+def sweep_cmd(config: str, out: str, address: str | None, as_json: bool) -> None:
+    """Train one run per point of CONFIG's grid (TOML or JSON) and tabulate TCR, SS, fidelity and latency."""
+    from .sweep import format_table, load_config, run_sweep
+
+    cfg = load_config(config)
+    path, results = run_sweep(cfg, out=out, address=address,
+                              log=lambda msg: click.echo(msg, err=True))
+    if as_json:
+        echo_json(results)
+    else:
+        click.echo(format_table(results))
+    click.echo(f"sweep: {path}", err=as_json)
 
 
 def main() -> None:  # console-script entry point

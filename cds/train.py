@@ -48,7 +48,11 @@ class TrainOptions:
     eval_repeats: int = 5  # counterfactual rollouts per test patient
     checkpoint_every: int = 2000
     reports: bool = True
+    fairness_reweight: bool = False  # adaptive group re-weighting of the TD loss (cds/fairness/reweight.py)
+    fairness_attribute: str | None = None  # its groups: this sensitive attribute (default race, else the first)
     version: int = TRAIN_CONFIG_VERSION
+    # learner hyperparameters over the preset: LearnerConfig keys, and "network.<key>" for NetworkConfig
+    learner_overrides: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -68,7 +72,12 @@ class TrainOptions:
         if self.bcq_threshold is not None:
             changes["bcq_threshold"] = self.bcq_threshold
         try:
-            return preset(self.preset, self.algo, **changes)
+            cfg = preset(self.preset, self.algo, **changes)
+            top = {k: v for k, v in self.learner_overrides.items() if not k.startswith("network.")}
+            net = {k[len("network."):]: v for k, v in self.learner_overrides.items() if k.startswith("network.")}
+            if net:
+                top["network"] = type(cfg.network).from_dict({**cfg.network.to_dict(), **net})
+            return cfg.replace(**top) if top else cfg
         except ValueError as exc:
             raise CdsInputError(str(exc)) from None
 
@@ -133,6 +142,7 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     cohort = ensure_cohort(opts.cohort)
     timings["cohort_s"] = time.perf_counter() - t0
     lcfg = opts.learner_config()
+    fairness_attribute(opts, cohort)
     if resume is None:
         run_dir = unique_run_dir(Path(opts.out), new_run_id(cohort.name, opts.algo))
         run_dir.mkdir(parents=True)
@@ -149,6 +159,7 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     from .explain.pipeline import RuleRefitter
 
     refit = RuleRefitter(cohort, prep, shield=opts.shield)  # Algorithm 1, step 12, every 10 epochs
+    reweight, fair_attr = _reweighter(opts, cohort, prep)
     t = time.perf_counter()
     import torch
 
@@ -158,7 +169,7 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
         learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
                                          checkpoint_every=opts.checkpoint_every, resume=resume is not None,
                                          progress=_Progress(progress), n_actions=cohort.n_actions,
-                                         on_epoch=refit)
+                                         on_epoch=refit, reweight=reweight)
     finally:
         torch.set_num_threads(threads)
     timings["train_s"] = time.perf_counter() - t
@@ -169,6 +180,10 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     t = time.perf_counter()
     policy = ModelPolicy(learner, prep.featurizer, shield=opts.shield)
     metrics = {"train": _train_metrics(history), "shield": {"enabled": policy.shield}}
+    if reweight is not None:
+        from .fairness.reweight import summary
+
+        metrics["fairness_reweight"] = summary(history, fair_attr)
     recs = recommendations_table(cohort, prep, policy)
     with atomic_path(run_dir / "recommendations.parquet") as tmp:
         recs.to_parquet(tmp, index=False)
@@ -217,7 +232,40 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     log("fairness audit of the test split" + (" (JSON and PDF)" if opts.reports else " (JSON)"))
     audit_run(run_dir, write_pdf=opts.reports)
     _add_timing(run_dir, "audit_s", time.perf_counter() - t, t0)
+    if opts.reports:
+        from .reports.patient import write_patient_reports
+
+        t = time.perf_counter()
+        log(f"patient reports of the {len(prep.split.test)} test stays")
+        done = write_patient_reports(run_dir, split="test")
+        log(f"  {len(done.paths)} PDFs in {done.seconds:.1f} s ({done.per_second:.1f}/s)")
+        _add_timing(run_dir, "reports_s", time.perf_counter() - t, t0)
     return run_dir
+
+
+def fairness_attribute(opts: TrainOptions, cohort) -> str | None:
+    """The attribute ``--fairness-reweight`` balances (checked before anything is written)."""
+    if not opts.fairness_reweight:
+        return None
+    from .fairness.reweight import ERR_ATTRIBUTE
+
+    choices = [a for a in cohort.sensitive if a in cohort.stays.columns]
+    attr = opts.fairness_attribute or ("race" if "race" in choices else (choices[0] if choices else None))
+    if attr not in choices:
+        raise CdsInputError(ERR_ATTRIBUTE.format(value=attr, cohort=cohort.name, choices=", ".join(choices) or "none"))
+    return attr
+
+
+def _reweighter(opts: TrainOptions, cohort, prep: Prepared):
+    """The group re-weighter of ``--fairness-reweight`` (or None) and its attribute."""
+    if not opts.fairness_reweight:
+        return None, None
+    from .fairness.reweight import GroupReweighter, stay_groups
+
+    attr = fairness_attribute(opts, cohort)
+    groups, names = stay_groups(prep.train.stay_id, cohort.stays, attr)
+    log(f"fairness re-weighting of the TD loss across {attr} groups: {', '.join(names)}")
+    return GroupReweighter(groups, names), attr
 
 
 def _add_timing(run_dir: Path, key: str, seconds: float, t0: float) -> None:

@@ -21,7 +21,20 @@ def _quiet_import():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         import d3rlpy
+    _quiet_logs()
     return d3rlpy
+
+
+def _quiet_logs() -> None:
+    """d3rlpy logs every fit through structlog to stdout; keep warnings only, on stderr
+    (stdout carries the commands' JSON)."""
+    import logging
+    import sys
+
+    import structlog
+
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING),
+                        logger_factory=structlog.PrintLoggerFactory(sys.stderr))
 
 
 def mdp_dataset(tr: Transitions, n_actions: int):
@@ -48,10 +61,10 @@ def make_algo(name: str, *, batch_size: int = 64, learning_rate: float = 3e-4, g
 
 
 def fit(name: str, tr: Transitions, n_actions: int, *, steps: int, seed: int = 42, batch_size: int = 64,
-        learning_rate: float = 3e-4, steps_per_epoch: int | None = None, callback=None):
+        learning_rate: float = 3e-4, steps_per_epoch: int | None = None, callback=None, gamma: float = 0.99):
     d3rlpy = _quiet_import()
     d3rlpy.seed(seed)
-    algo = make_algo(name, batch_size=batch_size, learning_rate=learning_rate)
+    algo = make_algo(name, batch_size=batch_size, learning_rate=learning_rate, gamma=gamma)
     algo.fit(mdp_dataset(tr, n_actions), n_steps=steps, n_steps_per_epoch=steps_per_epoch or steps,
              show_progress=False, logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
              save_interval=10**9, callback=callback)
@@ -75,6 +88,78 @@ class D3rlpyPolicy:
     def act(self, view, rng=None):
         x = self.featurizer.scale(view.obs_matrix()[:, self.cols])
         return np.asarray(self.algo.predict(x), dtype=np.int64), None
+
+
+# ---------------------------------------------------------------- weights as safetensors
+# d3rlpy's own save_model is torch.save (a pickle); cds stores the networks' state_dicts.
+D3RLPY_FORMAT = "cds-d3rlpy-algo"
+ERR_D3RLPY_FILE = "{path}: not a cds d3rlpy weights file ({reason})"
+
+
+def save_algo(path, algo, name: str, *, n_features: int, n_actions: int, batch_size: int = 64,
+              learning_rate: float = 3e-4, gamma: float = 0.99, meta: dict | None = None):
+    """Write a fitted algorithm's torch modules (state_dicts) to one safetensors file. Atomic."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import save_file
+
+    from ..io import atomic_path
+
+    tensors = {f"{mod}.{k}": v.detach().clone().contiguous()
+               for mod, m in algo.impl.modules.get_torch_modules().items() for k, v in m.state_dict().items()}
+    md = {"format": D3RLPY_FORMAT, "algo": name, "n_features": str(n_features), "n_actions": str(n_actions),
+          "batch_size": str(batch_size), "learning_rate": repr(float(learning_rate)), "gamma": repr(float(gamma)),
+          "meta": json.dumps(meta or {})}
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=md)
+    return path
+
+
+def load_algo(path):
+    """(algo, metadata) from a file written by :func:`save_algo`; refuses anything else."""
+    import json
+    from pathlib import Path
+
+    from safetensors import SafetensorError, safe_open
+
+    from ..errors import CdsLoadError
+
+    path = Path(path)
+    if path.suffix != ".safetensors" or not path.is_file():
+        raise CdsLoadError(ERR_D3RLPY_FILE.format(path=path, reason="missing or not .safetensors"))
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
+            md = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CdsLoadError(ERR_D3RLPY_FILE.format(path=path, reason=" ".join(str(exc).split()))) from None
+    if md.get("format") != D3RLPY_FORMAT or md.get("algo") not in D3RLPY_ALGOS:
+        raise CdsLoadError(ERR_D3RLPY_FILE.format(path=path, reason=f"format {md.get('format')!r}"))
+    name = md["algo"]
+    algo = make_algo(name, batch_size=int(md["batch_size"]), learning_rate=float(md["learning_rate"]),
+                     gamma=float(md["gamma"]))
+    algo.create_impl((int(md["n_features"]),), int(md["n_actions"]))
+    for mod, m in algo.impl.modules.get_torch_modules().items():
+        own = {k[len(mod) + 1:]: v for k, v in tensors.items() if k.startswith(mod + ".")}
+        try:
+            m.load_state_dict(own, strict=True)
+        except RuntimeError as exc:
+            raise CdsLoadError(ERR_D3RLPY_FILE.format(path=path, reason=" ".join(str(exc).split())[:300])) from None
+    return algo, {**md, "meta": json.loads(md.get("meta", "{}"))}
+
+
+def msbe(algo, tr: Transitions, *, gamma: float) -> float:
+    """Mean squared Bellman error on ``tr`` from the algorithm's own Q-values:
+    y = r + gamma (1 - terminal) Q(s', pi(s')) with pi its greedy (for BCQ: constrained) action."""
+    if len(tr) == 0:
+        return float("nan")
+    nxt = np.asarray(algo.predict(tr.next_obs), dtype=np.int64)
+    q_next = np.asarray(algo.predict_value(tr.next_obs, nxt), dtype=np.float64)
+    q_sa = np.asarray(algo.predict_value(tr.obs, tr.action), dtype=np.float64)
+    y = tr.reward.astype(np.float64) + gamma * (1.0 - tr.terminal.astype(np.float64)) * q_next
+    return float(np.mean((y - q_sa) ** 2))
 
 
 os.environ.setdefault("D3RLPY_LOG_LEVEL", "ERROR")

@@ -44,3 +44,8 @@ def rollout_summary(r: Rollout) -> dict:
         agree = int(((r.actions == r.oracle_actions) & r.in_icu).sum())
         out["da"] = proportion(agree, steps)
     return out
+
+
+def discounted_returns(r: Rollout, gamma: float) -> np.ndarray:
+    """Per-episode discounted return G_i = sum_t gamma^t r_it (blocks after the exit pay 0)."""
+    return r.rewards @ (gamma ** np.arange(r.rewards.shape[1]))

@@ -78,6 +78,9 @@ class _Context:
         return self.action_labels[a] if 0 <= a < len(self.action_labels) else f"action {a}"
 
 
+ExplanationContext = _Context  # the public name, for explainers of other domains (cds.vehicle)
+
+
 def _top(ctx: _Context, scores: np.ndarray, values: np.ndarray, key: str, order) -> list[dict]:
     s, v = scores.tolist(), values.tolist()
     return [{"feature": ctx.names[i], key: s[i], "value": v[i], "unit": ctx.units[i]} for i in order]

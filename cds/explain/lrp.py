@@ -26,7 +26,10 @@ normaliser 1/sigma are treated as constants. What is left is linear in the token
 
 Queries and keys receive no relevance (their only path is through p). The token of
 feature i sends its relevance back to input i; the [CLS] token is a learned constant and
-absorbs its share like a bias.
+absorbs its share like a bias. A grouped token e_j = b_j + sum_(i in group j) x_i w_i
+(``token_size`` > 1, e.g. one vehicle) is a linear layer from its group: the eps rule
+splits R(e_j) over the group's features (and b_j); without a [CLS] token (``query=
+"first"``, ego-attention) the first token's relevance flows back to its own features.
 
 How it is computed. Write R_t = t * g_t for every tensor t of the forward pass, with g a
 "modified gradient" propagated backwards. The epsilon rule of a linear layer y = W x + b
@@ -284,7 +287,7 @@ class LRPResult:
     relevance: np.ndarray  # (B, F) relevance of each input feature for Q(s, a)
     q_values: np.ndarray  # (B, A) Q(s, .) from the same forward pass
     target: np.ndarray  # (B,) Q(s, a) of the explained action: the relevance put in at the top
-    attention: np.ndarray | None  # (B, F) per-feature attention (CLS row / rollout); None for an MLP
+    attention: np.ndarray | None  # (B, F) per-feature (grouped: (B, n_tokens) per-token) attention; None for an MLP
 
     @property
     def bias_relevance(self) -> np.ndarray:
@@ -323,7 +326,8 @@ class LRPNet:
                 _Param(enc.feature_weight, self.dtype),
                 _Param(enc.feature_bias, self.dtype),
             )
-            self.cls = _Param(enc.cls.reshape(1, 1, -1), self.dtype)
+            self.cls = _Param(enc.cls.reshape(1, 1, -1) if enc.has_cls else None, self.dtype)
+            self.token_size, self.n_tokens, self.n_prefix = enc.token_size, enc.n_tokens, enc.n_prefix
             self.blocks = [_Block(b, self.dtype) for b in enc.blocks]
             self.final_ln = _LayerNorm(enc.final_ln, self.dtype)
             self.n_features = self.w_tok.n.shape[0]
@@ -404,8 +408,14 @@ class LRPNet:
         for i in range(last, -1, -1):
             g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, self.eps)
         e = fwd["tokens"]
-        g_x = (_ratio(e, g[:, 1:], self.eps) * self.w_tok.of(x)).sum(axis=-1)  # token i -> feature i
-        att = _feature_attention(fwd["cls_rows"], fwd["maps"]) if attention else None
+        r = _ratio(e, g[:, self.n_prefix :], self.eps)  # (B, n_tokens, d)
+        if self.token_size == 1:
+            g_x = (r * self.w_tok.of(x)).sum(axis=-1)  # token i -> feature i
+        else:  # token j -> the features of group j
+            B, n, ts = x.shape[0], self.n_tokens, self.token_size
+            w = self.w_tok.of(x).reshape(n, ts, -1)
+            g_x = (r[:, :, None, :] * w).sum(axis=-1).reshape(B, n * ts)
+        att = _feature_attention(fwd["cls_rows"], fwd["maps"], self.n_prefix) if attention else None
         return _result(x * g_x, q, target, att)
 
     def _forward(self, x):
@@ -413,9 +423,15 @@ class LRPNet:
             q, trace = _mlp_forward(self.head, x)
             return q, {"head": trace}
         B = x.shape[0]
-        e = x[:, :, None] * self.w_tok.of(x) + self.b_tok.of(x)  # (B, F, d): e_i = x_i w_i + b_i
+        if self.token_size == 1:
+            e = x[:, :, None] * self.w_tok.of(x) + self.b_tok.of(x)  # (B, F, d): e_i = x_i w_i + b_i
+        else:  # (B, n_tokens, d): e_j = b_j + sum over group j of x_i w_i
+            xw = x[:, :, None] * self.w_tok.of(x)
+            e = xw.reshape(B, self.n_tokens, self.token_size, -1).sum(axis=2) + self.b_tok.of(x)
         cls = self.cls.of(x)
-        if _is_np(x):
+        if cls is None:
+            h = e
+        elif _is_np(x):
             h = np.concatenate([np.broadcast_to(cls, (B, 1, cls.shape[-1])), e], axis=1)
         else:
             h = torch.cat([cls.expand(B, 1, cls.shape[-1]), e], dim=1)
@@ -452,8 +468,11 @@ def _result(relevance, q, target, attention) -> LRPResult:
     return LRPResult(to_np(relevance), to_np(q), to_np(target), to_np(attention))
 
 
-def _feature_attention(cls_rows: list[np.ndarray], maps: list[np.ndarray | None]) -> np.ndarray:
-    """Per-feature attention (B, F).
+def _feature_attention(
+    cls_rows: list[np.ndarray], maps: list[np.ndarray | None], n_prefix: int = 1
+) -> np.ndarray:
+    """Per-feature attention (B, F); per token (B, n_tokens) for grouped tokens, over all
+    input tokens (after the ``n_prefix`` [CLS] token, if any).
 
     One layer: the CLS row averaged over heads, over the feature tokens, renormalised to
     sum to 1. Several layers: the CLS row of the Abnar & Zuidema (2020) rollout (heads
@@ -473,7 +492,7 @@ def _feature_attention(cls_rows: list[np.ndarray], maps: list[np.ndarray | None]
             a = a / a.sum(axis=-1, keepdims=True)
             roll = a if roll is None else a @ roll
         row = (row[:, None, :] @ roll)[:, 0]
-    w = row[:, 1:]
+    w = row[:, n_prefix:]
     return w / w.sum(axis=1, keepdims=True)
 
 

@@ -206,7 +206,17 @@ def audit_context(audit: dict) -> dict:
         "per_action": per_action,
         "figures": figures,
         "limitations": audit["limitations"],
+        "mitigation": mitigation_context(audit.get("mitigation")),
     }
+
+
+def mitigation_context(m: dict | None) -> dict:
+    if not m:
+        return {"used": False}
+    names = list(m["final_weights"])
+    return {"used": True, "method": m["method"], "attribute": m["attribute"], "epochs": m["epochs"],
+            "groups": [{"name": n, "weight": m["final_weights"][n], "td_first": m["td_first_epoch"].get(n),
+                        "td_last": m["td_last_epoch"].get(n)} for n in names]}
 
 
 def write_audit_pdf(audit: dict, out_path: str | os.PathLike, *, timeout_s: float = 120) -> Path:

@@ -147,6 +147,7 @@ def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None =
              "algo": train_cfg.get("algo"), "shield": train_cfg.get("shield"), "seed": manifest.get("seed")}
     audit = audit_recommendations(recs, meta=meta, kind=kind, sensitive=attrs, policy=policy, scope=scope,
                                   n_boot=n_boot, seed=seed, thresholds=thresholds, intersections=intersections)
+    audit["mitigation"] = _mitigation(run_dir, manifest)
     json_out = Path(json_path) if json_path is not None else run_dir / DEFAULT_JSON
     pdf_out = Path(pdf_path) if pdf_path is not None else run_dir / DEFAULT_PDF
     write_json(json_out, audit)
@@ -157,6 +158,17 @@ def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None =
     if update_manifest:
         _record_artifacts(run_dir, json_out, pdf_out if write_pdf else None)
     return AuditResult(audit=audit, json_path=json_out, pdf_path=pdf_out if write_pdf else None)
+
+
+def _mitigation(run_dir: Path, manifest: dict) -> dict | None:
+    """The run's fairness re-weighting, as training recorded it in metrics.json (None if unused)."""
+    import json
+
+    path = run_dir / manifest.get("artifacts", {}).get("metrics", "metrics.json")
+    try:
+        return json.loads(path.read_text()).get("fairness_reweight")
+    except (OSError, ValueError):
+        return None
 
 
 def _record_artifacts(run_dir: Path, json_out: Path, pdf_out: Path | None) -> None:

@@ -2,10 +2,12 @@
 
 * Templates and CSS ship inside the package (``cds/reports/templates/``); the jinja2
   environment has autoescape on and fails on undefined names.
-* weasyprint gets :class:`DataOnlyFetcher`: only ``data:`` URIs are read. ``file://``,
-  ``http(s)://`` and relative URLs are refused (a refused URL is skipped, rendering
-  goes on), so neither a template nor injected data can pull a local file or reach
-  the network.
+* weasyprint gets :class:`DataOnlyFetcher`: only ``data:`` URIs and the figures the
+  report's own code made for this one render (``cds-figure:NAME``, served from memory)
+  are read. ``file://``, ``http(s)://`` and relative URLs are refused (a refused URL is
+  skipped, rendering goes on), so neither a template nor injected data can pull a local
+  file or reach the network. (In-memory figures keep the HTML small: weasyprint's HTML
+  parser is pure Python, and a megabyte of base64 in ``src`` attributes cost 0.1 s.)
 * Rendering has limits: the HTML size is checked first, and the layout runs under a
   wall-clock deadline (SIGALRM in the main thread, a killable child process in
   other threads). Both fail with a one-line :class:`~cds.errors.CdsInputError`.
@@ -54,7 +56,9 @@ ERR_TOO_LARGE = ("rendering {name}: the HTML is {size:,} bytes, over the limit o
 ERR_TEMPLATE = "report template {name!r} not found in {folder}"
 ERR_OUTSIDE = "refusing to write {path}: it lies outside the output folder {root}"
 ERR_RENDER = "rendering {name} failed: {reason}"
-ERR_URL = "refused URL {url!r}: reports may only embed data: URIs"
+ERR_URL = "refused URL {url!r}: reports may only embed data: URIs and their own figures"
+FIGURE_SCHEME = "cds-figure:"
+FIGURE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".svg": "image/svg+xml"}
 
 
 # ----------------------------------------------------------------------------- file names
@@ -129,11 +133,16 @@ def _fetcher_class():
         urllib handler is ever used, so ``file:``, ``http:``, ``ftp:`` … cannot be read.
         """
 
-        def __init__(self):
+        def __init__(self, figures: Mapping[str, bytes] | None = None):
             super().__init__(allowed_protocols=("data",), allow_redirects=False, fail_on_errors=False)
             self.refused: list[str] = []
+            self.figures = dict(figures or {})
 
         def fetch(self, url, headers=None):
+            if isinstance(url, str) and url.startswith(FIGURE_SCHEME) and url[len(FIGURE_SCHEME):] in self.figures:
+                name = url[len(FIGURE_SCHEME):]
+                mime = FIGURE_TYPES.get(os.path.splitext(name)[1].lower(), "application/octet-stream")
+                return URLFetcherResponse(url=url, body=self.figures[name], headers={"Content-Type": mime})
             if not isinstance(url, str) or url[:5].lower() != "data:":
                 if len(self.refused) < 100:
                     self.refused.append(str(url)[:200])
@@ -147,9 +156,10 @@ def _fetcher_class():
     return DataOnlyFetcher
 
 
-def data_only_fetcher():
-    """A fresh :class:`DataOnlyFetcher` (it records the URLs it refused in ``.refused``)."""
-    return _fetcher_class()()
+def data_only_fetcher(figures: Mapping[str, bytes] | None = None):
+    """A fresh :class:`DataOnlyFetcher` serving ``data:`` URIs and ``figures`` (name -> bytes,
+    referenced as ``cds-figure:NAME``); it records the URLs it refused in ``.refused``."""
+    return _fetcher_class()(figures)
 
 
 # ----------------------------------------------------------------------------- jinja2
@@ -252,30 +262,30 @@ class _RenderTimeout(BaseException):
     """Raised by the alarm; a BaseException so that no ``except Exception`` inside weasyprint swallows it."""
 
 
-def _write_pdf(html: str, target: Path) -> list[str]:
+def _write_pdf(html: str, target: Path, figures: Mapping[str, bytes] | None = None) -> list[str]:
     from weasyprint import HTML
 
-    fetcher = data_only_fetcher()
+    fetcher = data_only_fetcher(figures)
     doc = HTML(string=html, base_url=None, url_fetcher=fetcher)
     doc.write_pdf(str(target), stylesheets=[_stylesheet()], font_config=_font_config(), attachments=None,
-                  uncompressed_pdf=False)
+                  uncompressed_pdf=False, full_fonts=True)
     return fetcher.refused
 
 
-def _child_write(html: str, target: str, queue) -> None:  # runs in a spawned process
+def _child_write(html: str, target: str, queue, figures=None) -> None:  # runs in a spawned process
     try:
-        queue.put(("ok", _write_pdf(html, Path(target))))
+        queue.put(("ok", _write_pdf(html, Path(target), figures)))
     except BaseException as exc:  # noqa: BLE001 - report anything to the parent
         queue.put(("error", f"{type(exc).__name__}: {exc}"))
 
 
-def _write_pdf_in_child(html: str, target: Path, timeout_s: float, name: str) -> list[str]:
+def _write_pdf_in_child(html: str, target: Path, timeout_s: float, name: str, figures=None) -> list[str]:
     import multiprocessing as mp
     import queue as queue_mod
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=_child_write, args=(html, str(target), q), daemon=True)
+    proc = ctx.Process(target=_child_write, args=(html, str(target), q, figures), daemon=True)
     proc.start()
     try:
         status, payload = q.get(timeout=timeout_s)
@@ -290,10 +300,11 @@ def _write_pdf_in_child(html: str, target: Path, timeout_s: float, name: str) ->
 
 
 def html_to_pdf(html: str, out_path: str | os.PathLike, *, timeout_s: float = 60, name: str | None = None,
-                max_html_bytes: int = MAX_HTML_BYTES) -> Path:
+                max_html_bytes: int = MAX_HTML_BYTES, figures: Mapping[str, bytes] | None = None) -> Path:
     """Lay ``html`` out with weasyprint and write the PDF atomically to ``out_path``.
 
-    Only ``data:`` URIs are fetched. Raises :class:`CdsInputError` when the HTML is over
+    Only ``data:`` URIs and ``figures`` (``cds-figure:NAME``) are fetched. Raises
+    :class:`CdsInputError` when the HTML is over
     ``max_html_bytes`` or the layout takes longer than ``timeout_s`` seconds; then
     nothing is written.
     """
@@ -304,20 +315,20 @@ def html_to_pdf(html: str, out_path: str | os.PathLike, *, timeout_s: float = 60
         raise CdsInputError(ERR_TOO_LARGE.format(name=name, size=size, limit=max_html_bytes))
     with atomic_path(out_path) as tmp:
         if threading.current_thread() is threading.main_thread() and hasattr(signal, "setitimer"):
-            _write_pdf_with_alarm(html, tmp, timeout_s, name)
+            _write_pdf_with_alarm(html, tmp, timeout_s, name, figures)
         else:
-            _write_pdf_in_child(html, tmp, timeout_s, name)
+            _write_pdf_in_child(html, tmp, timeout_s, name, figures)
     return out_path
 
 
-def _write_pdf_with_alarm(html: str, tmp: Path, timeout_s: float, name: str) -> list[str]:
+def _write_pdf_with_alarm(html: str, tmp: Path, timeout_s: float, name: str, figures=None) -> list[str]:
     def _on_alarm(signum, frame):
         raise _RenderTimeout()
 
     previous = signal.signal(signal.SIGALRM, _on_alarm)
     old_delay, _ = signal.setitimer(signal.ITIMER_REAL, max(float(timeout_s), 0.001))
     try:
-        return _write_pdf(html, tmp)
+        return _write_pdf(html, tmp, figures)
     except _RenderTimeout:
         raise CdsInputError(ERR_TIMEOUT.format(name=name, timeout_s=timeout_s)) from None
     finally:
@@ -329,7 +340,7 @@ def _write_pdf_with_alarm(html: str, tmp: Path, timeout_s: float, name: str) -> 
 
 def render_pdf(template_name: str, context: Mapping[str, Any], out_path: str | os.PathLike, *,
                timeout_s: float = 60, root: str | os.PathLike | None = None,
-               max_html_bytes: int = MAX_HTML_BYTES) -> Path:
+               max_html_bytes: int = MAX_HTML_BYTES, figures: Mapping[str, bytes] | None = None) -> Path:
     """Render a packaged template with ``context`` to a PDF at ``out_path`` (atomic write).
 
     ``root``: when given, ``out_path`` must lie inside it (else :class:`CdsInputError`).
@@ -337,7 +348,8 @@ def render_pdf(template_name: str, context: Mapping[str, Any], out_path: str | o
     if root is not None:
         ensure_inside(out_path, root)
     html = render_html(template_name, context)
-    return html_to_pdf(html, out_path, timeout_s=timeout_s, name=Path(out_path).name, max_html_bytes=max_html_bytes)
+    return html_to_pdf(html, out_path, timeout_s=timeout_s, name=Path(out_path).name, max_html_bytes=max_html_bytes,
+                       figures=figures)
 
 
 def _render_job(job: tuple[str, Mapping[str, Any], str, float]) -> str:

@@ -69,6 +69,7 @@ from typing import Any
 ALGOS = ("hybrid", "ddqn", "dqn")
 ENCODERS = ("auto", "attention", "mlp", "conv")
 NORMS = ("pre", "post")
+QUERIES = ("cls", "first")
 
 ERR_UNKNOWN_KEY = "{cls}: unknown key {key!r}; valid keys: {valid}"
 ERR_BAD_CHOICE = "{cls}.{name}: invalid value {value!r}; valid choices: {choices}"
@@ -116,12 +117,19 @@ class NetworkConfig:
     dropout: float = 0.0  # Q-head dropout
     conv_filters: tuple[int, ...] = (512, 256, 128, 64, 32, 16)  # image trunk (encoder="conv")
     conv_kernel: int = 3
+    # attention tokens: ``token_size`` consecutive input features make one token (1: one
+    # token per feature; e.g. 5 for one vehicle's (presence, x, y, vx, vy) row). ``query``:
+    # "cls" prepends a learned [CLS] token whose output feeds the Q head; "first" uses the
+    # first token itself (ego-attention, Leurent & Mercat 2019: the ego vehicle's query)
+    token_size: int = 1
+    query: str = "cls"
 
     def __post_init__(self) -> None:
         c = "NetworkConfig"
         _choice(c, "encoder", self.encoder, ENCODERS)
         _choice(c, "norm", self.norm, NORMS)
-        for name in ("d_model", "n_heads", "d_k", "n_layers", "d_ff", "conv_kernel"):
+        _choice(c, "query", self.query, QUERIES)
+        for name in ("d_model", "n_heads", "d_k", "n_layers", "d_ff", "conv_kernel", "token_size"):
             v = getattr(self, name)
             _rule(c, name, v, _is_int(v) and v >= 1, "must be an integer >= 1")
         for name in ("fc_hidden", "bc_hidden", "conv_filters"):

@@ -128,7 +128,7 @@ class Learner:
         self._online_fast_modules = _fast_modules(self.online)
         # the default hybrid network has a hand-derived gradient (fastpath.py); others use autograd
         self._kernel = self._target_kernel = None
-        if fastpath.supports(self.online):
+        if fastpath.supports(self.online) and self.online.encoder.scalar_tokens:
             self._kernel = fastpath.HybridKernel(self.online)
             self._target_kernel = fastpath.HybridKernel(self.target, backward=False)
 
@@ -446,6 +446,7 @@ def train_offline(
     progress_every: int | None = None,
     n_actions: int | None = None,
     on_epoch: Callable[["Learner", dict], None] | None = None,
+    reweight=None,
 ) -> tuple[Learner, list[dict]]:
     """Train on ``transitions`` for up to ``config.max_steps`` gradient steps.
 
@@ -456,6 +457,9 @@ def train_offline(
     a checkpoint is written every ``checkpoint_every`` steps and at the end; ``resume=True``
     continues from the newest one there (or starts afresh if there is none) and ends with
     the same weights as an uninterrupted run. ``n_actions`` defaults to max(action) + 1.
+    ``reweight``: per-transition loss weights (e.g. ``cds.fairness.reweight.GroupReweighter``):
+    ``weights(idx)`` multiplies the PER weights, ``observe(idx, td_abs)`` sees each batch,
+    ``end_epoch(record)`` adapts them, ``restore(history)`` on resume.
     """
     n = len(transitions)
     if n == 0:
@@ -483,6 +487,8 @@ def train_offline(
         found = _latest_checkpoint(ckpt_dir)
         if found is not None:
             loop, history = _load_checkpoint(found, learner, replay, config, data_sha)
+            if reweight is not None:
+                reweight.restore(history)
     if loop["done"]:
         return learner, history
 
@@ -499,6 +505,8 @@ def train_offline(
 
     while loop["step"] < total and not loop["done"]:
         idx, w = replay.sample(B)
+        if reweight is not None:
+            w = w * reweight.weights(idx)
         it = torch.from_numpy(idx)
         out = learner.update(
             obs_t.index_select(0, it),
@@ -509,6 +517,8 @@ def train_offline(
             torch.from_numpy(w),
         )
         replay.update_priorities(idx, out["td_abs"])
+        if reweight is not None:
+            reweight.observe(idx, out["td_abs"])
         loop["step"] += 1
         loop["epoch_steps"] += 1
         loop["epoch_loss_sum"] += out["loss"]
@@ -532,6 +542,8 @@ def train_offline(
                 "steps_per_s": steps_per_s,
                 "elapsed_s": now - t_start,
             }
+            if reweight is not None:
+                reweight.end_epoch(record)
             history.append(record)
             if on_epoch is not None:  # e.g. refit the rules (Algorithm 1, step 12); must not draw random numbers
                 on_epoch(learner, record)

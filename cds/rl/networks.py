@@ -13,6 +13,12 @@ Attention encoder, for an observation x in R^F:
     pre-LN block:  X <- X + MHA(LN1(X));   X <- X + FF(LN2(X));   final LN
     post-LN block: X <- LN1(X + MHA(X));   X <- LN2(X + FF(X))
     Q(s, .) = MLP(X[cls])
+
+Grouped tokens (``token_size`` g > 1, e.g. one vehicle's row of a kinematics matrix):
+token j takes the g features x_(jg) .. x_(jg+g-1), e_j = b_j + sum_i x_i w_i over them
+(a linear embedding of the group; g = 1 is the scalar case above). With ``query="first"``
+no [CLS] token is prepended and token 0 (the ego vehicle) queries all tokens, itself
+included: ego-attention (Leurent & Mercat 2019).
 """
 
 from __future__ import annotations
@@ -140,13 +146,22 @@ class FeatureTokenAttention(nn.Module):
         n_layers: int = 1,
         d_ff: int = 64,
         norm: str = "pre",
+        token_size: int = 1,
+        query: str = "cls",
     ):
         super().__init__()
+        if n_features % token_size:
+            raise ValueError(
+                f"FeatureTokenAttention: {n_features} features do not split into tokens of {token_size}"
+            )
         self.n_features, self.d_model = n_features, d_model
-        # N(0, 1) like nn.Embedding: b_i doubles as the identity of feature i
+        self.token_size, self.n_tokens = int(token_size), n_features // token_size
+        self.has_cls = query == "cls"
+        self.n_prefix = 1 if self.has_cls else 0  # tokens before the input tokens ([CLS])
+        # N(0, 1) like nn.Embedding: b_j doubles as the identity of token j
         self.feature_weight = nn.Parameter(torch.randn(n_features, d_model))
-        self.feature_bias = nn.Parameter(torch.randn(n_features, d_model))
-        self.cls = nn.Parameter(torch.randn(1, 1, d_model))
+        self.feature_bias = nn.Parameter(torch.randn(self.n_tokens, d_model))
+        self.cls = nn.Parameter(torch.randn(1, 1, d_model)) if self.has_cls else None
         self.blocks = nn.ModuleList(
             TransformerBlock(d_model, n_heads, d_k, d_ff, norm) for _ in range(n_layers)
         )
@@ -154,9 +169,22 @@ class FeatureTokenAttention(nn.Module):
         self.last_attention: torch.Tensor | None = None
         self.record_attention = True  # False: cheaper forward, no attention maps (see forward)
 
+    @property
+    def scalar_tokens(self) -> bool:
+        """One token per feature and a [CLS] query (the closed form and fastpath.py)."""
+        return self.token_size == 1 and self.has_cls
+
     def tokens(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, F) -> (B, F + 1, d): e_i = x_i w_i + b_i, CLS prepended."""
-        e = torch.addcmul(self.feature_bias, x.unsqueeze(-1), self.feature_weight)
+        """(B, F) -> (B, F + 1, d): e_i = x_i w_i + b_i, CLS prepended (grouped tokens:
+        (B, n_tokens [+ 1], d), e_j = b_j + sum over the group's features of x_i w_i)."""
+        if self.token_size == 1:
+            e = torch.addcmul(self.feature_bias, x.unsqueeze(-1), self.feature_weight)
+        else:
+            B, g = x.shape[0], self.token_size
+            e = (x.unsqueeze(-1) * self.feature_weight).view(B, self.n_tokens, g, self.d_model).sum(2)
+            e = e + self.feature_bias
+        if not self.has_cls:
+            return e
         return torch.cat([self.cls.expand(x.shape[0], 1, self.d_model), e], dim=1)
 
     def forward(self, x: torch.Tensor, return_attention: bool = False):
@@ -170,7 +198,7 @@ class FeatureTokenAttention(nn.Module):
         use the explicit path (``return_attention=True``).
         """
         full = return_attention or self.record_attention
-        if not full and len(self.blocks) == 1 and not self.blocks[0].pre_ln:
+        if not full and len(self.blocks) == 1 and not self.blocks[0].pre_ln and self.scalar_tokens:
             self.last_attention = None
             return self._single_block_cls(x)
         h = self.tokens(x)
@@ -312,7 +340,8 @@ def build_network(
         encoder = encoder or (net.encoder if net.encoder != "auto" else "attention")
     if encoder == "attention":
         enc = FeatureTokenAttention(
-            n_features, net.d_model, net.n_heads, net.d_k, net.n_layers, net.d_ff, net.norm
+            n_features, net.d_model, net.n_heads, net.d_k, net.n_layers, net.d_ff, net.norm,
+            token_size=net.token_size, query=net.query,
         )
         return AttentionQNetwork(enc, QHead(net.d_model, net.fc_hidden, n_actions, net.dropout))
     if encoder == "mlp":
@@ -334,13 +363,15 @@ def build_bc_network(config: LearnerConfig, n_features: int, n_actions: int) -> 
 
 
 # ------------------------------------------------------------------ reading attention maps
-def feature_attention(attn: torch.Tensor, layer: int = -1) -> torch.Tensor:
+def feature_attention(attn: torch.Tensor, layer: int = -1, *, n_prefix: int = 1) -> torch.Tensor:
     """Per-feature attention (B, F): the CLS row of ``layer`` over the feature tokens,
     averaged over heads and renormalised to sum to 1.
 
     ``attn``: (B, layers, heads, T, T) as returned by ``forward(x, return_attention=True)``.
+    ``n_prefix``: tokens before the input tokens (1: [CLS]; 0 with ``query="first"``, where
+    row 0 is the first input token's attention over all input tokens, itself included).
     """
-    cls_row = attn[:, layer, :, 0, 1:].mean(dim=1)  # (B, F)
+    cls_row = attn[:, layer, :, 0, n_prefix:].mean(dim=1)  # (B, F)
     return cls_row / cls_row.sum(dim=-1, keepdim=True)
 
 
@@ -362,8 +393,8 @@ def attention_rollout(attn: torch.Tensor, residual: bool = True) -> torch.Tensor
     return out
 
 
-def feature_rollout(attn: torch.Tensor, residual: bool = True) -> torch.Tensor:
+def feature_rollout(attn: torch.Tensor, residual: bool = True, *, n_prefix: int = 1) -> torch.Tensor:
     """Per-feature rollout attention (B, F): the CLS row of the rollout over the feature
-    tokens, renormalised to sum to 1."""
-    cls_row = attention_rollout(attn, residual)[:, 0, 1:]
+    tokens, renormalised to sum to 1 (``n_prefix`` as in ``feature_attention``)."""
+    cls_row = attention_rollout(attn, residual)[:, 0, n_prefix:]
     return cls_row / cls_row.sum(dim=-1, keepdim=True)

@@ -9,6 +9,11 @@
   ``beta0`` to 1 over ``beta_steps`` calls to ``sample``.
 
 ``UniformReplay`` has the same interface (weights are all 1, priorities are ignored).
+
+Online use (``size=0``): the samplers hold ``n`` slots, of which ``size`` are filled;
+``add(k)`` fills the next k slots as a ring buffer (overwriting the oldest once full) and
+returns their indices, and sampling draws from the filled slots only (N in the PER
+weights is the number filled). The caller keeps the transitions at those indices.
 All randomness comes from one ``np.random.Generator``. ``state_dict()`` holds numpy
 arrays and plain Python scalars/dicts only (safetensors + JSON, never pickle).
 """
@@ -49,6 +54,7 @@ class PrioritizedReplay:
         eps: float = 1e-6,
         capacity: int = 1_000_000,
         rng: np.random.Generator | int | None = None,
+        size: int | None = None,
     ):
         _check_size(n, capacity)
         if beta_steps < 1:
@@ -58,7 +64,14 @@ class PrioritizedReplay:
         self.rng = _make_rng(rng)
         self.max_priority = 1.0
         self.t = 0  # number of sample() calls so far (drives the beta schedule)
-        self.tree = SumTree(self.n, np.full(self.n, self.max_priority))
+        self.size, self.next = _check_filled(size, self.n)
+        self.tree = SumTree(self.n, np.where(np.arange(self.n) < self.size, self.max_priority, 0.0))
+
+    def add(self, k: int = 1) -> np.ndarray:
+        """Fill the next ``k`` slots (ring buffer) at the running max priority; their indices."""
+        idx = _ring_slots(self, k)
+        self.tree.update(idx, np.full(idx.size, self.max_priority))
+        return idx
 
     @property
     def beta(self) -> float:
@@ -67,11 +80,13 @@ class PrioritizedReplay:
 
     def sample(self, batch: int) -> tuple[np.ndarray, np.ndarray]:
         """(idx int64 (batch,), weights float32 (batch,)); advances beta by one step."""
+        if self.size < 1:
+            raise ValueError(ERR_EMPTY)
         total = self.tree.total
         segment = total / batch
         u = (np.arange(batch) + self.rng.random(batch)) * segment  # one draw per segment
         idx = self.tree.find(u)
-        weights = per_importance_weights(self.tree.get(idx), total, self.n, self.beta)
+        weights = per_importance_weights(self.tree.get(idx), total, self.size, self.beta)
         self.t += 1
         return idx, weights
 
@@ -88,7 +103,7 @@ class PrioritizedReplay:
         return self.tree.leaves()
 
     def state_dict(self) -> dict:
-        return {
+        out = {
             "kind": "prioritized",
             "n": self.n,
             "t": self.t,
@@ -96,9 +111,13 @@ class PrioritizedReplay:
             "priorities": self.tree.leaves(),
             "rng": self.rng.bit_generator.state,
         }
+        if self.size != self.n:  # (online, not yet full; offline state dicts keep their keys)
+            out.update(size=self.size, next=self.next)
+        return out
 
     def load_state_dict(self, state: dict) -> None:
         _check_state(state, "prioritized", self.n)
+        self.size, self.next = int(state.get("size", self.n)), int(state.get("next", 0))
         self.t = int(state["t"])
         self.max_priority = float(state["max_priority"])
         self.tree.set_all(np.asarray(state["priorities"], dtype=np.float64))
@@ -109,16 +128,29 @@ class UniformReplay:
     """Uniform sampling with replacement; same interface as ``PrioritizedReplay``."""
 
     def __init__(
-        self, n: int, *, capacity: int = 1_000_000, rng: np.random.Generator | int | None = None, **_ignored
+        self,
+        n: int,
+        *,
+        capacity: int = 1_000_000,
+        rng: np.random.Generator | int | None = None,
+        size: int | None = None,
+        **_ignored,
     ):
         _check_size(n, capacity)
         self.n, self.capacity = int(n), int(capacity)
         self.rng = _make_rng(rng)
         self.t = 0
         self.beta = 1.0
+        self.size, self.next = _check_filled(size, self.n)
+
+    def add(self, k: int = 1) -> np.ndarray:
+        """Fill the next ``k`` slots (ring buffer); their indices."""
+        return _ring_slots(self, k)
 
     def sample(self, batch: int) -> tuple[np.ndarray, np.ndarray]:
-        idx = self.rng.integers(0, self.n, size=batch, dtype=np.int64)
+        if self.size < 1:
+            raise ValueError(ERR_EMPTY)
+        idx = self.rng.integers(0, self.size, size=batch, dtype=np.int64)
         self.t += 1
         return idx, np.ones(batch, dtype=np.float32)
 
@@ -126,10 +158,14 @@ class UniformReplay:
         """No-op: uniform replay ignores priorities."""
 
     def state_dict(self) -> dict:
-        return {"kind": "uniform", "n": self.n, "t": self.t, "rng": self.rng.bit_generator.state}
+        out = {"kind": "uniform", "n": self.n, "t": self.t, "rng": self.rng.bit_generator.state}
+        if self.size != self.n:
+            out.update(size=self.size, next=self.next)
+        return out
 
     def load_state_dict(self, state: dict) -> None:
         _check_state(state, "uniform", self.n)
+        self.size, self.next = int(state.get("size", self.n)), int(state.get("next", 0))
         self.t = int(state["t"])
         self.rng.bit_generator.state = state["rng"]
 
@@ -139,3 +175,21 @@ def _check_state(state: dict, kind: str, n: int) -> None:
         raise ValueError(f"replay state is for a {state.get('kind')!r} replay, not {kind!r}")
     if int(state.get("n", -1)) != n:
         raise ValueError(f"replay state holds {state.get('n')} transitions, this replay has {n}")
+
+
+def _check_filled(size: int | None, n: int) -> tuple[int, int]:
+    """(filled slots, next slot to write): all ``n`` filled unless ``size`` says otherwise."""
+    if size is None:
+        return n, 0
+    if not 0 <= size <= n:
+        raise ValueError(f"replay: size must be in [0, {n}], got {size}")
+    return int(size), int(size) % n
+
+
+def _ring_slots(replay, k: int) -> np.ndarray:
+    if k < 1:
+        raise ValueError(f"replay: add needs k >= 1, got {k}")
+    idx = (replay.next + np.arange(k, dtype=np.int64)) % replay.n
+    replay.next = int((replay.next + k) % replay.n)
+    replay.size = min(replay.size + k, replay.n)
+    return idx

@@ -1,24 +1,18 @@
 import json
-from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
 from pypdf import PdfReader
 
 from cds.cli import cli
+from tests.helpers import train_cli
 
 TRAIN = ["train", "--cohort", "synth_200", "--steps", "200", "--no-reports", "--eval-repeats", "1"]
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    home = tmp_path_factory.mktemp("audit")
-    env = {"CDS_COHORTS": str(home / "cohorts")}
-    r = CliRunner(env=env).invoke(cli, [*TRAIN, "--out", str(home / "runs")])
-    assert r.exit_code == 0, r.output + str(r.exception)
-    last = r.output.strip().splitlines()[-1]
-    assert last.startswith("run: "), r.output
-    return Path(last[len("run: "):]), env
+    return train_cli(tmp_path_factory.mktemp("audit"), TRAIN)
 
 
 def test_audit_json_pdf_and_manifest(run):

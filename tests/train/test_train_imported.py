@@ -55,3 +55,11 @@ def test_train_explain_and_audit_an_imported_cohort(tmp_path):
     assert r.exit_code == 0, r.output + str(r.exception)
     rec = json.loads(r.output)
     assert rec["action_label"] in ["wait", "drug A", "drug B", "both"] and len(rec["q_values"]) == 4
+    # the patient report of a foreign domain: its own features in the timeline, its action ids
+    r = runner.invoke(cli, ["report", "--run", str(run), "--stay", str(stay), "--out", str(tmp_path / "rep"),
+                            "--jobs", "1"])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    from pypdf import PdfReader
+
+    text = " ".join((p.extract_text() or "") for p in PdfReader(str(tmp_path / "rep" / f"stay_{stay}.pdf")).pages)
+    assert f"Stay {stay}" in " ".join(text.split()) and rec["action_label"] in text

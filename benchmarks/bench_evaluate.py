@@ -1,0 +1,180 @@
+"""Evaluation figures: rollout speed of one policy, and the full `cds evaluate` of a synth_8000 run.
+
+    python benchmarks/bench_evaluate.py speed --run RUN [--episodes 20000] [--repeats 3]
+    python benchmarks/bench_evaluate.py full --run RUN [--episodes 20000]
+
+speed: wall time of 20,000 simulator episodes of the run's hybrid policy (the recommendation of
+every patient at every block in one batched call), without and with the oracle's action recorded
+at every block (what DA needs), and of the clinician for comparison; medians over repeats.
+full: `evaluate_run` with its defaults (all baselines, noise 0/5/10/20 %, OPE) on the run, then
+the tables of benchmarks/RESULTS.md from its evaluation.json. Trained baselines are cached in the
+run directory, so a second call only rolls out. RUN: a default `cds train --cohort synth_8000`
+run directory (train one with `cds train --cohort synth_8000 --out /tmp/evalruns`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _results import update_section  # noqa: E402
+
+
+def _load(run: str):
+    from cds.evaluate.evaluate import _load_run_data
+    from cds.runs import read_manifest, resolve_run
+
+    run_dir = resolve_run(run)
+    manifest = read_manifest(run_dir)
+    cohort, prep = _load_run_data(run_dir, manifest)
+    return run_dir, cohort, prep
+
+
+def speed(args) -> None:
+    import numpy as np
+
+    from cds.policy import SimulatorPolicy
+    from cds.simulator.admissions import admissions
+    from cds.simulator.env import rollout
+    from cds.simulator.policies import ClinicianPolicy
+    from cds.train import load_policy
+
+    run_dir, cohort, prep = _load(args.run)
+    hybrid = SimulatorPolicy(load_policy(run_dir)[0])
+    eps = admissions(cohort, prep.split.test).resample(args.episodes, np.random.default_rng(0))
+    cases = {"hybrid": (hybrid, False), "hybrid, with the oracle's action at every block (DA)": (hybrid, True),
+             "clinician": (ClinicianPolicy(), False)}
+    times = {k: [] for k in cases}
+    load = [os.getloadavg()[0]]
+    for _ in range(args.repeats):
+        for name, (pol, orc) in cases.items():
+            t = time.perf_counter()
+            rollout(pol, eps.params, eps.state, eps.demographics, np.random.default_rng(1), with_oracle=orc)
+            times[name].append(time.perf_counter() - t)
+    load.append(os.getloadavg()[0])
+    med = {k: statistics.median(v) for k, v in times.items()}
+    lines = ["| policy | median s | min s | max s | runs | episodes/s |", "|---|---:|---:|---:|---:|---:|"]
+    for k, v in times.items():
+        lines.append(f"| {k} | {med[k]:.2f} | {min(v):.2f} | {max(v):.2f} | {len(v)} | {args.episodes / med[k]:,.0f} |")
+    goal = med["hybrid"] <= 60
+    body = (f"`python benchmarks/bench_evaluate.py speed --run RUN --episodes {args.episodes} --repeats {args.repeats}` "
+            f"— {args.episodes:,} episodes of the synth_8000 run's hybrid policy (shield on) from its "
+            f"{len(prep.split.test)} test patients, vectorised (one batched recommendation per block), "
+            "torch.set_num_threads(1)\n\n"
+            + "\n".join(lines)
+            + f"\n\nTarget: 20,000 episodes of one policy in ≤ 60 s on 2 cores — **{'met' if goal else 'NOT met'}** "
+              f"(median {med['hybrid']:.1f} s). Recording the oracle's action (needed for DA) costs the oracle's "
+              f"planning at every block. Load average (1 min) on this shared 2-core machine: "
+              f"{load[0]:.2f} → {load[1]:.2f}.")
+    print(body)
+    update_section("evaluate-speed", "Evaluation rollout speed", body)
+
+
+def _f(x, d=3):
+    return "—" if x is None else f"{x:.{d}f}"
+
+
+def full(args) -> None:
+    from cds.evaluate.evaluate import EvaluateOptions, evaluate_run
+
+    load0 = os.getloadavg()[0]
+    t = time.perf_counter()
+    res = evaluate_run(args.run, options=EvaluateOptions(episodes=args.episodes))
+    wall = time.perf_counter() - t
+    ev = res.evaluation
+    pol, sc = ev["policies"], ev["scope"]
+    lines = ["| policy | TCR | 95% CI | SS | DA | ER | survival | value | latency mean / P95 ms | MSBE (test) | train s |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, p in pol.items():
+        lat = p["latency_ms"]
+        lat_txt = "—" if lat is None else f"{lat['mean']:.2f} / {lat['p95']:.2f}"
+        train_txt = "—" if p.get("train_s") is None else f"{p['train_s']:.0f}"
+        lines.append(f"| {n} | {p['tcr']:.3f} | {p['ci']['tcr'][0]:.3f}–{p['ci']['tcr'][1]:.3f} | {p['ss']:.3f} | "
+                     f"{_f(p['da'])} | {p['er']:.4f} | {p['survival']:.3f} | {p['value']:.3f} | "
+                     f"{lat_txt} | {_f(p['msbe'], 4)} | {train_txt} |")
+    comp = ev["comparison"]
+    t2 = ["| metric | policy | value | DDQN | Δ | 95% CI | d | p (Holm) |", "|---|---|---:|---:|---:|---|---:|---:|"]
+    for m, block in comp["metrics"].items():
+        for n in ("hybrid", "dqn", "d3rlpy_cql", "clinician"):
+            r = block["rows"].get(n)
+            if r is None:
+                continue
+            p_adj = r["p_adjusted"]
+            t2.append(f"| {m.upper()} | {n} | {pol[n][m]:.3f} | {pol['ddqn'][m]:.3f} | {r['delta']:+.3f} | "
+                      f"[{r['ci'][0]:+.3f}, {r['ci'][1]:+.3f}] | {_f(r['d'], 2)} | "
+                      f"{'< 0.001' if p_adj is not None and p_adj < 0.001 else _f(p_adj)} |")
+    anova = "; ".join(f"{m.upper()} F({b['anova']['df_num']:.0f}, {b['anova']['df_denom']:.0f}) = {b['anova']['F']:.1f}"
+                      for m, b in comp["metrics"].items() if b.get("anova", {}).get("F") is not None)
+    nz = ev["noise"]
+    levels = nz["levels"]
+    nt = ["| policy | " + " | ".join(f"TCR {100 * lv:g}%" for lv in levels) + " | " +
+          " | ".join(f"SS {100 * lv:g}%" for lv in levels) + " | TCR loss at 20% (points / relative) |",
+          "|---|" + "---:|" * (2 * len(levels) + 1)]
+    for n, rows in nz["policies"].items():
+        loss = nz["tcr_loss"][n]
+        nt.append(f"| {n} | " + " | ".join(f"{r['tcr']:.3f}" for r in rows) + " | "
+                  + " | ".join(f"{r['ss']:.3f}" for r in rows)
+                  + f" | {100 * loss['points']:.1f} / {_f(None if loss['relative'] is None else 100 * loss['relative'], 1)}% |")
+    ot = ["| policy | true | WIS | FQE | DR | WIS − true | FQE − true | DR − true |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, e in ev["ope"].items():
+        ot.append(f"| {n} | {e['true']:.3f} | {_f(e.get('wis'))} | {_f(e.get('fqe'))} | {_f(e.get('dr'))} | "
+                  f"{_f(e['error']['wis'])} | {_f(e['error']['fqe'])} | {_f(e['error']['dr'])} |")
+    h, d = pol["hybrid"], pol["ddqn"]
+    d3 = [n for n in pol if n.startswith("d3rlpy_")]
+    lost = [n for n in d3 if pol[n]["tcr"] > h["tcr"]]
+    goals = [
+        ("hybrid TCR ≥ DDQN TCR", h["tcr"] >= d["tcr"], f"{h['tcr']:.3f} vs {d['tcr']:.3f}"),
+        ("hybrid SS > DDQN SS", h["ss"] > d["ss"], f"{h['ss']:.3f} vs {d['ss']:.3f}"),
+        ("hybrid TCR ≥ every d3rlpy baseline", not lost,
+         ", ".join(f"{n} {pol[n]['tcr']:.3f}" for n in d3) + (f"; hybrid below {', '.join(lost)}" if lost else "")),
+    ]
+    hl, dl = nz["tcr_loss"].get("hybrid"), nz["tcr_loss"].get("ddqn")
+    noise_txt = (f"TCR loss at {100 * hl['level']:g}% noise: hybrid {100 * hl['points']:.1f} points "
+                 f"({100 * hl['relative']:.1f}% relative), DDQN {100 * dl['points']:.1f} points "
+                 f"({100 * dl['relative']:.1f}% relative); the paper reports 1.3% vs 2.3%.") if hl and dl else ""
+    body = (f"`python benchmarks/bench_evaluate.py full --run RUN --episodes {args.episodes}` — `evaluate_run` with its "
+            f"defaults on a default `cds train --cohort synth_8000` run ({sc['steps']:,} gradient steps, shield "
+            f"{'on' if sc['shield'] else 'off'}): {sc['episodes']:,} episodes per policy resampled from "
+            f"{sc['test_patients']} test patients, the same episodes and seed for every policy; every baseline "
+            f"trained on the same {sc['train_transitions']:,} transitions with the same step budget. 95% Wilson "
+            f"intervals over episodes (optimistic: episodes of one patient are correlated).\n\n"
+            + "\n".join(lines)
+            + "\n\nLatency: hybrid = recommendation plus explanation; the other models = recommendation only.\n\n"
+            + "Table 2 (Δ against DDQN; Newcombe CI; Cohen's d; z test, Holm-adjusted over all policies):\n\n"
+            + "\n".join(t2) + f"\n\nOne-way ANOVA across the {len(pol)} policies: {anova}.\n\n"
+            + "Observation noise (relative Gaussian on every charted value):\n\n" + "\n".join(nt)
+            + f"\n\n{noise_txt}\n\n" + "Off-policy estimates of the test split vs the simulator's true value "
+            + f"(discounted return, γ = {sc['gamma']}):\n\n" + "\n".join(ot) + "\n\n"
+            + "\n".join(f"- {g}: **{'met' if ok else 'NOT met'}** ({txt})" for g, ok, txt in goals)
+            + f"\n\nWall time of the evaluation: {wall:.0f} s (stages: "
+            + ", ".join(f"{k} {v:.0f} s" for k, v in ev["timings"].items())
+            + f"); load average (1 min) at the start {load0:.2f} on this shared 2-core machine. "
+              f"Run: `{sc['run_path']}`.")
+    print(body)
+    if args.save:
+        Path(args.save).write_text(json.dumps({"body": body}, indent=1))
+    update_section("evaluate-full", "`cds evaluate` of a synth_8000 run", body)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["speed", "full"])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--episodes", type=int, default=20_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--save", default=None, help="also write the section's text to this JSON file")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)  # as evaluate_run does: one thread is the fastest on the shared 2-core machine
+    speed(args) if args.what == "speed" else full(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""The vehicle domain on highway-fast-v0: training time, TCR/SS/ER/return/speed against the
+peers, robustness to sensor noise and explanation latency. Owns the ``vehicle`` section of
+benchmarks/RESULTS.md.
+
+    python benchmarks/bench_vehicle.py --train                # train hybrid + the SB3 peer (+ --baselines)
+    python benchmarks/bench_vehicle.py --runs R1 R2 ...       # evaluate existing vehicle runs
+
+Trained runs go to --out (default /tmp/cds-vehicle-bench). The peers run in this script on
+the same evaluation episodes (seeds 100000 + k) as the hybrid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _results import update_section  # noqa: E402
+
+from cds.vehicle.config import vehicle_preset  # noqa: E402
+from cds.vehicle.env import make_env  # noqa: E402
+from cds.vehicle.evaluate import compare  # noqa: E402
+
+
+def env_speed(steps: int = 200, seed: int = 0) -> float:
+    """Environment steps/s of highway-fast-v0 (random actions, resets included)."""
+    env = make_env(vehicle_preset())
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    t = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(int(rng.integers(5)))
+        if term or trunc:
+            env.reset()
+    dt = time.perf_counter() - t
+    env.close()
+    return steps / dt
+
+
+def explanation_latency(run: str, n: int = 500) -> dict:
+    """Per-state latency of recommendation + explanation (one state per call), on states
+    visited in evaluation episodes."""
+    from cds.vehicle.evaluate import episode_seed
+    from cds.vehicle.explain import VehicleExplainer
+
+    ex = VehicleExplainer.from_run(run)
+    env = make_env(vehicle_preset())
+    states = []
+    k = 0
+    while len(states) < n:
+        obs, _ = env.reset(seed=episode_seed(k))
+        done = False
+        while not done and len(states) < n:
+            states.append(obs)
+            a = ex.explain(obs[None])[0].action
+            obs, _, term, trunc, _ = env.step(a)
+            done = term or trunc
+        k += 1
+    env.close()
+    lat, cpu = [], []
+    for s in states:
+        t, c = time.perf_counter(), time.process_time()
+        ex.explain(s[None])
+        cpu.append((time.process_time() - c) * 1e3)
+        lat.append((time.perf_counter() - t) * 1e3)
+    lat, cpu = np.asarray(lat), np.asarray(cpu)
+    return {"n": n, "p50_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)),
+            "cpu_p50_ms": float(np.median(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95))}
+
+
+def _run_info(run: str) -> dict:
+    m = json.loads((Path(run) / "manifest.json").read_text())
+    metrics = json.loads((Path(run) / "metrics.json").read_text())
+    return {"name": "sb3_dqn" if m.get("trainer") == "stable-baselines3" else m["config"]["vehicle"]["learner"]["algo"],
+            "steps": metrics["train"].get("env_steps"), "wall_s": metrics["train"].get("wall_s"),
+            "run": run}
+
+
+def _ci(ci) -> str:
+    return f"{ci[0]:.3f}–{ci[1]:.3f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", nargs="*", default=[])
+    ap.add_argument("--train", action="store_true")
+    ap.add_argument("--baselines", action="store_true", help="also train our ddqn and dqn")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--out", default="/tmp/cds-vehicle-bench")
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--noise", default="0,0.05,0.1,0.2")
+    ap.add_argument("--noise-episodes", type=int, default=None)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--note", default="", help="a line on the conditions (e.g. how loaded the machine was)")
+    args = ap.parse_args()
+
+    speed = env_speed()
+    runs = list(args.runs)
+    if args.train:
+        from cds.vehicle.policies import train_sb3_run
+        from cds.vehicle.train import train_run
+
+        runs.append(str(train_run(algo="hybrid", steps=args.steps, out=args.out)))
+        if args.baselines:
+            for algo in ("ddqn", "dqn"):
+                runs.append(str(train_run(algo=algo, steps=args.steps, out=args.out)))
+        runs.append(str(train_sb3_run(steps=args.steps, out=args.out)))
+    infos = [_run_info(r) for r in runs]
+    levels = [float(x) for x in args.noise.split(",")]
+    t = time.perf_counter()
+    res = compare(runs, episodes=args.episodes, noise_levels=levels, noise_episodes=args.noise_episodes,
+                  workers=args.workers, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    eval_s = time.perf_counter() - t
+    hybrid = next((i["run"] for i in infos if i["name"] == "hybrid"), None)
+    lat = explanation_latency(hybrid) if hybrid else None
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "bench_vehicle.json").write_text(json.dumps({"compare": res, "latency": lat, "runs": infos,
+                                                                  "env_steps_per_s": speed}, indent=1))
+
+    cmd = "python benchmarks/bench_vehicle.py " + " ".join(sys.argv[1:])
+    lines = [f"`{cmd}`", ""]
+    if args.note:
+        lines += [args.note, ""]
+    lines += [f"highway-fast-v0 ran at **{speed:.1f} environment steps/s** in this process (random actions, "
+              "resets included; the 2 cores were shared with other jobs, so every time below is inflated by them).", ""]
+    lines += ["| run | env steps | training wall time |", "|---|---:|---:|"]
+    for i in infos:
+        lines.append(f"| {i['name']} | {i['steps']:,} | {i['wall_s'] / 60:.1f} min |")
+    lines += ["", f"Evaluation: {res['episodes']} episodes per policy (seeds 100000 + k, the same for every policy); "
+              f"SS counts steps with THW ≥ {res['thresholds']['thw_s']:g} s and TTC ≥ {res['thresholds']['ttc_s']:g} s; "
+              f"95% CIs Wilson (rates) and t (means). Evaluation took {eval_s / 60:.1f} min.", "",
+              "| policy | TCR | 95% CI | SS | ER (per action) | return | 95% CI | speed m/s | latency P50 / P95 ms | TCR counts vs sb3_dqn |",
+              "|---|---:|---|---:|---:|---:|---|---:|---:|---|"]
+    for name, m in res["policies"].items():
+        counts = {None: "—", True: "yes", False: "no (return or speed below the peer)"}[m["tcr_counts"]]
+        lines.append(f"| {name} | {m['tcr']:.3f} | {_ci(m['ci']['tcr'])} | {m['ss']:.3f} | {m['er']:.4f} | "
+                     f"{m['return']:.2f} | {_ci(m['ci']['return'])} | {m['speed']:.2f} | "
+                     f"{m['latency_ms']['p50']:.2f} / {m['latency_ms']['p95']:.2f} | {counts} |")
+    if len(res["noise"]) > 1:
+        lv = list(res["noise"])
+        lines += ["", f"Sensor noise (relative, multiplicative on x, y, vx, vy; {res['noise_episodes']} episodes per "
+                  "level > 0): TCR / mean return", "", "| policy | " + " | ".join(f"noise {x}" for x in lv) + " |",
+                  "|---|" + "---:|" * len(lv)]
+        for name in res["noise"]["0"]:
+            cells = [f"{res['noise'][x][name]['tcr']:.3f} / {res['noise'][x][name]['return']:.2f}" for x in lv]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if lat:
+        lines += ["", f"Recommendation + explanation (rule, ego attention, LRP) of one state per call, {lat['n']} "
+                  f"states from evaluation episodes: wall time P50 {lat['p50_ms']:.2f} ms, **P95 {lat['p95_ms']:.2f} ms** "
+                  f"(target ≤ 5 ms: **{'met' if lat['p95_ms'] <= 5 else 'not met'}**); CPU time of the same calls "
+                  f"P50 {lat['cpu_p50_ms']:.2f} ms, P95 {lat['cpu_p95_ms']:.2f} ms (the gap to the wall time is the "
+                  "process waiting for a core on the shared machine)."]
+    h = res["policies"].get("hybrid")
+    p = res["policies"].get("sb3_dqn")
+    if h and p:
+        met = h["tcr"] >= 0.9 and h["return"] >= p["return"] and h["speed"] >= p["speed"]
+        lines += ["", f"Target TCR ≥ 0.90 with return and speed ≥ SB3 DQN's at the same budget: "
+                  f"**{'met' if met else 'not met'}** (hybrid TCR {h['tcr']:.3f}, return {h['return']:.2f} vs "
+                  f"{p['return']:.2f}, speed {h['speed']:.2f} vs {p['speed']:.2f} m/s)."]
+    update_section("vehicle", "Vehicle domain: highway-fast-v0", "\n".join(lines))
+    print(json.dumps({"latency": lat, "policies": {k: {x: v[x] for x in ("tcr", "ss", "er", "return", "speed")}
+                                                   for k, v in res["policies"].items()}}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,246 @@
+"""The evaluation PDF: the evaluation dict -> template context -> ``evaluation.html`` -> PDF."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from ..reports import figure_data_uri, new_figure, render_pdf
+
+TEMPLATE = "evaluation.html"
+METRIC_LABELS = {"tcr": "TCR", "ss": "SS", "da": "DA", "er": "ER"}
+COLORS = {"hybrid": "#1f5fa8", "ddqn": "#c2571a", "dqn": "#d69a2d", "clinician": "#555555", "random": "#aaaaaa",
+          "oracle": "#1b6e20"}
+
+
+def _num(x: Any, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return f"{x:.{digits}f}"
+
+
+def _ci(ci: Any, digits: int = 3) -> str:
+    if not ci or ci[0] is None or ci[1] is None:
+        return "—"
+    return f"[{_num(ci[0], digits)}, {_num(ci[1], digits)}]"
+
+
+def _p(p: Any) -> str:
+    if p is None:
+        return "—"
+    return "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def _color(name: str, i: int) -> str:
+    return COLORS.get(name, ["#6a3d9a", "#b15928", "#33a02c", "#e31a1c", "#1f78b4", "#ff7f00"][i % 6])
+
+
+def _err(values, cis):
+    lo = [max(0.0, v - c[0]) if v is not None and c and c[0] is not None else 0.0 for v, c in zip(values, cis)]
+    hi = [max(0.0, c[1] - v) if v is not None and c and c[1] is not None else 0.0 for v, c in zip(values, cis)]
+    return [lo, hi]
+
+
+def tcr_figure(ev: dict) -> str:
+    names = list(ev["policies"])
+    pol = ev["policies"]
+    fig = new_figure(7.0, 2.8)
+    ax = fig.subplots()
+    v = [pol[n]["tcr"] for n in names]
+    ax.bar(range(len(names)), v, color=[_color(n, i) for i, n in enumerate(names)],
+           yerr=_err(v, [pol[n]["ci"]["tcr"] for n in names]), capsize=2, error_kw={"elinewidth": 0.8})
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=30, ha="right", fontsize=7)
+    ax.set_ylabel("TCR (discharged alive)", fontsize=7)
+    ax.tick_params(axis="y", labelsize=7)
+    ax.set_ylim(0, min(1.0, max(v) * 1.15 + 0.02))
+    return figure_data_uri(fig, fmt="png", dpi=150)
+
+
+def noise_figure(ev: dict) -> str | None:
+    noise = ev["noise"]
+    if not noise.get("policies"):
+        return None
+    fig = new_figure(7.0, 2.8)
+    ax1, ax2 = fig.subplots(1, 2)
+    for i, (name, rows) in enumerate(noise["policies"].items()):
+        x = [100 * r["level"] for r in rows]
+        kw = {"color": _color(name, i), "marker": "o", "ms": 3, "lw": 1.6 if name == "hybrid" else 0.9, "label": name}
+        ax1.errorbar(x, [r["tcr"] for r in rows], yerr=_err([r["tcr"] for r in rows], [r["tcr_ci"] for r in rows]),
+                     capsize=1.5, **kw)
+        ax2.plot(x, [r["ss"] for r in rows], **kw)
+    for ax, lab in ((ax1, "TCR"), (ax2, "SS (safe actions)")):
+        ax.set_xlabel("observation noise (%)", fontsize=7)
+        ax.set_ylabel(lab, fontsize=7)
+        ax.tick_params(labelsize=7)
+    ax2.legend(fontsize=5.5, frameon=False, loc="best", ncol=2)
+    return figure_data_uri(fig, fmt="png", dpi=150)
+
+
+def ope_figure(ev: dict) -> str | None:
+    ope = ev.get("ope") or {}
+    rows = [(n, e) for n, e in ope.items() if isinstance(e, dict) and e.get("true") is not None]
+    if not rows:
+        return None
+    fig = new_figure(7.0, 3.0)
+    ax = fig.subplots()
+    marks = {"wis": ("o", "WIS"), "fqe": ("s", "FQE"), "dr": ("^", "DR")}
+    allv = []
+    for k, (m, lab) in marks.items():
+        xs, ys, cis = [], [], []
+        for n, e in rows:
+            if e.get(k) is None:
+                continue
+            xs.append(e["true"])
+            ys.append(e[k])
+            cis.append(e.get(f"{k}_ci"))
+        if xs:
+            ax.errorbar(xs, ys, yerr=_err(ys, cis), fmt=m, ms=4, capsize=1.5, lw=0.8, label=lab)
+            allv += xs + ys
+    for n, e in rows:
+        ax.annotate(n, (e["true"], e.get("dr") if e.get("dr") is not None else e["true"]), fontsize=5.5,
+                    xytext=(3, 3), textcoords="offset points")
+    if allv:
+        lo, hi = min(allv), max(allv)
+        pad = 0.05 * (hi - lo + 1e-9)
+        ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], color="#999", lw=0.8, ls="--", label="estimate = truth")
+    ax.set_xlabel("true value (simulator rollouts, discounted return)", fontsize=7)
+    ax.set_ylabel("off-policy estimate", fontsize=7)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6, frameon=False)
+    return figure_data_uri(fig, fmt="png", dpi=150)
+
+
+def sensitivity_figures(ev: dict) -> list[dict]:
+    sweep = ev.get("sensitivity")
+    if not sweep:
+        return []
+    out = []
+    for param, rows in sweep["parameters"].items():
+        labels = [str(r["value"]) for r in rows]
+        fig = new_figure(7.0, 2.2)
+        axes = fig.subplots(1, 3)
+        for ax, metric, lab in ((axes[0], "tcr", "TCR"), (axes[1], "fidelity", "rule fidelity"),
+                                (axes[2], "latency_ms_p95", "latency P95 (ms)")):
+            vals = [r.get(metric) for r in rows]
+            xs = [i for i, v in enumerate(vals) if v is not None]
+            ys = [vals[i] for i in xs]
+            if metric == "tcr":
+                ax.errorbar(xs, ys, yerr=_err(ys, [rows[i].get("tcr_ci") for i in xs]), marker="o", ms=3, capsize=1.5)
+            else:
+                ax.plot(xs, ys, marker="o", ms=3)
+            ax.set_xticks(range(len(labels)))
+            ax.set_xticklabels(labels, fontsize=6, rotation=30, ha="right")
+            ax.set_title(lab, fontsize=7)
+            ax.tick_params(axis="y", labelsize=6)
+        fig.suptitle(param, fontsize=7)
+        out.append({"param": param, "uri": figure_data_uri(fig, fmt="png", dpi=150), "rows": rows})
+    return out
+
+
+def policy_rows(ev: dict) -> list[dict]:
+    rows = []
+    for n, p in ev["policies"].items():
+        lat = p.get("latency_ms")
+        rows.append({"name": n, "kind": p.get("kind", ""), "tcr": _num(p["tcr"]), "tcr_ci": _ci(p["ci"]["tcr"]),
+                     "ss": _num(p["ss"]), "da": _num(p["da"]), "er": _num(p["er"], 4),
+                     "survival": _num(p["survival"]), "value": _num(p["value"]),
+                     "lat_mean": _num(lat["mean"], 2) if lat else "—", "lat_p95": _num(lat["p95"], 2) if lat else "—",
+                     "msbe": _num(p["msbe"], 4), "train": p.get("train_s"), "cached": p.get("cached")})
+    return rows
+
+
+def table2_rows(ev: dict) -> list[dict]:
+    comp = ev.get("comparison") or {}
+    ref = comp.get("reference")
+    if not ref:
+        return []
+    out = []
+    for metric, block in comp.get("metrics", {}).items():
+        for n, r in block["rows"].items():
+            out.append({"metric": METRIC_LABELS.get(metric, metric), "policy": n,
+                        "value": _num(ev["policies"][n].get(metric), 4 if metric == "er" else 3),
+                        "reference": _num(ev["policies"][ref].get(metric), 4 if metric == "er" else 3),
+                        "delta": _num(r["delta"], 4 if metric == "er" else 3),
+                        "ci": _ci(r["ci"], 4 if metric == "er" else 3), "d": _num(r["d"], 2), "p": _p(r["p"]),
+                        "p_adj": _p(r["p_adjusted"]), "significant": "yes" if r["significant"] else "no"})
+    return out
+
+
+def anova_rows(ev: dict) -> list[dict]:
+    comp = ev.get("comparison") or {}
+    out = []
+    for metric, block in comp.get("metrics", {}).items():
+        a = block.get("anova", {})
+        if a.get("F") is None:
+            out.append({"metric": METRIC_LABELS.get(metric, metric), "text": a.get("reason", "—")})
+        else:
+            out.append({"metric": METRIC_LABELS.get(metric, metric),
+                        "text": f"F({a['df_num']:.0f}, {a['df_denom']:.0f}) = {a['F']:.2f}, p {_p(a['p'])}"})
+    return out
+
+
+def ope_rows(ev: dict) -> list[dict]:
+    out = []
+    for n, e in (ev.get("ope") or {}).items():
+        if not isinstance(e, dict):
+            continue
+        out.append({"policy": n, "true": _num(e.get("true")),
+                    **{k: _num(e.get(k)) for k in ("wis", "fqe", "dr")},
+                    **{f"{k}_ci": _ci(e.get(f"{k}_ci")) for k in ("wis", "fqe", "dr")},
+                    **{f"{k}_err": _num((e.get("error") or {}).get(k)) for k in ("wis", "fqe", "dr")},
+                    "ess": _num(e.get("ess"), 1)})
+    return out
+
+
+def noise_rows(ev: dict) -> tuple[list[str], list[dict]]:
+    noise = ev["noise"]
+    levels = [f"{100 * lv:g}%" for lv in noise.get("levels", [])]
+    rows = []
+    for n, rs in noise.get("policies", {}).items():
+        loss = noise["tcr_loss"].get(n, {})
+        rows.append({"policy": n, "tcr": [_num(r["tcr"]) for r in rs], "ss": [_num(r["ss"]) for r in rs],
+                     "loss_points": _num(100 * loss["points"], 1) if loss.get("points") is not None else "—",
+                     "loss_rel": _num(100 * loss["relative"], 1) if loss.get("relative") is not None else "—",
+                     "loss_p": _p(loss.get("p"))})
+    return levels, rows
+
+
+def evaluation_context(ev: dict) -> dict:
+    scope = ev["scope"]
+    figures = {"tcr": tcr_figure(ev), "noise": noise_figure(ev), "ope": ope_figure(ev)}
+    levels, nrows = noise_rows(ev)
+    pol = ev["policies"]
+    headline = []
+    if "ddqn" in pol:
+        h, d = pol["hybrid"], pol["ddqn"]
+        headline.append(f"Hybrid TCR {h['tcr']:.3f} vs DDQN {d['tcr']:.3f} "
+                        f"({'≥' if h['tcr'] >= d['tcr'] else '<'}); SS {h['ss']:.3f} vs {d['ss']:.3f} "
+                        f"({'higher' if h['ss'] > d['ss'] else 'not higher'}).")
+    d3 = [n for n in pol if n.startswith("d3rlpy_")]
+    if d3:
+        beaten = [n for n in d3 if pol["hybrid"]["tcr"] >= pol[n]["tcr"]]
+        lost = [n for n in d3 if n not in beaten]
+        headline.append(f"Hybrid TCR ≥ {len(beaten)} of {len(d3)} d3rlpy baselines"
+                        + (f"; below {', '.join(lost)}." if lost else "."))
+    return {
+        "title": f"Policy evaluation — run {scope['run_id']}",
+        "report_id": f"cds evaluation · run {scope['run_id']} · cohort {scope['cohort']['name']}",
+        "scope": scope, "headline": headline,
+        "policies": policy_rows(ev), "table2": table2_rows(ev), "anova": anova_rows(ev),
+        "reference": (ev.get("comparison") or {}).get("reference"),
+        "comparison_reason": (ev.get("comparison") or {}).get("reason"),
+        "noise_levels": levels, "noise_rows": nrows, "noise_note": ev["noise"].get("note", ""),
+        "ope": ope_rows(ev), "ope_given": bool(ev.get("ope")),
+        "sensitivity": sensitivity_figures(ev), "sweep": ev.get("sensitivity"),
+        "figures": figures,
+        "latency_notes": sorted({p["latency_ms"]["measures"] for p in pol.values() if p.get("latency_ms")}),
+        "timings": ev.get("timings", {}),
+    }
+
+
+def write_evaluation_pdf(evaluation: dict, out_path: str | os.PathLike, *, timeout_s: float = 120) -> Path:
+    """Render the evaluation PDF atomically at ``out_path``."""
+    return render_pdf(TEMPLATE, evaluation_context(evaluation), out_path, timeout_s=timeout_s)

@@ -1,0 +1,294 @@
+"""Evaluation in the vehicle domain: rollouts, the metrics of docs/vehicle.md and their CIs.
+
+Evaluation episode k starts from ``env.reset(seed=EVAL_SEED_BASE + k)`` (training episodes
+never use these seeds: training resets with the run's seed once and then lets the
+environment's generator run on). Sensor noise at level s multiplies each observed x, y,
+vx, vy of a present vehicle by (1 + s N(0, 1)), drawn from ``default_rng([seed_k,
+round(1e4 s)])``: the same noise for every policy in episode k.
+
+Per episode we record the return (the environment's reward summed), the length, whether
+it crashed and whether it reached the time limit, the ego speed at each step (m/s), the
+time headway and time to collision to the vehicle ahead in the ego lane (true state), and
+the wall time of the recommendation plus its explanation at each step.
+
+Metrics (docs/vehicle.md): TCR = episodes that reach the time limit without a collision /
+episodes; SS = safe steps / steps (THW >= 1 s and TTC >= 3 s, crashed steps unsafe); ER =
+collisions / actions; return = mean episode return; speed = mean ego speed over all steps;
+latency_ms = median and P95 per step. 95 % CIs: Wilson for TCR, SS and ER, Student t for
+the mean return and speed. TCR is only claimed against a peer when the policy's mean
+return and speed are both at least the peer's (``tcr_counts``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .config import VehicleConfig
+from .env import SafetyThresholds, add_sensor_noise, make_env, safety_measures
+
+EVAL_SEED_BASE = 100_000
+PEER = "sb3_dqn"
+ERR_NOISE = "--noise {value!r}: expected comma-separated levels in [0, 1], e.g. 0,0.05,0.1,0.2"
+ERR_EPISODES = "--episodes must be >= 1, got {value}"
+
+
+def episode_seed(k: int) -> int:
+    return EVAL_SEED_BASE + int(k)
+
+
+def noise_rng(k: int, level: float) -> np.random.Generator:
+    return np.random.default_rng([episode_seed(k), int(round(1e4 * level))])
+
+
+@dataclass
+class EpisodeRecord:
+    episode: int
+    ret: float
+    length: int
+    crashed: bool
+    time_limit: bool  # reached the time limit (truncated) without a collision
+    speeds: list[float] = field(default_factory=list)  # m/s per step
+    thw: list[float] = field(default_factory=list)  # s per step (inf: nothing ahead)
+    ttc: list[float] = field(default_factory=list)  # s per step (inf: not closing in)
+    crashed_steps: list[bool] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def rollout(policy, config: VehicleConfig, k: int, *, noise: float = 0.0, env=None, explainer=None,
+            on_step=None) -> EpisodeRecord:
+    """Run evaluation episode ``k`` with ``policy``. With ``explainer`` (learned policies)
+    the action is the explanation's recommendation (argmax Q of the same weights, one
+    forward pass for both) and the latency covers both; ``on_step(t, kin, action, env)``
+    is called before each step (the explanation CLI uses it)."""
+    own = env is None
+    env = env or make_env(config)
+    try:
+        kin, _ = env.reset(seed=episode_seed(k))
+        policy.reset(env, np.random.default_rng([episode_seed(k), 7]))
+        if getattr(policy, "uses_true_state", False):
+            kin = env.unwrapped.observation_type.observe()
+        nrng = noise_rng(k, noise)
+        rec = EpisodeRecord(k, 0.0, 0, False, False)
+        while True:
+            seen = add_sensor_noise(kin, noise, nrng) if noise > 0 else kin
+            t0 = time.perf_counter()
+            if explainer is not None:  # the recommendation and its explanation from one forward pass
+                a = explainer.explain(seen[None])[0].action
+            else:
+                a = policy.act(seen, env)
+            rec.latency_ms.append((time.perf_counter() - t0) * 1e3)
+            if on_step is not None:
+                on_step(rec.length, seen, a, env)
+            kin, r, terminated, truncated, info = env.step(a)
+            rec.actions.append(int(a))
+            rec.ret += float(r)
+            rec.length += 1
+            crashed = bool(env.unwrapped.vehicle.crashed)
+            _, thw, ttc = safety_measures(env)
+            rec.speeds.append(float(info["speed"]))
+            rec.thw.append(thw)
+            rec.ttc.append(ttc)
+            rec.crashed_steps.append(crashed)
+            if terminated or truncated:
+                rec.crashed = crashed
+                rec.time_limit = bool(truncated and not crashed)
+                return rec
+    finally:
+        if own:
+            env.close()
+
+
+# ----------------------------------------------------------------------------- metrics
+def wilson(k: int, n: int, alpha: float = 0.05) -> list[float]:
+    from statsmodels.stats.proportion import proportion_confint
+
+    if n == 0:
+        return [math.nan, math.nan]
+    lo, hi = proportion_confint(k, n, alpha=alpha, method="wilson")
+    return [float(lo), float(hi)]
+
+
+def t_interval(x, alpha: float = 0.05) -> list[float]:
+    from scipy import stats
+
+    x = np.asarray(x, dtype=np.float64)
+    if x.size < 2:
+        return [math.nan, math.nan]
+    m, se = float(x.mean()), float(x.std(ddof=1) / math.sqrt(x.size))
+    if se == 0:
+        return [m, m]
+    h = float(stats.t.ppf(1 - alpha / 2, x.size - 1)) * se
+    return [m - h, m + h]
+
+
+def safe_steps(rec: EpisodeRecord, th: SafetyThresholds) -> np.ndarray:
+    thw, ttc = np.asarray(rec.thw, dtype=np.float64), np.asarray(rec.ttc, dtype=np.float64)
+    crashed = np.asarray(rec.crashed_steps, dtype=bool)
+    return (thw >= th.thw_s) & (ttc >= th.ttc_s) & ~crashed
+
+
+def metrics(records: list[EpisodeRecord], thresholds: SafetyThresholds = SafetyThresholds()) -> dict:
+    """The metrics of docs/vehicle.md with their 95 % CIs (see the module docstring)."""
+    n_ep = len(records)
+    completed = sum(r.time_limit for r in records)
+    steps = sum(r.length for r in records)
+    safe = int(sum(int(safe_steps(r, thresholds).sum()) for r in records))
+    collisions = sum(r.crashed for r in records)
+    returns = [r.ret for r in records]
+    speeds = [s for r in records for s in r.speeds]
+    lat = np.asarray([x for r in records for x in r.latency_ms], dtype=np.float64)
+    return {
+        "tcr": completed / n_ep if n_ep else math.nan,
+        "ss": safe / steps if steps else math.nan,
+        "er": collisions / steps if steps else math.nan,
+        "latency_ms": {"p50": float(np.median(lat)) if lat.size else math.nan,
+                       "p95": float(np.percentile(lat, 95)) if lat.size else math.nan},
+        "return": float(np.mean(returns)) if returns else math.nan,
+        "speed": float(np.mean(speeds)) if speeds else math.nan,
+        "ci": {"tcr": wilson(completed, n_ep), "ss": wilson(safe, steps), "er": wilson(collisions, steps),
+               "return": t_interval(returns), "speed": t_interval(speeds)},
+        "n_episodes": n_ep,
+        "n_steps": steps,
+        "collisions": collisions,
+    }
+
+
+def parse_noise(text: str) -> list[float]:
+    from ..errors import CdsInputError
+
+    try:
+        levels = [float(x) for x in str(text).split(",") if x.strip() != ""]
+    except ValueError:
+        raise CdsInputError(ERR_NOISE.format(value=text)) from None
+    if not levels or any(not 0 <= v <= 1 for v in levels):
+        raise CdsInputError(ERR_NOISE.format(value=text))
+    return sorted(set(levels))
+
+
+# ----------------------------------------------------------------------------- many policies
+def _make_policy(spec: tuple):
+    from .policies import IDMPolicy, RandomPolicy, load_run_policy
+
+    kind = spec[0]
+    if kind == "random":
+        return RandomPolicy(), None
+    if kind == "idm":
+        return IDMPolicy(), None
+    policy = load_run_policy(spec[1])
+    explainer = None
+    if spec[2]:
+        from .explain import VehicleExplainer
+
+        explainer = VehicleExplainer.from_run(spec[1])
+    return policy, explainer
+
+
+_WORKER_CACHE: dict = {}
+
+
+def _episodes_job(job: tuple) -> list[dict]:
+    spec, config_dict, ks, noise = job
+    if spec not in _WORKER_CACHE:  # one policy per process at a time
+        _WORKER_CACHE.clear()
+        _WORKER_CACHE[spec] = _make_policy(spec)
+    policy, explainer = _WORKER_CACHE[spec]
+    config = VehicleConfig.from_dict(config_dict)
+    env = make_env(config)
+    try:
+        return [rollout(policy, config, k, noise=noise, env=env, explainer=explainer).to_dict() for k in ks]
+    finally:
+        env.close()
+
+
+def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: float = 0.0, workers: int = 1,
+                 start: int = 0) -> list[EpisodeRecord]:
+    """Episodes ``start .. start + episodes - 1`` of the policy ``spec`` (``("random",)``,
+    ``("idm",)`` or ``("run", path, explain)``), in ``workers`` processes."""
+    import torch
+
+    ks = list(range(start, start + episodes))
+    cdict = config.to_dict()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        if workers <= 1:
+            out = _episodes_job((spec, cdict, ks, noise))
+        else:
+            import multiprocessing as mp
+
+            chunks = [ks[i::workers] for i in range(workers) if ks[i::workers]]
+            with mp.get_context("spawn").Pool(len(chunks)) as pool:
+                parts = pool.map(_episodes_job, [(spec, cdict, c, noise) for c in chunks])
+            out = sorted((d for p in parts for d in p), key=lambda d: d["episode"])
+    finally:
+        torch.set_num_threads(threads)
+    return [EpisodeRecord(**d) for d in out]
+
+
+def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0.2), noise_episodes: int | None = None,
+            baselines: tuple[str, ...] = ("random", "idm"), workers: int = 1,
+            thresholds: SafetyThresholds = SafetyThresholds(), progress=None) -> dict:
+    """Evaluate the runs (their greedy policies, recommendation + explanation timed) and the
+    baselines on the same episodes; noise levels > 0 for the observation-based policies.
+    Returns the ``--json`` document: {"policies": {name: metrics}, "noise": {level: {name:
+    metrics}}, ...}."""
+    from .policies import check_vehicle_run, run_name
+
+    config = None
+    specs: dict[str, tuple] = {}
+    for run in runs:
+        run_dir, manifest = check_vehicle_run(run)
+        name = run_name(manifest)
+        if name in specs:
+            name = f"{name}:{run_dir.name}"
+        specs[name] = ("run", str(run_dir), True)
+        if config is None:
+            config = VehicleConfig.from_dict(manifest["config"]["vehicle"])
+    if config is None:
+        from .config import vehicle_preset
+
+        config = vehicle_preset()
+    for b in baselines:
+        specs[b] = (b,)
+    out: dict = {"policies": {}, "noise": {}, "episodes": episodes, "env_id": config.env_id,
+                 "thresholds": asdict(thresholds), "peer": PEER, "seeds": f"{EVAL_SEED_BASE} + episode"}
+    for name, spec in specs.items():
+        t = time.perf_counter()
+        recs = run_episodes(spec, config, episodes, workers=workers)
+        out["policies"][name] = metrics(recs, thresholds)
+        out["policies"][name]["wall_s"] = time.perf_counter() - t
+        if progress:
+            progress(f"{name}: {episodes} episodes in {time.perf_counter() - t:.0f} s, "
+                     f"TCR {out['policies'][name]['tcr']:.3f}")
+    peer = out["policies"].get(PEER)
+    for name, m in out["policies"].items():
+        m["tcr_counts"] = (None if peer is None or name == PEER else
+                           bool(m["return"] >= peer["return"] and m["speed"] >= peer["speed"]))
+    n_noise = noise_episodes or episodes
+    for level in noise_levels:
+        if level == 0:
+            out["noise"]["0"] = {n: _brief(m) for n, m in out["policies"].items() if specs[n][0] == "run"}
+            continue
+        table = {}
+        for name, spec in specs.items():
+            if spec[0] != "run":
+                continue  # random ignores the observation; the IDM ego reads the true state
+            recs = run_episodes(("run", spec[1], False), config, n_noise, noise=level, workers=workers)
+            table[name] = _brief(metrics(recs, thresholds))
+            if progress:
+                progress(f"{name} at noise {level:g}: TCR {table[name]['tcr']:.3f}")
+        out["noise"][f"{level:g}"] = table
+    out["noise_episodes"] = n_noise
+    return out
+
+
+def _brief(m: dict) -> dict:
+    return {k: m[k] for k in ("tcr", "ss", "er", "return", "speed", "ci", "n_episodes")}

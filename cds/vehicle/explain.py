@@ -1,0 +1,171 @@
+"""Explanations in the vehicle domain, built from the shared explainer parts.
+
+For an observed kinematics matrix the explanation holds (``cds.explain.explanation``'s
+``Explanation``, the same nine keys as a clinical one):
+
+* the recommendation: argmax Q over the 5 meta-actions (no safety shield in this domain);
+* ``rule``: the decision path of the tree distilled from the policy (rules.json), over
+  the named features of ``cds.vehicle.env.rule_features`` (gap ahead, relative speed...);
+* ``attention``: the ego token's attention over the vehicle tokens (ego included),
+  averaged over heads; "value" is each vehicle's distance to the ego (m);
+* ``relevance``: epsilon-LRP of Q(s, a) onto the 25 inputs (``vehicle k.feature``).
+
+``explain_episode(run, k)`` replays evaluation episode k (seed ``EVAL_SEED_BASE + k``)
+with the run's greedy policy and explains every step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CdsInputError
+from ..explain.explanation import (
+    TOP_K,
+    AttentionWeights,
+    Explanation,
+    ExplanationContext,
+    Relevance,
+    RuleMatch,
+    ShieldInfo,
+    top_order,
+)
+from ..explain.lrp import EPSILON, LRPNet
+from ..explain.rules import RuleSet, load_rules
+from ..rl.learner import load_model
+from .config import KINEMATIC_FEATURES, OBSERVATION, VehicleConfig
+from .env import ACTION_LABELS, RULE_FEATURES, input_feature_names, rule_features, vehicle_token_names
+
+ERR_EPISODE = "--episode must be >= 0, got {value}"
+ATTENTION_MEANING = ("where the model looked (the ego vehicle's query over the vehicle tokens, ego included); "
+                     "not proof of cause")
+ERR_STEP = "--step {step}: episode {episode} has steps 0..{last}"
+
+
+class VehicleExplainer:
+    """Explains a vehicle Q-network's recommendations (batched)."""
+
+    def __init__(self, learner, *, rules: RuleSet | None = None, obs_config: dict | None = None,
+                 top_k: int = TOP_K, eps: float = EPSILON):
+        self.learner, self.rules = learner, rules
+        self.obs_config = obs_config or OBSERVATION
+        V = int(self.obs_config["vehicles_count"])
+        self.n_vehicles = V
+        labels = tuple(ACTION_LABELS)
+        self.ctx = ExplanationContext(input_feature_names(V), ("",) * (V * len(KINEMATIC_FEATURES)),
+                                      V * len(KINEMATIC_FEATURES), labels, int(top_k), float(eps))
+        self.token_ctx = ExplanationContext(vehicle_token_names(V), ("m",) * V, V, labels, int(top_k), float(eps))
+        if rules is not None and tuple(rules.feature_names) != RULE_FEATURES:
+            raise ValueError(f"the rules were fitted on {list(rules.feature_names)}, expected {list(RULE_FEATURES)}")
+        self.lrp = LRPNet(learner.online, eps=eps)
+        self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
+
+    @classmethod
+    def from_run(cls, run, *, top_k: int = TOP_K) -> "VehicleExplainer":
+        from .policies import check_vehicle_run
+
+        run_dir, manifest = check_vehicle_run(run)
+        arts = manifest["artifacts"]
+        learner = load_model(run_dir / arts["model"]).learner
+        rules_path = run_dir / arts.get("rules", "rules.json")
+        rules = load_rules(rules_path) if rules_path.is_file() else None
+        obs = manifest["config"]["vehicle"]["env_config"]["observation"]
+        return cls(learner, rules=rules, obs_config=obs, top_k=top_k)
+
+    def distances(self, kin: np.ndarray) -> np.ndarray:
+        """(N, V) distance of each observed vehicle to the ego (m); 0 for the ego and absent rows."""
+        rng = self.obs_config["features_range"]
+        x = kin[..., 1] * (rng["x"][1] - rng["x"][0]) / 2 + (rng["x"][1] + rng["x"][0]) / 2
+        y = kin[..., 2] * (rng["y"][1] - rng["y"][0]) / 2 + (rng["y"][1] + rng["y"][0]) / 2
+        d = np.hypot(x, y)
+        d[..., 0] = 0.0
+        return np.where(kin[..., 0] > 0.5, d, 0.0)
+
+    def explain(self, kin: np.ndarray) -> list[Explanation]:
+        """Explain the greedy recommendation for each kinematics matrix in ``kin`` (N, V, 5)."""
+        t0 = time.perf_counter()
+        kin = np.asarray(kin, dtype=np.float32)
+        if kin.ndim == 2:
+            kin = kin[None]
+        n = len(kin)
+        flat = kin.reshape(n, -1)
+        fwd = self.lrp.forward(flat)
+        q = fwd.q_values
+        actions = q.argmax(axis=1)
+        lrp = self.lrp.relevance(fwd, actions, attention=True)
+        feats = rule_features(kin, self.obs_config)
+        leaves = self.rules.apply(feats).tolist() if self.rules is not None else None
+        dist = self.distances(kin)
+        rel_order = top_order(lrp.relevance, self.ctx.top_k, by_abs=True).tolist()
+        att_order = (top_order(lrp.attention, self.token_ctx.top_k, by_abs=False).tolist()
+                     if lrp.attention is not None else None)
+        out = []
+        for i in range(n):
+            a = int(actions[i])
+            rule = None
+            if leaves is not None:
+                r = self.rules.rule(leaves[i])
+                rule = RuleMatch(r, r.action == a)
+            att = None
+            if att_order is not None:
+                att = AttentionWeights(lrp.attention[i], self.method, dist[i], self.token_ctx, att_order[i])
+            label = self.ctx.label(a)
+            out.append(Explanation(a, label, q[i], rule, att,
+                                   Relevance(lrp.relevance[i], float(lrp.target[i]), flat[i], self.ctx, rel_order[i]),
+                                   ShieldInfo(False, a, label, False, (), ()), None, 0.0, flat[i]))
+        ms = (time.perf_counter() - t0) * 1e3 / max(n, 1)
+        for e in out:
+            e.latency_ms = ms
+        return out
+
+
+@dataclass
+class StepExplanation:
+    step: int
+    features: dict  # the rule features at this step (physical units)
+    explanation: Explanation
+
+    def to_dict(self) -> dict:
+        d = {"step": self.step, "features": self.features, **self.explanation.to_dict()}
+        if d["attention"] is not None:
+            d["attention"]["meaning"] = ATTENTION_MEANING
+        return d
+
+    def text(self) -> str:
+        f = ", ".join(f"{k} {v:.4g}" for k, v in self.features.items())
+        return f"step {self.step} ({f})\n" + self.explanation.text()
+
+
+def explain_episode(run, *, episode: int, step: int | None = None, noise: float = 0.0) -> dict:
+    """Replay evaluation episode ``episode`` with the run's greedy policy and explain each
+    step (or only ``step``). Returns {"episode", "seed", "outcome": {...}, "steps": [StepExplanation]}."""
+    from .evaluate import episode_seed, rollout
+    from .policies import load_run_policy
+
+    if episode < 0:
+        raise CdsInputError(ERR_EPISODE.format(value=episode))
+    explainer = VehicleExplainer.from_run(run)
+    policy = load_run_policy(run)
+    from .policies import check_vehicle_run
+
+    _, manifest = check_vehicle_run(run)
+    config = VehicleConfig.from_dict(manifest["config"]["vehicle"])
+    steps: list[StepExplanation] = []
+
+    def on_step(t, kin, a, env):
+        e = explainer.explain(kin[None])[0]
+        feats = rule_features(kin, explainer.obs_config)
+        steps.append(StepExplanation(t, dict(zip(RULE_FEATURES, feats.tolist())), e))
+
+    rec = rollout(policy, config, episode, noise=noise, explainer=explainer, on_step=on_step)  # as evaluated
+    if step is not None:
+        if not 0 <= step < len(steps):
+            raise CdsInputError(ERR_STEP.format(step=step, episode=episode, last=len(steps) - 1))
+        steps = [steps[step]]
+    return {"episode": episode, "seed": episode_seed(episode), "run": str(Path(policy.run_dir)),
+            "outcome": {"return": rec.ret, "length": rec.length, "crashed": rec.crashed,
+                        "time_limit": rec.time_limit, "mean_speed": float(np.mean(rec.speeds))},
+            "record": rec, "steps": steps}

@@ -1,0 +1,67 @@
+"""The per-episode PDF of a vehicle run, through the shared report code
+(``cds.reports.render_pdf`` with ``vehicle_episode.html``, which extends ``_base.html``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..reports import figure_data_uri, new_figure, render_pdf
+from ..reports.render import safe_filename
+from .env import ACTION_LABELS
+
+TEMPLATE = "vehicle_episode.html"
+NOTES = (
+    "The action is the greedy action of the run's Q-network over highway-env's five meta-actions.",
+    "Rule: the decision path of a CART tree distilled from the policy's own actions, over named features "
+    "(gaps in m, speeds in m/s). When the tree's leaf disagrees with the network the row says so.",
+    "Attention: how much the ego vehicle's query attended to each observed vehicle (heads averaged; "
+    "distance to the ego in m). It shows where the model looked, not a proof of cause.",
+    "Relevance: epsilon-LRP of Q(s, a) onto the 25 normalised inputs (vehicle.feature); the biases absorb "
+    "the rest of Q(s, a).",
+)
+
+
+def _figure(record) -> str:
+    fig = new_figure(6.5, 2.6)
+    ax = fig.add_subplot()
+    t = np.arange(record.length)
+    ax.plot(t, record.speeds, label="ego speed (m/s)")
+    thw = np.minimum(np.asarray(record.thw, dtype=float), 10.0)
+    ax.plot(t, thw, label="time headway (s, capped at 10)")
+    for i, a in enumerate(record.actions):
+        ax.annotate(ACTION_LABELS[a][:5], (i, 0), fontsize=5, rotation=90, va="bottom", ha="center")
+    ax.set_xlabel("step (1 s)")
+    ax.legend(fontsize=6, loc="upper right")
+    return figure_data_uri(fig)
+
+
+def episode_report(run, *, episode: int, out: str | Path | None = None) -> Path:
+    """Explain evaluation episode ``episode`` of ``run`` and render its PDF; returns the path
+    (default: <run>/reports/vehicle-episode-<k>.pdf)."""
+    from .explain import explain_episode
+
+    res = explain_episode(run, episode=episode)
+    rec = res["record"]
+    run_dir = Path(res["run"])
+    target = Path(out) if out else run_dir / "reports" / safe_filename(f"vehicle-episode-{episode}.pdf")
+    o = res["outcome"]
+    summary = [["run", run_dir.name], ["episode (seed)", f"{episode} ({res['seed']})"],
+               ["outcome", "collision" if o["crashed"] else ("time limit reached" if o["time_limit"] else "ended")],
+               ["steps", str(o["length"])], ["return", f"{o['return']:.3f}"],
+               ["mean speed", f"{o['mean_speed']:.2f} m/s"]]
+    steps = []
+    for s in res["steps"]:
+        e = s.explanation
+        att = ", ".join(f"{t['feature']} {100 * t['weight']:.0f}%" for t in e.attention.top()[:3]) if e.attention else "—"
+        rel = ", ".join(f"{t['feature']} {t['relevance']:+.3f}" for t in e.relevance.top()[:3])
+        steps.append({"step": s.step, "action": e.action_label, "q": float(e.q_values[e.action]),
+                      "rule": e.rule.rule.text if e.rule else "—", "agrees": e.rule.agrees if e.rule else True,
+                      "attention": att, "relevance": rel})
+    ctx = {"title": f"Vehicle episode {episode}: recommendations explained", "report_id": f"{run_dir.name} / episode {episode}",
+           "summary": summary, "figure": _figure(rec),
+           "caption": "Ego speed and time headway to the vehicle ahead (true state) per step; the actions along the axis.",
+           "steps": steps, "notes": list(NOTES)}
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return render_pdf(TEMPLATE, ctx, target)

@@ -1,0 +1,399 @@
+"""Training in the vehicle domain: online (epsilon-greedy, PER, soft targets) with the
+shared ``cds.rl.learner.Learner``, or offline on logged transitions with ``train_offline``.
+
+The online loop, top to bottom, once per environment step t:
+
+    eps_t = eps_start + min(1, t / (eps_fraction * steps)) (eps_end - eps_start)
+    a_t   = uniform random action with probability eps_t, else argmax_a Q(s_t, a)
+    store (s_t, a_t, r_t, s_t+1, terminal = crashed) in the replay (ring buffer; PER
+           priority = running max for the new transition)
+    after ``learning_starts`` steps, every ``train_every`` steps: sample a batch,
+           ``Learner.update`` (double target for hybrid/ddqn, PER weights for hybrid,
+           soft target update tau), new priorities |delta| + eps
+
+An episode ends on a crash (terminal: no bootstrap) or at the time limit (truncated: the
+next state is bootstrapped). The run directory has the clinical layout: config.json,
+model.safetensors, history.json, metrics.json, rules.json, reports/ and manifest.json
+(written last), and ``run: <path>`` is the last stdout line of ``cds vehicle train``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import CdsInputError
+from ..io import atomic_path, write_json
+from ..rl.learner import Learner, save_model, train_offline
+from ..rl.replay import PrioritizedReplay, UniformReplay
+from ..rl.transitions import Transitions
+from ..runs import code_version, unique_run_dir, write_manifest
+from .config import VehicleConfig, vehicle_preset
+from .env import (
+    ACTION_LABELS,
+    RULE_FEATURES,
+    RULE_UNITS,
+    drive_ego_by_idm,
+    input_feature_names,
+    make_env,
+    rule_features,
+)
+
+DATA_FORMAT = "cds-vehicle-transitions"
+ERR_DATA = "{path}: not a cds vehicle transitions file ({reason})"
+ERR_DATA_ENV = "{path}: the transitions were logged with observation {got}, this config observes {want}"
+ERR_BEHAVIOUR = "--behaviour {value!r}: expected `idm`, `random` or a vehicle run directory"
+RULE_STATES = 5_000  # states (the latest in the replay) the rule tree is distilled on
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+@dataclass
+class Episode:
+    ret: float
+    length: int
+    crashed: bool
+
+
+# ----------------------------------------------------------------------------- online
+def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int = 1_000):
+    """Train ``config.learner`` online for ``config.steps`` environment steps.
+
+    Returns (learner, history, info): history has one record per ``log_every`` steps
+    (step, episodes, mean return and crash share of the episodes finished in the window,
+    epsilon, mean loss, env steps/s); info holds the replay's states (for the rules) and
+    the totals.
+    """
+    import torch
+
+    lc = config.learner
+    n_features, n_actions = config.n_features, len(ACTION_LABELS)
+    learner = Learner(lc, n_features, n_actions)
+    cap = min(lc.replay_capacity, config.steps)
+    sampler = PrioritizedReplay if lc.prioritized else UniformReplay
+    replay = sampler(max(cap, 1), **_replay_kwargs(lc), size=0, rng=np.random.default_rng(lc.seed))
+    obs_buf = np.zeros((cap, n_features), dtype=np.float32)
+    next_buf = np.zeros_like(obs_buf)
+    act_buf = np.zeros(cap, dtype=np.int64)
+    rew_buf = np.zeros(cap, dtype=np.float32)
+    term_buf = np.zeros(cap, dtype=np.float32)
+    rng = np.random.default_rng(config.seed)
+    env = make_env(config)
+    obs, _ = env.reset(seed=config.seed)
+    obs = obs.reshape(-1)
+    episodes: list[Episode] = []
+    ep_ret, ep_len = 0.0, 0
+    history: list[dict] = []
+    losses: list[float] = []
+    t0 = t_win = time.perf_counter()
+    ep_win = 0
+    grad_steps = 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for t in range(config.steps):
+            eps = config.epsilon(t)
+            if rng.random() < eps:
+                a = int(rng.integers(n_actions))
+            else:
+                a = int(learner.greedy(obs[None])[0])
+            nxt, r, terminated, truncated, _ = env.step(a)
+            nxt = nxt.reshape(-1)
+            i = int(replay.add(1)[0])
+            obs_buf[i], next_buf[i], act_buf[i], rew_buf[i] = obs, nxt, a, r
+            term_buf[i] = float(terminated)
+            ep_ret += float(r)
+            ep_len += 1
+            if terminated or truncated:
+                episodes.append(Episode(ep_ret, ep_len, bool(terminated)))
+                ep_ret, ep_len = 0.0, 0
+                obs, _ = env.reset()
+                obs = obs.reshape(-1)
+            else:
+                obs = nxt
+            if t >= config.learning_starts and (t - config.learning_starts) % config.train_every == 0:
+                idx, w = replay.sample(lc.batch_size)
+                out = learner.update(obs_buf[idx], act_buf[idx], rew_buf[idx], next_buf[idx], term_buf[idx], w)
+                replay.update_priorities(idx, out["td_abs"])
+                losses.append(out["loss"])
+                grad_steps += 1
+                if grad_steps % lc.steps_per_epoch == 0:
+                    learner.scheduler.step()
+            if (t + 1) % log_every == 0 or t + 1 == config.steps:
+                now = time.perf_counter()
+                win = episodes[ep_win:]
+                rec = {
+                    "step": t + 1,
+                    "episodes": len(episodes),
+                    "mean_return": float(np.mean([e.ret for e in win])) if win else None,
+                    "crash_share": float(np.mean([e.crashed for e in win])) if win else None,
+                    "epsilon": eps,
+                    "loss": float(np.mean(losses)) if losses else None,
+                    "gradient_steps": grad_steps,
+                    "steps_per_s": log_every / max(now - t_win, 1e-9) if (t + 1) % log_every == 0 else None,
+                    "elapsed_s": now - t0,
+                }
+                history.append(rec)
+                losses, t_win, ep_win = [], now, len(episodes)
+                if progress:
+                    log(f"step {t + 1}/{config.steps}  episodes {len(episodes)}  "
+                        f"return {_fmt(rec['mean_return'])}  crashes {_fmt(rec['crash_share'])}  "
+                        f"eps {eps:.3f}  loss {_fmt(rec['loss'])}  {_fmt(rec['steps_per_s'])} steps/s")
+    finally:
+        torch.set_num_threads(threads)
+        env.close()
+    filled = replay.size
+    info = {
+        "states": obs_buf[:filled],
+        "env_steps": config.steps,
+        "gradient_steps": grad_steps,
+        "episodes": len(episodes),
+        "crashes": int(sum(e.crashed for e in episodes)),
+        "wall_s": time.perf_counter() - t0,
+    }
+    return learner, history, info
+
+
+def _replay_kwargs(lc) -> dict:
+    return dict(alpha=lc.per_alpha, beta0=lc.per_beta0, beta_steps=lc.max_steps, eps=lc.per_eps,
+                capacity=lc.replay_capacity) if lc.prioritized else dict(capacity=lc.replay_capacity)
+
+
+def _fmt(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3g}"
+
+
+# ----------------------------------------------------------------------------- behaviour / offline data
+def idm_action(env) -> int:
+    """The discrete meta-action nearest to what highway-env's IDM + MOBIL model would do in
+    the ego's place: a lane change if MOBIL picks another lane, else FASTER / SLOWER when
+    the IDM acceleration exceeds +-0.5 m/s^2 (and the speed can still change), else IDLE."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    u = env.unwrapped
+    ego = u.vehicle
+    idm = IDMVehicle.create_from(ego)
+    idm.target_speed = float(u.config["reward_speed_range"][1])
+    idm.change_lane_policy()
+    if idm.target_lane_index != ego.lane_index:
+        return 0 if idm.target_lane_index[2] < ego.lane_index[2] else 2
+    front, rear = u.road.neighbour_vehicles(ego, ego.lane_index)
+    acc = idm.acceleration(ego_vehicle=idm, front_vehicle=front, rear_vehicle=rear)
+    top = len(ego.target_speeds) - 1
+    if acc > 0.5 and ego.speed_index < top:
+        return 3
+    if acc < -0.5 and ego.speed_index > 0:
+        return 4
+    return 1
+
+
+def collect(config: VehicleConfig, *, steps: int, behaviour: str = "idm", epsilon: float = 0.1,
+            seed: int = 0, progress: bool = True) -> Transitions:
+    """Log ``steps`` transitions with an epsilon-greedy behaviour policy: ``idm``
+    (``idm_action``), ``random`` or a vehicle run directory (its greedy policy).
+    ``behaviour_prob`` holds the probability of the logged action under the behaviour."""
+    greedy = None
+    if behaviour not in ("idm", "random"):
+        run = Path(behaviour)
+        if not (run / "manifest.json").is_file():
+            raise CdsInputError(ERR_BEHAVIOUR.format(value=behaviour))
+        from .policies import load_run_policy
+
+        greedy = load_run_policy(run)
+    n_actions = len(ACTION_LABELS)
+    rng = np.random.default_rng(seed)
+    env = make_env(config)
+    F = config.n_features
+    obs_l, act_l, rew_l, next_l, term_l, to_l, prob_l, ep_l, st_l = ([] for _ in range(9))
+    obs, _ = env.reset(seed=seed)
+    obs = obs.reshape(-1)
+    ep, k = 0, 0
+    t0 = time.perf_counter()
+    try:
+        for t in range(steps):
+            if behaviour == "random":
+                base = int(rng.integers(n_actions))
+                eps = 1.0
+            else:
+                base = idm_action(env) if greedy is None else int(greedy.act(obs.reshape(-1, 5), env))
+                eps = epsilon
+            a = int(rng.integers(n_actions)) if rng.random() < eps else base
+            prob = eps / n_actions + (1 - eps) * (a == base)
+            nxt, r, terminated, truncated, _ = env.step(a)
+            nxt = nxt.reshape(-1)
+            obs_l.append(obs)
+            act_l.append(a)
+            rew_l.append(r)
+            next_l.append(nxt)
+            term_l.append(float(terminated))
+            to_l.append(bool(truncated and not terminated))
+            prob_l.append(prob)
+            ep_l.append(ep)
+            st_l.append(k)
+            k += 1
+            if terminated or truncated:
+                obs, _ = env.reset()
+                obs = obs.reshape(-1)
+                ep, k = ep + 1, 0
+            else:
+                obs = nxt
+            if progress and (t + 1) % 1000 == 0:
+                log(f"collected {t + 1}/{steps} transitions ({ep} episodes, "
+                    f"{(t + 1) / (time.perf_counter() - t0):.1f} steps/s)")
+    finally:
+        env.close()
+    return Transitions(
+        obs=np.asarray(obs_l, dtype=np.float32).reshape(-1, F),
+        action=np.asarray(act_l, dtype=np.int64),
+        reward=np.asarray(rew_l, dtype=np.float32),
+        next_obs=np.asarray(next_l, dtype=np.float32).reshape(-1, F),
+        terminal=np.asarray(term_l, dtype=np.float32),
+        timeout=np.asarray(to_l, dtype=bool),
+        behaviour_prob=np.asarray(prob_l, dtype=np.float32),
+        stay_id=np.asarray(ep_l, dtype=np.int64),
+        step=np.asarray(st_l, dtype=np.int64),
+    )
+
+
+_FIELDS = ("obs", "action", "reward", "next_obs", "terminal", "timeout", "behaviour_prob", "stay_id", "step")
+
+
+def save_transitions(path: str | Path, tr: Transitions, meta: dict) -> Path:
+    """Transitions as safetensors (numpy arrays; ``timeout`` as uint8), ``meta`` as JSON."""
+    from safetensors.numpy import save_file
+
+    path = Path(path)
+    arrays = {f: np.ascontiguousarray(getattr(tr, f)) for f in _FIELDS}
+    arrays["timeout"] = arrays["timeout"].astype(np.uint8)
+    with atomic_path(path) as tmp:
+        save_file(arrays, str(tmp), metadata={"format": DATA_FORMAT, "meta": json.dumps(meta)})
+    return path
+
+
+def load_transitions(path: str | Path) -> tuple[Transitions, dict]:
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CdsInputError(ERR_DATA.format(path=path, reason="no such file"))
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            md = f.metadata() or {}
+            arrays = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    except Exception as exc:  # safetensors raises its own error types for a bad header
+        raise CdsInputError(ERR_DATA.format(path=path, reason=" ".join(str(exc).split()))) from None
+    if md.get("format") != DATA_FORMAT or set(arrays) != set(_FIELDS):
+        raise CdsInputError(ERR_DATA.format(path=path, reason="wrong format or arrays"))
+    arrays["timeout"] = arrays["timeout"].astype(bool)
+    return Transitions(**arrays), json.loads(md.get("meta", "{}"))
+
+
+# ----------------------------------------------------------------------------- the run
+def distill_rules(learner, states: np.ndarray, *, seed: int = 0):
+    """The CART tree fitted to the policy's greedy actions on ``states`` (rule features)."""
+    from ..explain.rules import fidelity, fit_rules
+
+    states = states[-RULE_STATES:]
+    actions = learner.greedy(states)
+    X = rule_features(states.reshape(len(states), -1, 5))
+    rules = fit_rules(X, actions, feature_names=RULE_FEATURES, units=RULE_UNITS, action_labels=ACTION_LABELS,
+                      seed=seed)
+    fid = fidelity(rules.predict(X), actions)
+    return rules, {"fidelity_train_states": float(fid["overall"]), "n_states": int(len(states)),
+                   "n_leaves": int(rules.n_leaves)}
+
+
+def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | None = None, seed: int = 42,
+              env_id: str = "highway-fast-v0", out: str | Path = "runs", offline: str | Path | None = None,
+              offline_steps: int | None = None, progress: bool = True) -> Path:
+    """Train and write a run directory; returns its path (manifest.json written last)."""
+    t0 = time.perf_counter()
+    config = vehicle_preset(preset, algo=algo, seed=seed, steps=steps, env_id=env_id)
+    data_meta = None
+    if offline is not None:
+        tr, data_meta = load_transitions(offline)
+        want = config.env_config["observation"]
+        if data_meta.get("observation") != want:
+            raise CdsInputError(ERR_DATA_ENV.format(path=offline, got=data_meta.get("observation"), want=want))
+        grad = offline_steps or config.learner.max_steps
+        config = config.replace(learner=config.learner.replace(max_steps=grad, replay_capacity=max(len(tr), 1),
+                                                               early_stop_patience=0))
+    run_dir = unique_run_dir(Path(out), f"{time.strftime('%Y%m%d-%H%M%S')}-{config.env_id}-{algo}")
+    run_dir.mkdir(parents=True)
+    env_for_cfg = make_env(config, fast=False)
+    full_env_config = json.loads(json.dumps(env_for_cfg.unwrapped.config, default=str))
+    env_for_cfg.close()
+    cfg_doc = {"vehicle": config.to_dict(), "env_config_resolved": full_env_config,
+               "mode": "offline" if offline is not None else "online"}
+    write_json(run_dir / "config.json", cfg_doc)
+    timings = {}
+    t = time.perf_counter()
+    if offline is None:
+        log(f"training {algo} online on {config.env_id} for {config.steps} environment steps")
+        learner, history, info = train_online(config, progress=progress)
+        states = info.pop("states")
+        train_metrics = {k: v for k, v in info.items()}
+    else:
+        import torch
+
+        log(f"training {algo} offline on {len(tr)} logged transitions ({config.learner.max_steps} gradient steps)")
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            learner, history = train_offline(tr, config.learner, n_actions=len(ACTION_LABELS))
+        finally:
+            torch.set_num_threads(threads)
+        states = tr.obs
+        train_metrics = {"transitions": len(tr), "gradient_steps": int(history[-1]["step"]) if history else 0,
+                         "data": str(offline), "data_meta": data_meta}
+    timings["train_s"] = time.perf_counter() - t
+    train_metrics["wall_s"] = timings["train_s"]
+    names = list(input_feature_names(config.env_config["observation"]["vehicles_count"]))
+    save_model(run_dir, learner, {"domain": "vehicle", "env_id": config.env_id, "features": names,
+                                  "action_labels": list(ACTION_LABELS)})
+    write_json(run_dir / "history.json", history)
+    t = time.perf_counter()
+    rules, rule_metrics = distill_rules(learner, states, seed=seed)
+    rules.save(run_dir / "rules.json", run_dir / "rules.txt")
+    timings["rules_s"] = time.perf_counter() - t
+    metrics = {"train": train_metrics, "rules": rule_metrics}
+    write_json(run_dir / "metrics.json", metrics)
+    (run_dir / "reports").mkdir(exist_ok=True)
+    timings["total_s"] = time.perf_counter() - t0
+    manifest = {
+        "run_id": run_dir.name,
+        "domain": "vehicle",
+        "env": {"id": config.env_id, "config": full_env_config},
+        "seed": seed,
+        "config": {"vehicle": config.to_dict(), "preset": preset, "mode": cfg_doc["mode"]},
+        "code_version": code_version(),
+        "timings": {k: round(v, 3) for k, v in timings.items()},
+        "artifacts": {"config": "config.json", "model": "model.safetensors", "history": "history.json",
+                      "metrics": "metrics.json", "rules": "rules.json", "rules_text": "rules.txt",
+                      "reports_dir": "reports"},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    write_manifest(run_dir, manifest)
+    return run_dir
+
+
+def collect_to_file(*, out: str | Path, steps: int, behaviour: str = "idm", epsilon: float = 0.1, seed: int = 0,
+                    env_id: str = "highway-fast-v0", progress: bool = True) -> Path:
+    config = vehicle_preset("default", env_id=env_id, seed=seed)
+    tr = collect(config, steps=steps, behaviour=behaviour, epsilon=epsilon, seed=seed, progress=progress)
+    meta = {"env_id": env_id, "observation": config.env_config["observation"], "behaviour": behaviour,
+            "epsilon": epsilon, "seed": seed, "steps": steps, "episodes": int(tr.stay_id.max() + 1) if len(tr) else 0,
+            "code_version": code_version()}
+    return save_transitions(out, tr, meta)
+
+
+__all__ = ["collect", "collect_to_file", "distill_rules", "drive_ego_by_idm", "idm_action", "load_transitions",
+           "save_transitions", "train_online", "train_run"]

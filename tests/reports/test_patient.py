@@ -1,0 +1,149 @@
+"""Per-patient explanation reports: the train step, the CLI, the content and the safety of the path."""
+
+import json
+import re
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from pypdf import PdfReader
+
+from cds.cli import cli
+from cds.reports import patient as P
+from cds.reports.render import data_only_fetcher
+from tests.helpers import train_cli
+
+TRAIN = ["train", "--cohort", "synth_120", "--steps", "200", "--eval-repeats", "1"]
+PASSWD_LINE = "root:x:0:0"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A small run trained with the reports on (the default): it renders its test split."""
+    return train_cli(tmp_path_factory.mktemp("patient"), TRAIN)
+
+
+def _text(path) -> str:
+    return " ".join(" ".join(page.extract_text() or "" for page in PdfReader(str(path)).pages).split())
+
+
+def _payloads(run_dir, stays):
+    from cds.cohort.store import load_cohort
+    from cds.explain.explanation import Explainer
+    from cds.runs import read_manifest
+
+    m = read_manifest(run_dir)
+    return list(P.patient_payloads(run_dir, m, load_cohort(m["cohort"]["path"]), Explainer.from_run(run_dir), stays))
+
+
+def test_train_renders_the_test_split(run):
+    run_dir, _ = run
+    m = json.loads((run_dir / "manifest.json").read_text())
+    arts = m["artifacts"]
+    assert arts["patient_reports"] == "reports/patients" and "reports_s" in m["timings"]
+    index = json.loads((run_dir / arts["patient_reports_index"]).read_text())
+    test = json.loads((run_dir / "split.json").read_text())["test"]
+    assert sorted(r["stay_id"] for r in index["reports"]) == sorted(test)
+    pdfs = sorted(p.name for p in (run_dir / "reports" / "patients").glob("*.pdf"))
+    assert pdfs == sorted(f"stay_{s}.pdf" for s in test)
+    assert not list((run_dir / "reports" / "patients").glob(".*"))  # no temporary files left
+
+
+def test_pdf_holds_the_stay_the_recommendation_and_the_rule(run):
+    run_dir, _ = run
+    recs = pd.read_parquet(run_dir / "recommendations.parquet")
+    stay = int(recs["stay_id"].iloc[0])
+    (payload,) = _payloads(run_dir, [stay])
+    text = _text(run_dir / "reports" / "patients" / f"stay_{stay}.pdf")
+    last = payload["steps"][-1]
+    assert f"Stay {stay}" in text and "Model facts" in text and "Synthetic data" in text
+    assert f"Step {last['step']} (latest): {last['label']}." in text
+    flat = "".join(text.split())
+    assert "".join(last["rule"]["text"].split()) in flat  # the rule path, in clinical units
+    for line in ("Intended use", "Not for", "Training data", "Performance", "Fairness", "Caveats"):
+        assert line in text, line
+
+
+def test_reports_show_the_decisions_of_the_recommendations_table(run):
+    run_dir, _ = run
+    recs = pd.read_parquet(run_dir / "recommendations.parquet").sort_values(["stay_id", "step"])
+    stays = sorted(recs["stay_id"].unique().tolist())[:6]
+    got = [(p["stay_id"], s["step"], s["action"], s["clinician_action"], s["overridden"])
+           for p in _payloads(run_dir, stays) for s in p["steps"]]
+    sub = recs[recs["stay_id"].isin(stays)]
+    want = list(zip(sub.stay_id, sub.step, sub.recommended_action, sub.clinician_action, sub.shield_overridden))
+    assert got == [(int(a), int(b), int(c), int(d), bool(e)) for a, b, c, d, e in want]
+
+
+def test_report_cli_selection_and_errors(run, tmp_path):
+    run_dir, env = run
+    test = json.loads((run_dir / "split.json").read_text())["test"]
+    runner = CliRunner(env=env)
+    r = runner.invoke(cli, ["report", "--run", str(run_dir), "--stay", str(test[0]), "--stay", str(test[1]),
+                            "--out", str(tmp_path / "out"), "--jobs", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    assert [Path(p).name for p in out["reports"]] == [f"stay_{test[0]}.pdf", f"stay_{test[1]}.pdf"]
+    assert all(Path(p).is_file() for p in out["reports"])
+    r = runner.invoke(cli, ["report", "--run", str(run_dir), "--stay", "123", "--out", str(tmp_path / "bad")])
+    assert r.exit_code == 2
+    assert r.output.strip() == "error: " + P.ERR_NO_STAY.format(stay=123, cohort="synth_120")
+    assert not (tmp_path / "bad").exists()
+    r = runner.invoke(cli, ["report", "--run", str(run_dir), "--stay", str(test[0]), "--all"])
+    assert r.exit_code == 2 and r.output.strip() == "error: " + P.ERR_SELECT
+    r = runner.invoke(cli, ["report", "--run", str(run_dir), "--split", "holdout"])
+    assert r.exit_code == 2 and "'holdout' is not one of 'train', 'val', 'test'" in r.output
+
+
+def test_detail_steps_worked_example():
+    steps = [{"action": a, "clinician_action": c} for a, c in [(1, 1), (2, 1), (3, 3), (4, 0), (5, 5)]]
+    assert P.detail_steps(steps) == ([1, 3, 4], 0)  # the differing steps 1 and 3, and the latest (4)
+    assert P.detail_steps(steps, limit=2) == ([3, 4], 1)  # the most recent differing step is kept
+    assert P.detail_steps([]) == ([], 0)
+
+
+def test_q_bars_and_short_labels():
+    labels = [f"a{i}" for i in range(6)]
+    s = {"q_values": [0.1, 0.9, 0.5, -1.0, 0.3, 0.2], "action": 2, "clinician_action": 3}
+    names, vals, hl = P.q_bars(s, labels, k=2)
+    assert names == ["a1", "a2 (rec.)", "a3 (clin.)"] and vals == [0.9, 0.5, -1.0] and hl == [1]
+    assert P.short_label("antibiotics level 3, fluid bolus") == "abx 3, bolus"
+    assert P.short_label("no antibiotics, maintenance fluids") == "abx 0, maint."
+
+
+HOSTILE = '<img src="file:///etc/passwd"><link rel="attachment" href="file:///etc/passwd">'
+
+
+def test_hostile_strings_and_ids_stay_inert(run, tmp_path):
+    run_dir, _ = run
+    (payload,) = _payloads(run_dir, [json.loads((run_dir / "split.json").read_text())["test"][0]])
+    payload = json.loads(json.dumps(payload))
+    payload["demographics"]["race"] = HOSTILE
+    payload["cohort"]["name"] = "x" * 50_000
+    payload["stay_id"] = "../../x"
+    for s in payload["steps"]:
+        s["label"] = HOSTILE
+        if s["rule"]:
+            s["rule"]["text"] = HOSTILE + " and " + "y" * 10_000
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    target = P.report_file(out_dir, payload["stay_id"])
+    assert target.parent == out_dir and ".." not in target.name
+    path = Path(P.render_patient((payload, str(target), 60)))
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == [target.name]
+    raw = path.read_bytes()
+    assert PASSWD_LINE.encode() not in raw and not PdfReader(str(path)).attachments
+    text = _text(path)
+    flat = "".join(text.split())
+    assert '<imgsrc="file:///etc/passwd">' in flat  # shown as text, never fetched
+    assert "y" * 2001 not in flat  # long strings are clipped
+
+
+def test_fetcher_serves_only_the_reports_own_figures():
+    f = data_only_fetcher({"timeline.jpg": b"\xff\xd8jpeg"})
+    assert f.fetch("cds-figure:timeline.jpg").read() == b"\xff\xd8jpeg"
+    for url in ("cds-figure:other.jpg", "cds-figure:../timeline.jpg", "file:///etc/passwd"):
+        with pytest.raises(ValueError):
+            f.fetch(url)
+    assert re.search("cds-figure", f.refused[0])

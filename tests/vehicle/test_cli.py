@@ -1,0 +1,71 @@
+import json
+from pathlib import Path
+
+from click.testing import CliRunner
+from pypdf import PdfReader
+
+from cds.cli import cli
+from cds.vehicle.env import ACTION_LABELS
+
+
+def _run(args):
+    res = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    return res
+
+
+def test_vehicle_train_evaluate_explain_report(tmp_path):
+    res = _run(["vehicle", "train", "--steps", "60", "--seed", "1", "--out", str(tmp_path)])
+    last = res.stdout.strip().splitlines()[-1]
+    assert last.startswith("run: ")
+    run = Path(last[5:])
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert {"run_id", "seed", "config", "code_version", "timings", "artifacts"} <= set(manifest)
+    for key in ("model", "config", "metrics", "history", "rules"):
+        assert (run / manifest["artifacts"][key]).is_file()
+    assert manifest["env"]["config"]["observation"]["features"] == ["presence", "x", "y", "vx", "vy"]
+
+    ev = json.loads(_run(["vehicle", "evaluate", "--run", str(run), "--episodes", "1", "--noise", "0",
+                          "--json"]).stdout)
+    assert set(ev["policies"]) == {"hybrid", "random", "idm"}
+    for m in ev["policies"].values():
+        assert {"tcr", "ss", "er", "latency_ms", "return", "speed", "ci"} <= set(m)
+        assert 0 <= m["tcr"] <= 1 and m["n_episodes"] == 1
+    assert set(ev["noise"]) == {"0"}
+
+    ex = json.loads(_run(["vehicle", "explain", "--run", str(run), "--episode", "0", "--json"]).stdout)
+    assert ex["seed"] == 100_000 and len(ex["steps"]) == ex["outcome"]["length"]
+    first = ex["steps"][0]
+    assert first["action_label"] in ACTION_LABELS
+    assert abs(sum(first["attention"]["weights"].values()) - 1) < 1e-5
+    assert set(first["attention"]["weights"]) == {"ego", "vehicle 1", "vehicle 2", "vehicle 3", "vehicle 4"}
+    assert len(first["relevance"]["per_feature"]) == 25 and first["rule"]["action_label"] in ACTION_LABELS
+    one = json.loads(_run(["vehicle", "explain", "--run", str(run), "--episode", "0", "--step", "0",
+                           "--json"]).stdout)
+    strip = lambda d: {k: v for k, v in d.items() if k != "latency_ms"}  # noqa: E731
+    assert [strip(s) for s in one["steps"]] == [strip(first)]  # same replay (seed from K), same explanation
+
+    pdf = Path(_run(["vehicle", "report", "--run", str(run), "--episode", "0"]).stdout.strip()[5:])
+    assert pdf.is_file() and pdf.parent == run / "reports"
+    text = "".join(p.extract_text() for p in PdfReader(pdf).pages)
+    assert first["action_label"] in text and "Vehicle episode 0" in text
+
+
+def test_bad_input_is_one_line_exit_2(tmp_path):
+    res = CliRunner().invoke(cli, ["vehicle", "evaluate", "--run", str(tmp_path), "--episodes", "1"])
+    assert res.exit_code == 2 and res.output.startswith("error: run ") and res.output.count("\n") == 1
+
+
+def test_vehicle_collect_then_offline_train(tmp_path):
+    data = tmp_path / "d.safetensors"
+    res = _run(["vehicle", "collect", "--out", str(data), "--steps", "30", "--behaviour", "random"])
+    assert res.stdout.strip() == f"data: {data}"
+    res = _run(["vehicle", "train", "--offline", str(data), "--steps", "20", "--algo", "ddqn", "--out", str(tmp_path)])
+    run = Path(res.stdout.strip().splitlines()[-1][5:])
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["config"]["mode"] == "offline"
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["train"]["transitions"] == 30 and metrics["train"]["gradient_steps"] == 20
+    bad = CliRunner().invoke(cli, ["vehicle", "train", "--offline", str(tmp_path / "none.safetensors"),
+                                   "--out", str(tmp_path)])
+    assert bad.exit_code == 2 and "not a cds vehicle transitions file (no such file)" in bad.output

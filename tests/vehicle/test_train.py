@@ -1,0 +1,28 @@
+import numpy as np
+
+from cds.vehicle.config import vehicle_preset
+from cds.vehicle.train import collect, train_online
+
+
+def test_online_training_smoke():
+    cfg = vehicle_preset("default", algo="hybrid", steps=150, seed=3)
+    assert cfg.learning_starts == 37  # a quarter of a short budget
+    learner, history, info = train_online(cfg, progress=False, log_every=50)
+    assert info["env_steps"] == 150 and info["gradient_steps"] == 150 - 37
+    assert len(info["states"]) == 150 and info["episodes"] >= 1
+    assert [h["step"] for h in history] == [50, 100, 150]
+    assert history[0]["epsilon"] > history[-1]["epsilon"] == cfg.epsilon(149)
+    assert all(np.isfinite(h["loss"]) for h in history[1:])
+    q = learner.q_values(info["states"][:5])
+    assert q.shape == (5, 5) and np.isfinite(q).all()
+    assert learner._kernel is None and learner.online.encoder.n_tokens == 5
+
+
+def test_collect_logs_consistent_transitions():
+    cfg = vehicle_preset("default", steps=10)
+    tr = collect(cfg, steps=40, behaviour="idm", epsilon=0.2, seed=1, progress=False)
+    assert len(tr) == 40 and tr.obs.shape == (40, 25)
+    ends = np.flatnonzero(tr.terminal.astype(bool) | tr.timeout)
+    inner = np.setdiff1d(np.arange(39), ends)  # within an episode, s' is the next row's s
+    np.testing.assert_array_equal(tr.next_obs[inner], tr.obs[inner + 1])
+    assert ((tr.behaviour_prob >= 0.2 / 5 - 1e-6) & (tr.behaviour_prob <= 1)).all()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,6 +29,7 @@ def main() -> None:
     from cds.sweep import format_table, load_config, run_sweep
 
     cfg = load_config(args.config)
+    load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     path, results = run_sweep(cfg, out=args.out, log=lambda m: print(m, file=sys.stderr, flush=True))
     wall = time.perf_counter() - t0
@@ -44,8 +46,9 @@ figures show the spread between settings at that budget, not the settings' conve
 option is the default preset's (d = 32, d_k = 8 per head: more heads widen the attention, h d_k -> d).
 TCR: share of the test patients' simulator rollouts ending in discharge, Wilson 95% CI over episodes;
 SS: share of safe actions; fidelity: agreement of the distilled tree with the policy on test states;
-latency: P95 of one explanation, ms (docs/metrics.md). Latencies and wall times were measured while other
-jobs loaded the shared machine (load average 8-10 on 2 cores by `uptime`), so they say little about the heads.
+latency: P95 of one explanation, ms (docs/metrics.md). 1-minute load average at the start and the end of the
+sweep: {load0:.1f} and {os.getloadavg()[0]:.1f} on 2 cores; with other jobs running, latencies and wall times
+say little about the settings.
 
 ```
 {table}

@@ -128,7 +128,23 @@ def log(msg: str) -> None:
 
 
 def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: bool = True) -> Path:
-    """Run the whole job; returns the run directory (its manifest.json is written last)."""
+    """Run the whole job; returns the run directory (its manifest.json is written last).
+
+    Torch runs on one thread throughout: batch-64 updates, batched explanations and
+    rollouts of these small networks are fastest that way on CPU (two threads made the
+    explanation step of a small run 8x slower on a busy 2-core machine).
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train(opts, resume=resume, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> Path:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     if resume is not None:
@@ -161,17 +177,10 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     refit = RuleRefitter(cohort, prep, shield=opts.shield)  # Algorithm 1, step 12, every 10 epochs
     reweight, fair_attr = _reweighter(opts, cohort, prep)
     t = time.perf_counter()
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # batch-64 updates of a small network: one thread is the fastest on CPU
-    try:
-        learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
-                                         checkpoint_every=opts.checkpoint_every, resume=resume is not None,
-                                         progress=_Progress(progress), n_actions=cohort.n_actions,
-                                         on_epoch=refit, reweight=reweight)
-    finally:
-        torch.set_num_threads(threads)
+    learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
+                                     checkpoint_every=opts.checkpoint_every, resume=resume is not None,
+                                     progress=_Progress(progress), n_actions=cohort.n_actions,
+                                     on_epoch=refit, reweight=reweight)
     timings["train_s"] = time.perf_counter() - t
     save_model(run_dir, learner, {"cohort": cohort.name, "features": prep.featurizer.names,
                                   "action_labels": cohort.action_labels})

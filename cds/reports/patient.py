@@ -300,7 +300,7 @@ def _fmt(v: float, unit: str = "") -> str:
 def short_label(label: str) -> str:
     """A chart-sized action label ("antibiotics level 3, fluid bolus" -> "abx 3, bolus")."""
     return (label.replace("no antibiotics", "abx 0").replace("antibiotics level ", "abx ")
-            .replace("maintenance fluids", "maint.").replace("fluid bolus", "bolus").replace("no fluids", "no fluids"))
+            .replace("maintenance fluids", "maint.").replace("fluid bolus", "bolus"))
 
 
 def feature_bars(items: list[dict]) -> tuple[list[str], list[float]]:
@@ -329,7 +329,7 @@ def timeline_figure(p: dict, marks: Sequence[int]) -> bytes:
     n_panels = len(p["timeline_vars"]) + len(p["action_panels"])
     rows = math.ceil(n_panels / 2)
     w, ph = 700, 92
-    cv = Canvas(w, rows * ph + 22, scale=1.35)
+    cv = Canvas(w, rows * ph + 22, scale=1.25)
     boxes = [((k % 2) * w / 2 + (6 if k % 2 else 0), (k // 2) * ph, (k % 2 + 1) * w / 2 - (0 if k % 2 else 6),
               (k // 2 + 1) * ph - 4) for k in range(n_panels)]
     k = 0
@@ -355,7 +355,7 @@ def decision_figure(s: dict, labels: Sequence[str]) -> bytes:
     q_names, q_vals, q_hl = q_bars(s, labels)
     n = max(len(s["attention"] or []), len(s["relevance"]), len(q_names), 5)
     h = 19 + 12 * n
-    cv = Canvas(700, h + 2, scale=1.35)
+    cv = Canvas(700, h + 2, scale=1.25)
     if s["attention"]:
         names, vals = feature_bars(s["attention"])
         bar_panel(cv, (0, 0, 228, h), names, vals, title="Attention: where the model looked",
@@ -380,14 +380,20 @@ def patient_context(p: dict) -> tuple[dict, dict[str, bytes]]:
     figures = {"timeline.jpg": timeline_figure(p, [steps[i]["step"] for i in detail])}
     rows = []
     keep = set(detail)
+    last_rule = None  # (text, step) of the previous explained step: a repeated path is referred to, not reprinted
     for i, s in enumerate(steps):
         q = s["q_values"]
-        row = {**s, "is_latest": i == len(steps) - 1, "figure": None, "q_rec": q[s["action"]],
+        latest = i == len(steps) - 1
+        row = {**s, "is_latest": latest, "figure": None, "q_rec": q[s["action"]], "rule_same_as": None,
                "q_clin": q[s["clinician_action"]] if 0 <= s["clinician_action"] < len(q) else None}
         if i in keep:
             name = f"step_{s['step']}.jpg"
             figures[name] = decision_figure(s, labels)
             row["figure"] = FIGURE_SCHEME + name
+            text = s["rule"]["text"] if s["rule"] else None
+            if text is not None and last_rule is not None and text == last_rule[0] and not latest:
+                row["rule_same_as"] = last_rule[1]
+            last_rule = (text, s["step"])
         rows.append(row)
     disagree = [s["step"] for s in steps if s["rule"] is not None and not s["rule"]["agrees"]]
     ood = [s["step"] for s in steps if s["ood"] and s["ood"]["is_ood"]]

@@ -424,13 +424,7 @@ class Explainer:
         out = []
         for i in range(n):
             a = actions[i]
-            rule = None
-            if leaves is not None:
-                r = self.rules.rule(leaves[i])
-                rule = RuleMatch(r, r.action == a)
-            att = None
-            if att_order is not None:
-                att = AttentionWeights(lrp.attention[i], self.method, state[i], ctx, att_order[i])
+            rule, att = rule_and_attention(self.rules, leaves, lrp, i, a, self.method, state[i], ctx, att_order)
             if shield_on:
                 v, u = viol[i], unsafe[i]
                 broken = tuple(RULE_NAMES[j] for j in range(len(v)) if v[j])
@@ -465,6 +459,18 @@ class Explainer:
         for e in out:
             e.latency_ms = ms
         return out
+
+
+def rule_and_attention(rules, leaves, lrp, i: int, action: int, method: str, values, ctx, att_order):
+    """The rule match and attention weights of state ``i`` of a batch (None where absent)."""
+    rule = None
+    if leaves is not None:
+        r = rules.rule(leaves[i])
+        rule = RuleMatch(r, r.action == action)
+    att = None
+    if att_order is not None:
+        att = AttentionWeights(lrp.attention[i], method, values, ctx, att_order[i])
+    return rule, att
 
 
 class _GivenQ:

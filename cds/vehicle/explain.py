@@ -25,12 +25,11 @@ import numpy as np
 from ..errors import CdsInputError
 from ..explain.explanation import (
     TOP_K,
-    AttentionWeights,
     Explanation,
     ExplanationContext,
     Relevance,
-    RuleMatch,
     ShieldInfo,
+    rule_and_attention,
     top_order,
 )
 from ..explain.lrp import EPSILON, LRPNet
@@ -105,13 +104,8 @@ class VehicleExplainer:
         out = []
         for i in range(n):
             a = int(actions[i])
-            rule = None
-            if leaves is not None:
-                r = self.rules.rule(leaves[i])
-                rule = RuleMatch(r, r.action == a)
-            att = None
-            if att_order is not None:
-                att = AttentionWeights(lrp.attention[i], self.method, dist[i], self.token_ctx, att_order[i])
+            rule, att = rule_and_attention(self.rules, leaves, lrp, i, a, self.method, dist[i], self.token_ctx,
+                                           att_order)
             label = self.ctx.label(a)
             out.append(Explanation(a, label, q[i], rule, att,
                                    Relevance(lrp.relevance[i], float(lrp.target[i]), flat[i], self.ctx, rel_order[i]),

@@ -21,6 +21,10 @@ def machine() -> str:
     except ImportError:  # pragma: no cover
         tv = "n/a"
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "cds"],
+                           capture_output=True, text=True).stdout.strip()
+    if commit and dirty:
+        commit += " with uncommitted changes to cds/"
     return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
             f"torch {tv}, commit {commit or 'n/a'}, {time.strftime('%Y-%m-%d')}")
 

@@ -127,19 +127,20 @@ def main() -> None:
     if args.note:
         lines += [args.note, ""]
     lines += [f"highway-fast-v0 ran at **{speed:.1f} environment steps/s** in this process (random actions, "
-              "resets included; the 2 cores were shared with other jobs, so every time below is inflated by them).", ""]
+              "resets included).", ""]
     lines += ["| run | env steps | training wall time |", "|---|---:|---:|"]
     for i in infos:
         lines.append(f"| {i['name']} | {i['steps']:,} | {i['wall_s'] / 60:.1f} min |")
     lines += ["", f"Evaluation: {res['episodes']} episodes per policy (seeds 100000 + k, the same for every policy); "
               f"SS counts steps with THW ≥ {res['thresholds']['thw_s']:g} s and TTC ≥ {res['thresholds']['ttc_s']:g} s; "
               f"95% CIs Wilson (rates) and t (means). Evaluation took {eval_s / 60:.1f} min.", "",
-              "| policy | TCR | 95% CI | SS | ER (per action) | return | 95% CI | speed m/s | latency P50 / P95 ms | TCR counts vs sb3_dqn |",
-              "|---|---:|---|---:|---:|---:|---|---:|---:|---|"]
+              "| policy | TCR | 95% CI | SS | ER (per action) | return | 95% CI | speed m/s | shield overrides | "
+              "latency P50 / P95 ms | TCR counts vs sb3_dqn |",
+              "|---|---:|---|---:|---:|---:|---|---:|---:|---:|---|"]
     for name, m in res["policies"].items():
         counts = {None: "—", True: "yes", False: "no (return or speed below the peer)"}[m["tcr_counts"]]
         lines.append(f"| {name} | {m['tcr']:.3f} | {_ci(m['ci']['tcr'])} | {m['ss']:.3f} | {m['er']:.4f} | "
-                     f"{m['return']:.2f} | {_ci(m['ci']['return'])} | {m['speed']:.2f} | "
+                     f"{m['return']:.2f} | {_ci(m['ci']['return'])} | {m['speed']:.2f} | {m['shield_overrides']:.3f} | "
                      f"{m['latency_ms']['p50']:.2f} / {m['latency_ms']['p95']:.2f} | {counts} |")
     if len(res["noise"]) > 1:
         lv = list(res["noise"])

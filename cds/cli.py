@@ -291,13 +291,16 @@ def vehicle() -> None:
               help="sb3_dqn: the Stable-Baselines3 peer with highway-env's documented settings.")
 @click.option("--offline", "offline", type=click.Path(dir_okay=False), default=None,
               help="Train offline on transitions logged by `cds vehicle collect`.")
+@click.option("--no-shield", is_flag=True, help="Train and recommend without the hybrid's safety shield (cds.vehicle.safety).")
 @click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False))
 @handle_errors
-def vehicle_train(env_id, steps, preset, seed, algo, offline, out) -> None:
+def vehicle_train(env_id, steps, preset, seed, algo, offline, no_shield, out) -> None:
     """Train a driving policy; prints `run: <path>` last."""
     if algo == "sb3_dqn":
         if offline is not None:
             raise click.UsageError("--algo sb3_dqn trains online only")
+        if no_shield:
+            raise click.UsageError("--no-shield: the sb3_dqn peer has no shield")
         from .vehicle.policies import train_sb3_run
 
         path = train_sb3_run(steps=steps, seed=seed, env_id=env_id, out=out)
@@ -305,7 +308,8 @@ def vehicle_train(env_id, steps, preset, seed, algo, offline, out) -> None:
         from .vehicle.train import train_run
 
         path = train_run(preset=preset, algo=algo, steps=None if offline else steps, seed=seed, env_id=env_id,
-                         out=out, offline=offline, offline_steps=steps if offline else None)
+                         out=out, offline=offline, offline_steps=steps if offline else None,
+                         shield=False if no_shield else None)
     click.echo(f"run: {path}")
 
 
@@ -333,21 +337,24 @@ def vehicle_collect(out, steps, behaviour, epsilon, seed, env_id) -> None:
 @click.option("--noise-episodes", type=click.IntRange(min=1), default=None,
               help="Episodes per noise level > 0 (default: --episodes).")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--shield-ablation/--no-shield-ablation", default=True, show_default=True,
+              help="Also evaluate a shielded run without its shield (as NAME_no_shield).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
 @handle_errors
-def vehicle_evaluate(run, peers, episodes, noise, noise_episodes, workers, as_json) -> None:
+def vehicle_evaluate(run, peers, episodes, noise, noise_episodes, workers, shield_ablation, as_json) -> None:
     """TCR, SS, ER, latency, return and speed with 95% CIs, against random and IDM driving."""
     from .vehicle.evaluate import compare, parse_noise
 
     levels = parse_noise(noise)
     res = compare([run, *peers], episodes=episodes, noise_levels=levels, noise_episodes=noise_episodes,
-                  workers=workers, progress=None if as_json else click.echo)
+                  workers=workers, shield_ablation=shield_ablation, progress=None if as_json else click.echo)
     if as_json:
         echo_json(res)
         return
     for name, m in res["policies"].items():
         click.echo(f"{name:>8}: TCR {m['tcr']:.3f} {m['ci']['tcr']}  SS {m['ss']:.3f}  ER {m['er']:.4f}  "
-                   f"return {m['return']:.2f}  speed {m['speed']:.2f} m/s  latency P95 {m['latency_ms']['p95']:.2f} ms")
+                   f"return {m['return']:.2f}  speed {m['speed']:.2f} m/s  latency P95 {m['latency_ms']['p95']:.2f} ms  "
+                   f"shield overrides {m['shield_overrides']:.3f}")
 
 
 @vehicle.command("explain")

@@ -25,7 +25,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -177,14 +177,16 @@ class ShieldInfo:
     overridden: bool
     violations: tuple[str, ...]  # safety rules the greedy action breaks
     masked_actions: tuple[int, ...]  # actions the shield ruled out in this state
+    rule_texts: Mapping[str, str] | None = None  # rule name -> text (default: the clinical rules)
 
     def to_dict(self) -> dict:
+        texts = _RULE_TEXT if self.rule_texts is None else self.rule_texts
         return {
             "enabled": self.enabled,
             "greedy_action": self.greedy_action,
             "greedy_label": self.greedy_label,
             "overridden": self.overridden,
-            "violations": [{"rule": v, "text": _RULE_TEXT.get(v, v)} for v in self.violations],
+            "violations": [{"rule": v, "text": texts.get(v, v)} for v in self.violations],
             "masked_actions": list(self.masked_actions),
         }
 

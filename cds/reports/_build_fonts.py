@@ -2,9 +2,12 @@
 
 weasyprint subsets every font it embeds. Without HarfBuzz's subsetter it uses
 fontTools, which takes ~0.2 s per DejaVu face per PDF (the full fonts carry large
-layout tables). Shipping pre-subset faces (Latin-1, Latin Extended-A, the Greek
-letters and the symbols reports use, no GSUB/GPOS) makes a plain page render in
-~0.05 s. Text outside the subset falls back to the system fonts, so nothing is lost.
+layout tables). Shipping pre-subset faces (Latin-1, the Greek letters and the
+symbols reports use, no GSUB/GPOS) makes a plain page render in ~0.05 s. Text outside
+the subset falls back to the system fonts, so nothing is lost. With full fonts embedded
+(``full_fonts=True``, no per-PDF subsetting) each PDF lists the widths of every glyph of
+a face, so fewer glyphs make every PDF cheaper to write: Latin Extended-A (128 glyphs)
+is left to the fallback for that reason.
 
 Run once when the character set changes::
 
@@ -30,7 +33,7 @@ FACES = (  # (css family, weight, file name)
 )
 CODEPOINTS = sorted(
     set(range(0x20, 0x7F))  # ASCII
-    | set(range(0xA0, 0x180))  # Latin-1 supplement, Latin Extended-A
+    | set(range(0xA0, 0x100))  # Latin-1 supplement
     | set(range(0x391, 0x3CA))  # Greek letters
     | set(range(0x2010, 0x2028))  # dashes, quotes, bullet, ellipsis
     | {0x2030, 0x2039, 0x203A, 0x20AC, 0x2122, 0x2190, 0x2191, 0x2192, 0x2193, 0x2194, 0x2212, 0x2219,

@@ -380,7 +380,7 @@ def patient_context(p: dict) -> tuple[dict, dict[str, bytes]]:
     figures = {"timeline.jpg": timeline_figure(p, [steps[i]["step"] for i in detail])}
     rows = []
     keep = set(detail)
-    last_rule = None  # (text, step) of the previous explained step: a repeated path is referred to, not reprinted
+    first_step = {}  # rule text -> the first explained step with it: a repeated path is referred to, not reprinted
     for i, s in enumerate(steps):
         q = s["q_values"]
         latest = i == len(steps) - 1
@@ -391,9 +391,10 @@ def patient_context(p: dict) -> tuple[dict, dict[str, bytes]]:
             figures[name] = decision_figure(s, labels)
             row["figure"] = FIGURE_SCHEME + name
             text = s["rule"]["text"] if s["rule"] else None
-            if text is not None and last_rule is not None and text == last_rule[0] and not latest:
-                row["rule_same_as"] = last_rule[1]
-            last_rule = (text, s["step"])
+            if text is not None and text in first_step and not latest:
+                row["rule_same_as"] = first_step[text]
+            elif text is not None:
+                first_step.setdefault(text, s["step"])
         rows.append(row)
     disagree = [s["step"] for s in steps if s["rule"] is not None and not s["rule"]["agrees"]]
     ood = [s["step"] for s in steps if s["ood"] and s["ood"]["is_ood"]]

@@ -8,15 +8,18 @@ learner (``cds.rl.config.LearnerConfig``, shared with the clinical domain).
 Presets
 -------
 ``default``: 12 000 environment steps, sized for <= 20 minutes of training on one CPU core:
-a 300-step run took 23.9 s here (12.6 steps/s with a gradient step each), i.e. about
-16 minutes for the budget; on the shared machine, with the load average at 5-14 on its
-2 cores, the benchmark's run took 48.9 minutes (benchmarks/RESULTS.md). gamma = 0.8, lr 5e-4,
+the hybrid's run took 8.4 minutes here (about 24 steps/s with a gradient step each;
+``time cds vehicle train``, benchmarks/RESULTS.md). gamma = 0.8, lr 5e-4,
 batch 32, 200 warm-up steps and a 15 000-transition replay follow highway-env's documented
 DQN settings; the target net is soft-updated with tau = 0.02 (the documented hard copy
 every 50 steps, as a rate). epsilon anneals linearly from 1.0 to 0.01 (the paper's range)
 over the first 50 % of the steps. The hybrid's encoder is ego-attention over vehicle
-tokens (d = 64, 2 heads of 32, one post-LN block), ddqn/dqn an MLP (256, 256) like the
+tokens (d = 64, 2 heads of 32, two post-LN blocks), ddqn/dqn an MLP (256, 256) like the
 SB3 peer's.
+
+The hybrid drives with its safety shield (``shield``; thresholds in ``shield_settings``,
+``cds.vehicle.safety.ShieldSettings``): unsafe meta-actions are masked when it explores and
+acts during training and when it recommends; ddqn/dqn are the plain algorithms.
 
 ``paper``: the same schedule with the paper's Table 1 learner (lr 3e-5 without decay,
 d = 128, 12 heads, FC 2048-1024-512-256, dropout 0.3; PER beta 0.7 as its §4.3) and
@@ -72,6 +75,8 @@ class VehicleConfig:
     eps_fraction: float = 0.5  # share of the steps over which epsilon anneals linearly
     seed: int = 42
     learner: LearnerConfig = field(default_factory=LearnerConfig)
+    shield: bool = False  # mask unsafe meta-actions before the greedy choice (cds.vehicle.safety)
+    shield_settings: dict = field(default_factory=dict)  # ShieldSettings thresholds ({}: the defaults)
 
     def __post_init__(self) -> None:
         if self.env_id not in ENV_IDS:
@@ -103,6 +108,21 @@ class VehicleConfig:
             raise _err("learner", self.learner, "must be a LearnerConfig")
         if self.learner.algo not in ALGOS:
             raise _err("learner", self.learner.algo, f"algo must be one of {', '.join(ALGOS)}")
+        if not isinstance(self.shield, bool):
+            raise _err("shield", self.shield, "must be true or false")
+        from .safety import ShieldSettings
+
+        valid = [f.name for f in dataclasses.fields(ShieldSettings)]
+        if not isinstance(self.shield_settings, dict) or any(k not in valid for k in self.shield_settings):
+            raise _err("shield_settings", self.shield_settings, f"keys must be among {', '.join(valid)}")
+        object.__setattr__(self, "shield_settings", ShieldSettings(**self.shield_settings).to_dict())
+
+    @property
+    def shield_rules(self):
+        """The ``ShieldSettings`` of a shielded config, else None."""
+        from .safety import ShieldSettings
+
+        return ShieldSettings(**self.shield_settings) if self.shield else None
 
     @property
     def n_features(self) -> int:
@@ -130,6 +150,7 @@ class VehicleConfig:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["env_config"] = json.loads(json.dumps(self.env_config))
         d["learner"] = self.learner.to_dict()
+        d["shield_settings"] = dict(self.shield_settings)
         return d
 
     def replace(self, **changes) -> VehicleConfig:
@@ -151,7 +172,7 @@ def _learner(preset: str, algo: str, seed: int, steps: int) -> LearnerConfig:
         return base.replace(algo=algo, gamma=0.8, lr_decay=1.0, per_beta0=0.7, replay_capacity=500_000,
                             batch_size=64, seed=seed, max_steps=steps, early_stop_patience=0,
                             bcq_threshold=None, network=net)
-    net = NetworkConfig(d_model=64, n_heads=2, d_k=32, n_layers=1, d_ff=128, norm="post",
+    net = NetworkConfig(d_model=64, n_heads=2, d_k=32, n_layers=2, d_ff=128, norm="post",
                         fc_hidden=(256, 256), **_EGO_ATTENTION)
     return LearnerConfig(algo=algo, gamma=0.8, lr=5e-4, lr_decay=1.0, batch_size=32, tau=0.02,
                          replay_capacity=15_000, seed=seed, max_steps=steps, steps_per_epoch=1_000,
@@ -162,12 +183,14 @@ PRESET_NAMES = ("default", "paper")
 
 
 def vehicle_preset(name: str = "default", *, algo: str = "hybrid", seed: int = 42, steps: int | None = None,
-                   env_id: str = "highway-fast-v0") -> VehicleConfig:
-    """The preset ``name`` for ``algo``; ``steps`` overrides the environment-step budget."""
+                   env_id: str = "highway-fast-v0", shield: bool | None = None) -> VehicleConfig:
+    """The preset ``name`` for ``algo``; ``steps`` overrides the environment-step budget.
+    ``shield``: None = on for the hybrid, off for the ddqn/dqn baselines (the plain algorithms)."""
     if name not in PRESET_NAMES:
         raise ValueError(ERR_BAD_CHOICE.format(cls="preset", name="name", value=name, choices=", ".join(PRESET_NAMES)))
     if algo not in ALGOS:
         raise ValueError(ERR_BAD_CHOICE.format(cls="preset", name="algo", value=algo, choices=", ".join(ALGOS)))
     n = VehicleConfig.steps if steps is None else steps
     return VehicleConfig(env_id=env_id, steps=n, seed=seed, learner=_learner(name, algo, seed, n),
-                         learning_starts=min(VehicleConfig.learning_starts, max(n // 4, 1)))
+                         learning_starts=min(VehicleConfig.learning_starts, max(n // 4, 1)),
+                         shield=(algo == "hybrid") if shield is None else bool(shield))

@@ -14,7 +14,8 @@ the wall time of the recommendation plus its explanation at each step.
 Metrics (docs/vehicle.md): TCR = episodes that reach the time limit without a collision /
 episodes; SS = safe steps / steps (THW >= 1 s and TTC >= 3 s, crashed steps unsafe); ER =
 collisions / actions; return = mean episode return; speed = mean ego speed over all steps;
-latency_ms = median and P95 per step. 95 % CIs: Wilson for TCR, SS and ER, Student t for
+latency_ms = median and P95 per step; shield_overrides = steps where the safety shield
+changed the network's choice / steps. 95 % CIs: Wilson for TCR, SS and ER, Student t for
 the mean return and speed. TCR is only claimed against a peer when the policy's mean
 return and speed are both at least the peer's (``tcr_counts``).
 """
@@ -57,6 +58,7 @@ class EpisodeRecord:
     crashed_steps: list[bool] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
+    overridden: list[bool] = field(default_factory=list)  # the safety shield changed the network's choice
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -81,10 +83,13 @@ def rollout(policy, config: VehicleConfig, k: int, *, noise: float = 0.0, env=No
             seen = add_sensor_noise(kin, noise, nrng) if noise > 0 else kin
             t0 = time.perf_counter()
             if explainer is not None:  # the recommendation and its explanation from one forward pass
-                a = explainer.explain(seen[None])[0].action
+                e = explainer.explain(seen[None])[0]
+                a, over = e.action, e.shield.overridden
             else:
                 a = policy.act(seen, env)
+                over = getattr(policy, "last_overridden", False)
             rec.latency_ms.append((time.perf_counter() - t0) * 1e3)
+            rec.overridden.append(bool(over))
             if on_step is not None:
                 on_step(rec.length, seen, a, env)
             kin, r, terminated, truncated, info = env.step(a)
@@ -145,6 +150,7 @@ def metrics(records: list[EpisodeRecord], thresholds: SafetyThresholds = SafetyT
     returns = [r.ret for r in records]
     speeds = [s for r in records for s in r.speeds]
     lat = np.asarray([x for r in records for x in r.latency_ms], dtype=np.float64)
+    overrides = int(sum(sum(r.overridden) for r in records))
     return {
         "tcr": completed / n_ep if n_ep else math.nan,
         "ss": safe / steps if steps else math.nan,
@@ -155,6 +161,7 @@ def metrics(records: list[EpisodeRecord], thresholds: SafetyThresholds = SafetyT
         "speed": float(np.mean(speeds)) if speeds else math.nan,
         "ci": {"tcr": wilson(completed, n_ep), "ss": wilson(safe, steps), "er": wilson(collisions, steps),
                "return": t_interval(returns), "speed": t_interval(speeds)},
+        "shield_overrides": overrides / steps if steps else math.nan,
         "n_episodes": n_ep,
         "n_steps": steps,
         "collisions": collisions,
@@ -182,12 +189,13 @@ def _make_policy(spec: tuple):
         return RandomPolicy(), None
     if kind == "idm":
         return IDMPolicy(), None
-    policy = load_run_policy(spec[1])
+    shield = False if len(spec) > 3 and spec[3] is False else None
+    policy = load_run_policy(spec[1], shield=shield)
     explainer = None
     if spec[2]:
         from .explain import VehicleExplainer
 
-        explainer = VehicleExplainer.from_run(spec[1])
+        explainer = VehicleExplainer.from_run(spec[1], shield=shield)
     return policy, explainer
 
 
@@ -211,7 +219,8 @@ def _episodes_job(job: tuple) -> list[dict]:
 def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: float = 0.0, workers: int = 1,
                  start: int = 0) -> list[EpisodeRecord]:
     """Episodes ``start .. start + episodes - 1`` of the policy ``spec`` (``("random",)``,
-    ``("idm",)`` or ``("run", path, explain)``), in ``workers`` processes."""
+    ``("idm",)``, ``("run", path, explain)`` or ``("run", path, explain, False)``: without the
+    run's safety shield), in ``workers`` processes."""
     import torch
 
     ks = list(range(start, start + episodes))
@@ -235,9 +244,11 @@ def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: fl
 
 def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0.2), noise_episodes: int | None = None,
             baselines: tuple[str, ...] = ("random", "idm"), workers: int = 1,
-            thresholds: SafetyThresholds = SafetyThresholds(), progress=None) -> dict:
+            thresholds: SafetyThresholds = SafetyThresholds(), shield_ablation: bool = True, progress=None) -> dict:
     """Evaluate the runs (their greedy policies, recommendation + explanation timed) and the
     baselines on the same episodes; noise levels > 0 for the observation-based policies.
+    ``shield_ablation``: a run with a safety shield is also evaluated without it, as
+    ``NAME_no_shield`` (same episodes, noise 0 only).
     Returns the ``--json`` document: {"policies": {name: metrics}, "noise": {level: {name:
     metrics}}, ...}."""
     from .policies import check_vehicle_run, run_name
@@ -250,8 +261,11 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
         if name in specs:
             name = f"{name}:{run_dir.name}"
         specs[name] = ("run", str(run_dir), True)
+        run_cfg = VehicleConfig.from_dict(manifest["config"]["vehicle"])
+        if shield_ablation and run_cfg.shield:
+            specs[f"{name}_no_shield"] = ("run", str(run_dir), True, False)
         if config is None:
-            config = VehicleConfig.from_dict(manifest["config"]["vehicle"])
+            config = run_cfg
     if config is None:
         from .config import vehicle_preset
 
@@ -275,11 +289,12 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
     n_noise = noise_episodes or episodes
     for level in noise_levels:
         if level == 0:
-            out["noise"]["0"] = {n: _brief(m) for n, m in out["policies"].items() if specs[n][0] == "run"}
+            out["noise"]["0"] = {n: _brief(m) for n, m in out["policies"].items()
+                                 if specs[n][0] == "run" and len(specs[n]) == 3}
             continue
         table = {}
         for name, spec in specs.items():
-            if spec[0] != "run":
+            if spec[0] != "run" or len(spec) > 3:
                 continue  # random ignores the observation; the IDM ego reads the true state
             recs = run_episodes(("run", spec[1], False), config, n_noise, noise=level, workers=workers)
             table[name] = _brief(metrics(recs, thresholds))
@@ -291,4 +306,4 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
 
 
 def _brief(m: dict) -> dict:
-    return {k: m[k] for k in ("tcr", "ss", "er", "return", "speed", "ci", "n_episodes")}
+    return {k: m[k] for k in ("tcr", "ss", "er", "return", "speed", "shield_overrides", "ci", "n_episodes")}

@@ -3,7 +3,10 @@
 For an observed kinematics matrix the explanation holds (``cds.explain.explanation``'s
 ``Explanation``, the same nine keys as a clinical one):
 
-* the recommendation: argmax Q over the 5 meta-actions (no safety shield in this domain);
+* the recommendation: argmax Q over the 5 meta-actions that the run's safety shield
+  allows (``cds.vehicle.safety``; a run without a shield: over all 5), and ``shield``: the
+  network's own first choice, whether the shield overrode it, the rules it broke and the
+  actions masked;
 * ``rule``: the decision path of the tree distilled from the policy (rules.json), over
   the named features of ``cds.vehicle.env.rule_features`` (gap ahead, relative speed...);
 * ``attention``: the ego token's attention over the vehicle tokens (ego included),
@@ -36,6 +39,7 @@ from ..explain.lrp import EPSILON, LRPNet
 from ..explain.rules import RuleSet, load_rules
 from ..rl.learner import load_model
 from .config import KINEMATIC_FEATURES, OBSERVATION, VehicleConfig
+from . import safety
 from .env import ACTION_LABELS, RULE_FEATURES, input_feature_names, rule_features, vehicle_token_names
 
 ERR_EPISODE = "--episode must be >= 0, got {value}"
@@ -48,8 +52,8 @@ class VehicleExplainer:
     """Explains a vehicle Q-network's recommendations (batched)."""
 
     def __init__(self, learner, *, rules: RuleSet | None = None, obs_config: dict | None = None,
-                 top_k: int = TOP_K, eps: float = EPSILON):
-        self.learner, self.rules = learner, rules
+                 top_k: int = TOP_K, eps: float = EPSILON, shield=None):
+        self.learner, self.rules, self.shield = learner, rules, shield  # shield: ShieldSettings or None
         self.obs_config = obs_config or OBSERVATION
         V = int(self.obs_config["vehicles_count"])
         self.n_vehicles = V
@@ -63,16 +67,18 @@ class VehicleExplainer:
         self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
 
     @classmethod
-    def from_run(cls, run, *, top_k: int = TOP_K) -> "VehicleExplainer":
-        from .policies import check_vehicle_run
+    def from_run(cls, run, *, top_k: int = TOP_K, shield: bool | None = None) -> "VehicleExplainer":
+        """``shield``: None = as the run was configured, False = without it."""
+        from .policies import check_vehicle_run, run_config
 
         run_dir, manifest = check_vehicle_run(run)
         arts = manifest["artifacts"]
         learner = load_model(run_dir / arts["model"]).learner
         rules_path = run_dir / arts.get("rules", "rules.json")
         rules = load_rules(rules_path) if rules_path.is_file() else None
-        obs = manifest["config"]["vehicle"]["env_config"]["observation"]
-        return cls(learner, rules=rules, obs_config=obs, top_k=top_k)
+        cfg = run_config(manifest)
+        return cls(learner, rules=rules, obs_config=cfg.env_config["observation"], top_k=top_k,
+                   shield=cfg.shield_rules if shield is not False else None)
 
     def distances(self, kin: np.ndarray) -> np.ndarray:
         """(N, V) distance of each observed vehicle to the ego (m); 0 for the ego and absent rows."""
@@ -93,7 +99,13 @@ class VehicleExplainer:
         flat = kin.reshape(n, -1)
         fwd = self.lrp.forward(flat)
         q = fwd.q_values
-        actions = q.argmax(axis=1)
+        greedy = q.argmax(axis=1)
+        if self.shield is not None:
+            actions, overridden, unsafe = safety.shield(q, kin, self.shield, self.obs_config)
+            broken = safety.violations(kin, greedy, self.shield, self.obs_config)
+            texts = safety.rule_texts(self.shield)
+        else:
+            actions, overridden = greedy, np.zeros(n, bool)
         lrp = self.lrp.relevance(fwd, actions, attention=True)
         feats = rule_features(kin, self.obs_config)
         leaves = self.rules.apply(feats).tolist() if self.rules is not None else None
@@ -106,10 +118,15 @@ class VehicleExplainer:
             a = int(actions[i])
             rule, att = rule_and_attention(self.rules, leaves, lrp, i, a, self.method, dist[i], self.token_ctx,
                                            att_order)
-            label = self.ctx.label(a)
+            label, g = self.ctx.label(a), int(greedy[i])
+            if self.shield is not None:
+                sh = ShieldInfo(True, g, self.ctx.label(g), bool(overridden[i]), broken[i],
+                                tuple(int(j) for j in np.flatnonzero(unsafe[i])), texts)
+            else:
+                sh = ShieldInfo(False, g, self.ctx.label(g), False, (), ())
             out.append(Explanation(a, label, q[i], rule, att,
                                    Relevance(lrp.relevance[i], float(lrp.target[i]), flat[i], self.ctx, rel_order[i]),
-                                   ShieldInfo(False, a, label, False, (), ()), None, 0.0, flat[i]))
+                                   sh, None, 0.0, flat[i]))
         ms = (time.perf_counter() - t0) * 1e3 / max(n, 1)
         for e in out:
             e.latency_ms = ms
@@ -160,6 +177,7 @@ def explain_episode(run, *, episode: int, step: int | None = None, noise: float 
             raise CdsInputError(ERR_STEP.format(step=step, episode=episode, last=len(steps) - 1))
         steps = [steps[step]]
     return {"episode": episode, "seed": episode_seed(episode), "run": str(Path(policy.run_dir)),
+            "shield": explainer.shield,
             "outcome": {"return": rec.ret, "length": rec.length, "crashed": rec.crashed,
                         "time_limit": rec.time_limit, "mean_speed": float(np.mean(rec.speeds))},
             "record": rec, "steps": steps}

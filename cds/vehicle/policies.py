@@ -40,17 +40,35 @@ SB3_NET_ARCH = (256, 256)
 
 
 class RunPolicy:
-    def __init__(self, name: str, learner: Learner, run_dir: Path | None = None):
+    """The greedy policy of a run; with ``shield`` (``ShieldSettings``) the greedy action over
+    the actions ``cds.vehicle.safety`` allows. ``last_overridden``: whether the shield changed
+    the latest action."""
+
+    def __init__(self, name: str, learner: Learner, run_dir: Path | None = None, shield=None,
+                 obs_config: dict | None = None):
         self.name, self.learner, self.run_dir = name, learner, run_dir
+        self.shield, self.obs_config = shield, obs_config
+        self.last_overridden = False
 
     def reset(self, env, rng) -> None:
-        pass
+        self.last_overridden = False
 
     def act(self, kin: np.ndarray, env) -> int:
-        return int(self.learner.greedy(np.asarray(kin, dtype=np.float32).reshape(1, -1))[0])
+        kin = np.asarray(kin, dtype=np.float32)
+        a, over = self.act_batch(kin.reshape(1, -1))
+        self.last_overridden = bool(over[0])
+        return int(a[0])
 
-    def act_batch(self, obs: np.ndarray) -> np.ndarray:
-        return self.learner.greedy(obs)
+    def act_batch(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actions, overridden) for flattened observations (N, V * 5)."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if self.shield is None:
+            return self.learner.greedy(obs), np.zeros(len(obs), bool)
+        from .safety import shield
+
+        kin = obs.reshape(len(obs), -1, 5)
+        a, over, _ = shield(self.learner.q_values(obs), kin, self.shield, self.obs_config)
+        return a.astype(np.int64), over
 
 
 class RandomPolicy:
@@ -91,10 +109,20 @@ def run_name(manifest: dict) -> str:
     return manifest["config"]["vehicle"]["learner"]["algo"]
 
 
-def load_run_policy(run) -> RunPolicy:
+def run_config(manifest: dict):
+    from .config import VehicleConfig
+
+    return VehicleConfig.from_dict(manifest["config"]["vehicle"])
+
+
+def load_run_policy(run, *, shield: bool | None = None) -> RunPolicy:
+    """The run's policy; ``shield`` None: as the run was configured, False: without it."""
     run_dir, manifest = check_vehicle_run(run)
     learner = load_model(run_dir / manifest["artifacts"]["model"]).learner
-    return RunPolicy(run_name(manifest), learner, run_dir)
+    cfg = run_config(manifest)
+    rules = cfg.shield_rules if shield is not False else None
+    return RunPolicy(run_name(manifest), learner, run_dir, shield=rules,
+                     obs_config=cfg.env_config["observation"])
 
 
 # ----------------------------------------------------------------------------- the SB3 peer

@@ -9,11 +9,14 @@ import numpy as np
 
 from ..reports import figure_data_uri, new_figure, render_pdf
 from ..reports.render import safe_filename
+from . import safety
 from .env import ACTION_LABELS
 
 TEMPLATE = "vehicle_episode.html"
 NOTES = (
-    "The action is the greedy action of the run's Q-network over highway-env's five meta-actions.",
+    "The action is the greedy action of the run's Q-network over highway-env's five meta-actions that its "
+    "safety shield allows (a run without a shield: all five). SHIELD marks a step where the network's own first "
+    "choice broke a driving rule; the rule is named.",
     "Rule: the decision path of a CART tree distilled from the policy's own actions, over named features "
     "(gaps in m, speeds in m/s). When the tree's leaf disagrees with the network the row says so.",
     "Attention: how much the ego vehicle's query attended to each observed vehicle (heads averaged; "
@@ -50,13 +53,18 @@ def episode_report(run, *, episode: int, out: str | Path | None = None) -> Path:
     summary = [["run", run_dir.name], ["episode (seed)", f"{episode} ({res['seed']})"],
                ["outcome", "collision" if o["crashed"] else ("time limit reached" if o["time_limit"] else "ended")],
                ["steps", str(o["length"])], ["return", f"{o['return']:.3f}"],
-               ["mean speed", f"{o['mean_speed']:.2f} m/s"]]
+               ["mean speed", f"{o['mean_speed']:.2f} m/s"],
+               ["safety shield", "on: " + "; ".join(safety.rule_texts(rules).values()) if (rules := res["shield"])
+                else "off"]]
     steps = []
     for s in res["steps"]:
         e = s.explanation
         att = ", ".join(f"{t['feature']} {100 * t['weight']:.0f}%" for t in e.attention.top()[:3]) if e.attention else "—"
         rel = ", ".join(f"{t['feature']} {t['relevance']:+.3f}" for t in e.relevance.top()[:3])
-        steps.append({"step": s.step, "action": e.action_label, "q": float(e.q_values[e.action]),
+        sh = e.shield
+        flag = (f"SHIELD: the network chose {sh.greedy_label}, which breaks {', '.join(sh.violations)}"
+                if sh.enabled and sh.overridden else "")
+        steps.append({"step": s.step, "action": e.action_label, "q": float(e.q_values[e.action]), "shield": flag,
                       "rule": e.rule.rule.text if e.rule else "—", "agrees": e.rule.agrees if e.rule else True,
                       "attention": att, "relevance": rel})
     ctx = {"title": f"Vehicle episode {episode}: recommendations explained", "report_id": f"{run_dir.name} / episode {episode}",

@@ -34,7 +34,8 @@ from ..rl.learner import Learner, save_model, train_offline
 from ..rl.replay import PrioritizedReplay, UniformReplay
 from ..rl.transitions import Transitions
 from ..runs import code_version, unique_run_dir, write_manifest
-from .config import VehicleConfig, vehicle_preset
+from . import safety
+from .config import KINEMATIC_FEATURES, VehicleConfig, vehicle_preset
 from .env import (
     ACTION_LABELS,
     RULE_FEATURES,
@@ -96,15 +97,22 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     t0 = t_win = time.perf_counter()
     ep_win = 0
     grad_steps = 0
+    rules = config.shield_rules
+    obs_config = config.env_config["observation"]
+    masked_steps = 0
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         for t in range(config.steps):
             eps = config.epsilon(t)
+            allowed = None
+            if rules is not None:  # shielded exploration and control: unsafe actions are never taken
+                allowed = ~safety.unsafe_mask(obs.reshape(1, -1, len(KINEMATIC_FEATURES)), rules, obs_config)[0]
+                masked_steps += int(not allowed.all())
             if rng.random() < eps:
-                a = int(rng.integers(n_actions))
+                a = int(rng.integers(n_actions)) if allowed is None else int(rng.choice(np.flatnonzero(allowed)))
             else:
-                a = int(learner.greedy(obs[None])[0])
+                a = int(learner.greedy(obs[None], None if allowed is None else allowed[None])[0])
             nxt, r, terminated, truncated, _ = env.step(a)
             nxt = nxt.reshape(-1)
             i = int(replay.add(1)[0])
@@ -153,10 +161,12 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     filled = replay.size
     info = {
         "states": obs_buf[:filled],
+        "actions": act_buf[:filled],
         "env_steps": config.steps,
         "gradient_steps": grad_steps,
         "episodes": len(episodes),
         "crashes": int(sum(e.crashed for e in episodes)),
+        "shield_masked_steps": masked_steps,
         "wall_s": time.perf_counter() - t0,
     }
     return learner, history, info
@@ -297,12 +307,14 @@ def load_transitions(path: str | Path) -> tuple[Transitions, dict]:
 
 
 # ----------------------------------------------------------------------------- the run
-def distill_rules(learner, states: np.ndarray, *, seed: int = 0):
-    """The CART tree fitted to the policy's greedy actions on ``states`` (rule features)."""
+def distill_rules(learner, states: np.ndarray, *, seed: int = 0, shield=None, obs_config: dict | None = None):
+    """The CART tree fitted to the policy's actions on ``states`` (rule features): the
+    greedy actions, or with ``shield`` (``ShieldSettings``) the shielded ones, as recommended."""
     from ..explain.rules import fidelity, fit_rules
+    from .policies import RunPolicy
 
     states = states[-RULE_STATES:]
-    actions = learner.greedy(states)
+    actions, _ = RunPolicy("rules", learner, shield=shield, obs_config=obs_config).act_batch(states)
     X = rule_features(states.reshape(len(states), -1, 5))
     rules = fit_rules(X, actions, feature_names=RULE_FEATURES, units=RULE_UNITS, action_labels=ACTION_LABELS,
                       seed=seed)
@@ -313,10 +325,11 @@ def distill_rules(learner, states: np.ndarray, *, seed: int = 0):
 
 def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | None = None, seed: int = 42,
               env_id: str = "highway-fast-v0", out: str | Path = "runs", offline: str | Path | None = None,
-              offline_steps: int | None = None, progress: bool = True) -> Path:
-    """Train and write a run directory; returns its path (manifest.json written last)."""
+              offline_steps: int | None = None, shield: bool | None = None, progress: bool = True) -> Path:
+    """Train and write a run directory; returns its path (manifest.json written last).
+    ``shield``: None = the preset's (on for the hybrid), True/False to force it."""
     t0 = time.perf_counter()
-    config = vehicle_preset(preset, algo=algo, seed=seed, steps=steps, env_id=env_id)
+    config = vehicle_preset(preset, algo=algo, seed=seed, steps=steps, env_id=env_id, shield=shield)
     data_meta = None
     if offline is not None:
         tr, data_meta = load_transitions(offline)
@@ -340,6 +353,7 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
         log(f"training {algo} online on {config.env_id} for {config.steps} environment steps")
         learner, history, info = train_online(config, progress=progress)
         states = info.pop("states")
+        info.pop("actions")
         train_metrics = {k: v for k, v in info.items()}
     else:
         import torch
@@ -361,7 +375,8 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
                                   "action_labels": list(ACTION_LABELS)})
     write_json(run_dir / "history.json", history)
     t = time.perf_counter()
-    rules, rule_metrics = distill_rules(learner, states, seed=seed)
+    rules, rule_metrics = distill_rules(learner, states, seed=seed, shield=config.shield_rules,
+                                        obs_config=config.env_config["observation"])
     rules.save(run_dir / "rules.json", run_dir / "rules.txt")
     timings["rules_s"] = time.perf_counter() - t
     metrics = {"train": train_metrics, "rules": rule_metrics}

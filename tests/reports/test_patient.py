@@ -11,7 +11,7 @@ from pypdf import PdfReader
 
 from cds.cli import cli
 from cds.reports import patient as P
-from cds.reports.render import data_only_fetcher
+from cds.reports.render import data_only_fetcher, environment
 from tests.helpers import train_cli
 
 TRAIN = ["train", "--cohort", "synth_120", "--steps", "200", "--eval-repeats", "1"]
@@ -101,6 +101,21 @@ def test_detail_steps_worked_example():
     assert P.detail_steps(steps) == ([1, 3, 4], 0)  # the differing steps 1 and 3, and the latest (4)
     assert P.detail_steps(steps, limit=2) == ([3, 4], 1)  # the most recent differing step is kept
     assert P.detail_steps([]) == ([], 0)
+
+
+def test_a_repeated_rule_path_refers_to_its_first_step(run):
+    run_dir, _ = run
+    (payload,) = _payloads(run_dir, [json.loads((run_dir / "split.json").read_text())["test"][0]])
+    template = next(s["rule"] for s in payload["steps"] if s["rule"] is not None)
+    steps = []
+    for k, text in enumerate(["path A", "path B", "path A", "path A", "path B", "path A"]):
+        base = payload["steps"][k % len(payload["steps"])]
+        steps.append({**base, "step": k, "action": 1, "clinician_action": 0, "rule": {**template, "text": text}})
+    ctx, _ = P.patient_context({**payload, "steps": steps})
+    assert [r["rule_same_as"] for r in ctx["steps"]] == [None, None, 0, 0, 1, None]  # the latest is in full
+    html = environment().get_template(P.TEMPLATE).render(**ctx)
+    assert html.count("path A") == 2 and html.count("path B") == 1
+    assert "the same path as at step 0" in html and "the same path as at step 1" in html
 
 
 def test_q_bars_and_short_labels():

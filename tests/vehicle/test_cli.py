@@ -27,16 +27,19 @@ def test_vehicle_train_evaluate_explain_report(tmp_path):
 
     ev = json.loads(_run(["vehicle", "evaluate", "--run", str(run), "--episodes", "1", "--noise", "0",
                           "--json"]).stdout)
-    assert set(ev["policies"]) == {"hybrid", "random", "idm"}
+    assert set(ev["policies"]) == {"hybrid", "hybrid_no_shield", "random", "idm"}
     for m in ev["policies"].values():
         assert {"tcr", "ss", "er", "latency_ms", "return", "speed", "ci"} <= set(m)
         assert 0 <= m["tcr"] <= 1 and m["n_episodes"] == 1
-    assert set(ev["noise"]) == {"0"}
+    assert set(ev["noise"]) == {"0"} and set(ev["noise"]["0"]) == {"hybrid"}
+    assert ev["policies"]["hybrid_no_shield"]["shield_overrides"] == 0
+    assert 0 <= ev["policies"]["hybrid"]["shield_overrides"] <= 1
 
     ex = json.loads(_run(["vehicle", "explain", "--run", str(run), "--episode", "0", "--json"]).stdout)
     assert ex["seed"] == 100_000 and len(ex["steps"]) == ex["outcome"]["length"]
     first = ex["steps"][0]
     assert first["action_label"] in ACTION_LABELS
+    assert first["shield"]["enabled"] and first["action"] not in first["shield"]["masked_actions"]
     assert abs(sum(first["attention"]["weights"].values()) - 1) < 1e-5
     assert set(first["attention"]["weights"]) == {"ego", "vehicle 1", "vehicle 2", "vehicle 3", "vehicle 4"}
     assert len(first["relevance"]["per_feature"]) == 25 and first["rule"]["action_label"] in ACTION_LABELS

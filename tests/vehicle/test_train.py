@@ -1,6 +1,7 @@
 import numpy as np
 
 from cds.vehicle.config import vehicle_preset
+from cds.vehicle.safety import unsafe_mask
 from cds.vehicle.train import collect, train_online
 
 
@@ -16,6 +17,16 @@ def test_online_training_smoke():
     q = learner.q_values(info["states"][:5])
     assert q.shape == (5, 5) and np.isfinite(q).all()
     assert learner._kernel is None and learner.online.encoder.n_tokens == 5
+    # the shield was on while exploring and acting: no executed action breaks a rule
+    unsafe = unsafe_mask(info["states"].reshape(-1, 5, 5), cfg.shield_rules)
+    assert not unsafe[np.arange(150), info["actions"]].any()
+    assert 0 <= info["shield_masked_steps"] == int(unsafe.any(axis=1).sum())
+
+
+def test_unshielded_training_explores_every_action():
+    cfg = vehicle_preset("default", algo="hybrid", steps=120, seed=3, shield=False)
+    _, _, info = train_online(cfg, progress=False, log_every=60)
+    assert info["shield_masked_steps"] == 0 and set(info["actions"].tolist()) == set(range(5))
 
 
 def test_collect_logs_consistent_transitions():

@@ -101,8 +101,9 @@ class VehicleExplainer:
         q = fwd.q_values
         greedy = q.argmax(axis=1)
         if self.shield is not None:
-            actions, overridden, unsafe = safety.shield(q, kin, self.shield, self.obs_config)
-            broken = safety.violations(kin, greedy, self.shield, self.obs_config)
+            masks = safety.rule_masks(kin, self.shield, self.obs_config)  # the rules once, for both
+            actions, overridden, unsafe = safety.shield(q, kin, masks=masks)
+            broken = safety.violations(kin, greedy, masks=masks)
             texts = safety.rule_texts(self.shield)
         else:
             actions, overridden = greedy, np.zeros(n, bool)

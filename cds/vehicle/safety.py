@@ -136,27 +136,28 @@ def rule_masks(kin: np.ndarray, settings: ShieldSettings = DEFAULT_SETTINGS,
 
 
 def unsafe_mask(kin: np.ndarray, settings: ShieldSettings = DEFAULT_SETTINGS,
-                obs_config: dict | None = None) -> np.ndarray:
-    """Bool (N, 5): True where the action breaks any rule (SLOWER never does)."""
-    masks = rule_masks(kin, settings, obs_config)
+                obs_config: dict | None = None, *, masks: dict | None = None) -> np.ndarray:
+    """Bool (N, 5): True where the action breaks any rule (SLOWER never does). ``masks``:
+    ``rule_masks`` already computed for ``kin`` (the rules are then not evaluated again)."""
+    masks = rule_masks(kin, settings, obs_config) if masks is None else masks
     return np.logical_or.reduce(list(masks.values()))
 
 
 def shield(q_values: np.ndarray, kin: np.ndarray, settings: ShieldSettings = DEFAULT_SETTINGS,
-           obs_config: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+           obs_config: dict | None = None, *, masks: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(actions, overridden, unsafe): the greedy action over the allowed actions, whether it
-    differs from the plain greedy one, and the (N, 5) unsafe mask."""
+    differs from the plain greedy one, and the (N, 5) unsafe mask (``masks`` as in ``unsafe_mask``)."""
     q = np.asarray(q_values, dtype=np.float64)
-    unsafe = unsafe_mask(kin, settings, obs_config)
+    unsafe = unsafe_mask(kin, settings, obs_config, masks=masks)
     greedy = q.argmax(axis=1)
     actions = np.where(unsafe, -np.inf, q).argmax(axis=1)
     return actions, actions != greedy, unsafe
 
 
 def violations(kin: np.ndarray, actions: np.ndarray, settings: ShieldSettings = DEFAULT_SETTINGS,
-               obs_config: dict | None = None) -> list[tuple[str, ...]]:
-    """The rules each state's action breaks (one tuple of rule names per state)."""
-    masks = rule_masks(kin, settings, obs_config)
+               obs_config: dict | None = None, *, masks: dict | None = None) -> list[tuple[str, ...]]:
+    """The rules each state's action breaks (one tuple of rule names per state; ``masks`` as
+    in ``unsafe_mask``)."""
+    masks = rule_masks(kin, settings, obs_config) if masks is None else masks
     a = np.asarray(actions, dtype=np.int64)
-    rows = np.arange(len(a))
-    return [tuple(name for name in RULE_NAMES if masks[name][i, a[i]]) for i in rows]
+    return [tuple(name for name in RULE_NAMES if masks[name][i, a[i]]) for i in range(len(a))]

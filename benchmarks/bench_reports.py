@@ -14,7 +14,10 @@ reports off) in a temporary folder. Each repeat:
 
 Reported: medians over repeats, the ratio reports/s : plain pages/s, the mean pages and
 size of a report, and the CPU seconds per report of the parent (explanations) and of a
-worker (figures + layout), the latter from a single-process pass over 40 stays.
+worker (figures + layout), the latter from a single-process pass over 40 stays. For each
+repeat of the reports, also the CPU seconds used per report (parent and workers) and the
+share of the machine's CPU time the hypervisor stole meanwhile (/proc/stat): on a shared
+virtual machine a high share means that fewer than two cores were really there.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _results import update_section  # noqa: E402
+from _results import CpuMeter, update_section  # noqa: E402
 
 COMMAND = "python benchmarks/bench_reports.py"
 
@@ -57,11 +60,11 @@ def plain_pages(n: int, jobs: int, out: Path) -> float:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from cds.reports.render import warm_up
+    from cds.reports.render import worker_init
 
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=warm_up) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=worker_init) as pool:
         list(pool.map(_plain_job, [(i, str(out / f"p{i}.pdf")) for i in range(n)], chunksize=max(1, n // (4 * jobs))))
     return time.perf_counter() - t
 
@@ -105,6 +108,10 @@ def worker_cpu(run: Path, n: int = 40) -> dict:
             "pages": pages / k, "kb": size / k / 1e3, "n": k}
 
 
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.0f}%"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", type=Path, default=None)
@@ -116,15 +123,21 @@ def main() -> None:
 
     run = args.run or _train_run()
     test = json.loads((run / "split.json").read_text())["test"][: args.stays]
-    rates, plain_rates = [], []
+    rates, plain_rates, cpu_ms, steals = [], [], [], []
     for r in range(args.repeats):
         out = Path(tempfile.mkdtemp(prefix="bench_reports_out_"))
-        res = write_patient_reports(run, stays=test, out=out / "reports", jobs=args.jobs)
+        with CpuMeter() as meter:
+            res = write_patient_reports(run, stays=test, out=out / "reports", jobs=args.jobs)
         rates.append(len(res.paths) / res.seconds)
+        cpu_ms.append(meter.cpu / len(res.paths) * 1e3)
+        steals.append(meter.steal)
         plain_rates.append(len(test) / plain_pages(len(test), args.jobs, out / "plain"))
-        print(f"repeat {r}: {rates[-1]:.2f} reports/s, plain {plain_rates[-1]:.1f} pages/s", file=sys.stderr)
+        print(f"repeat {r}: {rates[-1]:.2f} reports/s, plain {plain_rates[-1]:.1f} pages/s, "
+              f"{cpu_ms[-1]:.0f} ms CPU per report, steal {_pct(steals[-1])}", file=sys.stderr)
     cpu = worker_cpu(run)
     med, pmed = statistics.median(rates), statistics.median(plain_rates)
+    known = [x for x in steals if x is not None]
+    steal = _pct(statistics.median(known)) if known else "n/a"
     body = f"""`{COMMAND} --stays {args.stays} --repeats {args.repeats} --jobs {args.jobs}`, run `{run.name}`.
 
 | what | median | repeats |
@@ -132,6 +145,8 @@ def main() -> None:
 | patient reports, {len(test)} test stays, {args.jobs} workers | **{med:.2f} reports/s** | {', '.join(f'{x:.2f}' for x in rates)} |
 | plain weasyprint page (same template machinery, {args.jobs} workers) | {pmed:.1f} pages/s | {', '.join(f'{x:.1f}' for x in plain_rates)} |
 | ratio reports : plain pages | {med / pmed:.3f} | |
+| CPU per report, parent and workers | {statistics.median(cpu_ms):.0f} ms | {', '.join(f'{x:.0f}' for x in cpu_ms)} |
+| CPU time stolen by the hypervisor during the reports | {steal} | {', '.join(_pct(x) for x in steals)} |
 
 One report (mean over {cpu['n']} test stays, one process): {cpu['pages']:.1f} pages, {cpu['kb']:.0f} kB;
 CPU {cpu['parent_s'] * 1e3:.0f} ms to explain (parent), {cpu['figures_s'] * 1e3:.0f} ms to draw the figures and

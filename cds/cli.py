@@ -261,7 +261,7 @@ def recommend_cmd(run: str, input_file: str, out: str | None) -> None:
 @handle_errors
 def report_cmd(run: str, stays: tuple[int, ...], split: str | None, all_stays: bool, out: str | None,
                jobs: int | None, as_json: bool) -> None:
-    """Per-patient explanation PDFs: header, model facts, timeline, decision steps and their reasons."""
+    """Per-patient explanation PDFs: header, timeline, decision steps and their reasons, model facts."""
     from .reports.patient import write_patient_reports
 
     result = write_patient_reports(run, stays=list(stays) or None, split=split, all_stays=all_stays, out=out,

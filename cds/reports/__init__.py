@@ -2,6 +2,7 @@
 
 from .render import (
     BANNER_TEXT,
+    Appendix,
     banner_html,
     data_only_fetcher,
     ensure_inside,
@@ -19,6 +20,7 @@ from .render import (
 
 __all__ = [
     "BANNER_TEXT",
+    "Appendix",
     "banner_html",
     "data_only_fetcher",
     "ensure_inside",

@@ -6,8 +6,11 @@ Pipeline, in two halves so that the heavy half runs in parallel:
    and their explanations (rules, attention, LRP, shield, OOD), computed in one batch by
    the run's :class:`~cds.explain.explanation.Explainer`, plus the run's model facts.
    Each payload is a plain dict of numbers and strings.
-2. :func:`render_patient` (worker processes): payload -> SVG figures -> ``patient.html``
-   -> PDF, written atomically. Each worker loads templates, CSS and fonts once.
+2. :func:`render_patient` (worker processes): payload -> JPEG figures -> ``patient.html``
+   -> PDF, written atomically. Each worker loads templates, CSS and fonts once. The last
+   page, ``patient_facts.html`` (model facts, how to read the report, limits), is the
+   same for every patient of the run: each worker lays it out once
+   (:class:`~cds.reports.render.Appendix`).
 
 What a report holds is listed in docs/reports.md. The file of stay ``ID`` is
 ``stay_<ID>.pdf`` (sanitised); ``index.json`` in the output folder lists every report
@@ -29,10 +32,11 @@ import numpy as np
 from .. import __version__
 from ..errors import CdsInputError
 from ..io import sha256_file, write_json
-from .render import FIGURE_SCHEME, ensure_inside, output_path, render_pdf, warm_up
+from .render import FIGURE_SCHEME, Appendix, ensure_inside, output_path, render_pdf, worker_init
 from .raster import SERIES, Canvas, bar_panel, fmt, legend, line_panel, step_panel
 
 TEMPLATE = "patient.html"
+FACTS_TEMPLATE = "patient_facts.html"
 SPLITS = ("train", "val", "test")
 DEFAULT_DIR = Path("reports") / "patients"
 INDEX = "index.json"
@@ -417,11 +421,35 @@ def patient_context(p: dict) -> tuple[dict, dict[str, bytes]]:
     }, figures
 
 
+def facts_context(p: dict) -> dict:
+    """The context of the run's last page (``patient_facts.html``): the same for every
+    patient of a run, so it holds nothing of the payload's stay."""
+    return {
+        "title": "About this report",
+        "report_id": f"Run {p['run_id']} · this page ends every patient report of the run",
+        "facts": p["facts"],
+        "run_id": p["run_id"],
+        "run_created": p.get("run_created"),
+        "cohort": p["cohort"],
+        "version": __version__,
+    }
+
+
+def facts_appendix(p: dict) -> Appendix:
+    """The run's last page as an :class:`Appendix`, keyed by a hash of its context."""
+    import hashlib
+
+    ctx = facts_context(p)
+    key = hashlib.sha256(json.dumps(ctx, sort_keys=True, default=str).encode()).hexdigest()
+    return Appendix(FACTS_TEMPLATE, ctx, key)
+
+
 def render_patient(job: tuple[dict, str, float]) -> str:
     """Worker entry point: one payload -> its PDF at the given path; returns the path."""
     payload, out_path, timeout_s = job
     context, figures = patient_context(payload)
-    return str(render_pdf(TEMPLATE, context, out_path, timeout_s=timeout_s, figures=figures))
+    return str(render_pdf(TEMPLATE, context, out_path, timeout_s=timeout_s, figures=figures,
+                          appendix=facts_appendix(payload)))
 
 
 def _index_entry(payload: dict, target: Path) -> dict:
@@ -485,7 +513,7 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
             from concurrent.futures import ProcessPoolExecutor
 
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                     initializer=warm_up) as pool:
+                                     initializer=worker_init) as pool:
                 paths = [Path(d) for d in pool.map(render_patient, jobs(), chunksize=2)]
     finally:
         torch.set_num_threads(threads)

@@ -99,15 +99,16 @@ class Canvas:
     def text(self, xy, s, *, size=11, bold=False, fill=TEXT, anchor="la"):
         """Draw ``s`` anchored at ``xy`` (Pillow anchors: "la", "rm", "ma", ...)."""
         mask, dx, dy = _glyphs(str(s), self.px(size), bold, anchor)
-        if mask is not None:
-            self.image.paste(fill, (self.px(xy[0]) + dx, self.px(xy[1]) + dy), mask)
+        if mask is not None:  # ImageDraw.bitmap: the same as Image.paste(fill, mask), with less overhead per call
+            self.draw.bitmap((self.px(xy[0]) + dx, self.px(xy[1]) + dy), mask, fill=fill)
 
     def jpeg(self, quality: int = 80) -> bytes:
-        """The image as JPEG bytes (no chroma subsampling, so thin lines and text stay
-        sharp). weasyprint copies JPEG data into the PDF as it is, while it decodes and
-        re-encodes every PNG (measured: 25 ms per chart)."""
+        """The image as JPEG bytes. weasyprint copies JPEG data into the PDF as it is,
+        while it decodes and re-encodes every PNG (measured: 25 ms per chart). Chroma is
+        subsampled 4:2:0: the text is grey on white, so it stays sharp, and the encoder
+        has a quarter less to do than at 4:4:4."""
         buf = io.BytesIO()
-        self.image.save(buf, format="JPEG", quality=quality, subsampling=0)
+        self.image.save(buf, format="JPEG", quality=quality, subsampling=2)
         return buf.getvalue()
 
     def data_uri(self, quality: int = 85) -> str:

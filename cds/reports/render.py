@@ -15,6 +15,10 @@
 * Figures are matplotlib (Agg) figures embedded as SVG or PNG data URIs.
 * The jinja2 environment, the stylesheet and the font configuration are loaded once
   per process, so a pool of worker processes renders many small PDFs quickly.
+* An :class:`Appendix` is a run of pages that is the same in many PDFs (the model-facts
+  sheet of a run's patient reports): it is laid out once per process and page count, and
+  its pages are appended to each PDF (weasyprint's ``Document.copy`` of pages from several
+  documents), so that a PDF pays for drawing those pages but not for laying them out.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import threading
 import unicodedata
 import urllib.parse
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +64,9 @@ ERR_RENDER = "rendering {name} failed: {reason}"
 ERR_URL = "refused URL {url!r}: reports may only embed data: URIs and their own figures"
 FIGURE_SCHEME = "cds-figure:"
 FIGURE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".svg": "image/svg+xml"}
+APPENDIX_MARK = "<!--cds:appendix-->"  # _base.html ends with it; data text cannot forge it (escaped)
+APPENDIX_PAGE = '<div class="appendix-page"></div>'  # an empty page, later replaced by one appendix page
+ERR_NO_MARK = "template of {name} has no appendix mark (it must extend _base.html)"
 
 
 # ----------------------------------------------------------------------------- file names
@@ -123,6 +131,17 @@ def _parse_data_uri(url: str) -> tuple[str, bytes]:
 
 
 @functools.cache
+def _headers(mime: str):
+    """The response headers of one content type, built once: weasyprint only reads them,
+    and building an ``EmailMessage`` per figure was a few per cent of a patient report."""
+    from email.message import EmailMessage
+
+    h = EmailMessage()
+    h["Content-Type"] = mime
+    return h
+
+
+@functools.cache
 def _fetcher_class():
     from weasyprint.urls import URLFetcher, URLFetcherResponse
 
@@ -142,13 +161,13 @@ def _fetcher_class():
             if isinstance(url, str) and url.startswith(FIGURE_SCHEME) and url[len(FIGURE_SCHEME):] in self.figures:
                 name = url[len(FIGURE_SCHEME):]
                 mime = FIGURE_TYPES.get(os.path.splitext(name)[1].lower(), "application/octet-stream")
-                return URLFetcherResponse(url=url, body=self.figures[name], headers={"Content-Type": mime})
+                return URLFetcherResponse(url=url, body=bytes(self.figures[name]), headers=_headers(mime))
             if not isinstance(url, str) or url[:5].lower() != "data:":
                 if len(self.refused) < 100:
                     self.refused.append(str(url)[:200])
                 raise ValueError(ERR_URL.format(url=str(url)[:200]))
             mime, data = _parse_data_uri(url)
-            return URLFetcherResponse(url="data:", body=data, headers={"Content-Type": mime})
+            return URLFetcherResponse(url="data:", body=bytes(data), headers=_headers(mime))
 
         def open(self, url, data=None, timeout=None):  # never fall back to urllib
             return self.fetch(url.full_url if hasattr(url, "full_url") else url)
@@ -257,35 +276,100 @@ def warm_up() -> None:
     _stylesheet()
 
 
+def worker_init() -> None:
+    """Initializer of a rendering worker process: :func:`warm_up`, then fewer garbage
+    collections. weasyprint allocates millions of small objects per report; with what
+    ``warm_up`` loaded frozen out of the collector's scans and the youngest generation
+    collected every 10,000 allocations instead of every 700, a patient report took a few
+    per cent less CPU (measured in one process, interleaved with the defaults). Reference
+    cycles are still collected."""
+    import gc
+
+    warm_up()
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(10_000, 50, 50)
+
+
 # ----------------------------------------------------------------------------- deadline
 class _RenderTimeout(BaseException):
     """Raised by the alarm; a BaseException so that no ``except Exception`` inside weasyprint swallows it."""
 
 
-def _write_pdf(html: str, target: Path, figures: Mapping[str, bytes] | None = None) -> list[str]:
+@dataclass(frozen=True)
+class Appendix:
+    """Pages that are the same in many PDFs, appended to each (see the module docstring).
+
+    ``template`` is rendered with ``context`` plus ``page_start`` and ``page_total`` (for
+    its page footers); ``key`` names the content: the same key must mean the same pages.
+    The main template must extend ``_base.html``, which leaves room for the appendix so
+    that its own ``counter(pages)`` counts the appendix too.
+    """
+
+    template: str
+    context: Mapping[str, Any] = field(default_factory=dict)
+    key: str = ""
+
+
+_APPENDIX_CACHE: dict[tuple, list] = {}
+_APPENDIX_CACHE_MAX = 64
+
+
+def _layout(html: str, fetcher):
     from weasyprint import HTML
 
+    return HTML(string=html, base_url=None, url_fetcher=fetcher).render(stylesheets=[_stylesheet()],
+                                                                          font_config=_font_config())
+
+
+def _appendix_pages(appendix: Appendix, start: int, total: int) -> list:
+    """The laid-out pages of ``appendix`` numbered from ``start`` of ``total`` (cached per process)."""
+    key = (appendix.template, appendix.key, start, total)
+    pages = _APPENDIX_CACHE.get(key)
+    if pages is None:
+        if len(_APPENDIX_CACHE) >= _APPENDIX_CACHE_MAX:
+            _APPENDIX_CACHE.clear()
+        html = render_html(appendix.template, {**appendix.context, "page_start": start, "page_total": total})
+        pages = _APPENDIX_CACHE[key] = _layout(html, data_only_fetcher()).pages
+    return pages
+
+
+def appendix_page_count(appendix: Appendix) -> int:
+    """How many pages ``appendix`` takes (its layout is cached)."""
+    return len(_appendix_pages(appendix, 1, 1))
+
+
+def _write_pdf(html: str, target: Path, figures: Mapping[str, bytes] | None = None,
+               appendix: Appendix | None = None) -> list[str]:
     fetcher = data_only_fetcher(figures)
-    doc = HTML(string=html, base_url=None, url_fetcher=fetcher)
-    doc.write_pdf(str(target), stylesheets=[_stylesheet()], font_config=_font_config(), attachments=None,
-                  uncompressed_pdf=False, full_fonts=True)
+    if appendix is None:
+        doc = _layout(html, fetcher)
+    else:
+        if APPENDIX_MARK not in html:
+            raise ValueError(ERR_NO_MARK.format(name=target.name))
+        k = appendix_page_count(appendix)
+        doc = _layout(html.replace(APPENDIX_MARK, APPENDIX_PAGE * k, 1), fetcher)
+        n = len(doc.pages)  # the last k pages are the empty ones left for the appendix
+        doc = doc.copy(doc.pages[: n - k] + _appendix_pages(appendix, n - k + 1, n))
+    doc.write_pdf(str(target), attachments=None, uncompressed_pdf=False, full_fonts=True)
     return fetcher.refused
 
 
-def _child_write(html: str, target: str, queue, figures=None) -> None:  # runs in a spawned process
+def _child_write(html: str, target: str, queue, figures=None, appendix=None) -> None:  # runs in a spawned process
     try:
-        queue.put(("ok", _write_pdf(html, Path(target), figures)))
+        queue.put(("ok", _write_pdf(html, Path(target), figures, appendix)))
     except BaseException as exc:  # noqa: BLE001 - report anything to the parent
         queue.put(("error", f"{type(exc).__name__}: {exc}"))
 
 
-def _write_pdf_in_child(html: str, target: Path, timeout_s: float, name: str, figures=None) -> list[str]:
+def _write_pdf_in_child(html: str, target: Path, timeout_s: float, name: str, figures=None,
+                        appendix=None) -> list[str]:
     import multiprocessing as mp
     import queue as queue_mod
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=_child_write, args=(html, str(target), q, figures), daemon=True)
+    proc = ctx.Process(target=_child_write, args=(html, str(target), q, figures, appendix), daemon=True)
     proc.start()
     try:
         status, payload = q.get(timeout=timeout_s)
@@ -300,10 +384,12 @@ def _write_pdf_in_child(html: str, target: Path, timeout_s: float, name: str, fi
 
 
 def html_to_pdf(html: str, out_path: str | os.PathLike, *, timeout_s: float = 60, name: str | None = None,
-                max_html_bytes: int = MAX_HTML_BYTES, figures: Mapping[str, bytes] | None = None) -> Path:
+                max_html_bytes: int = MAX_HTML_BYTES, figures: Mapping[str, bytes] | None = None,
+                appendix: Appendix | None = None) -> Path:
     """Lay ``html`` out with weasyprint and write the PDF atomically to ``out_path``.
 
-    Only ``data:`` URIs and ``figures`` (``cds-figure:NAME``) are fetched. Raises
+    Only ``data:`` URIs and ``figures`` (``cds-figure:NAME``) are fetched; ``appendix``
+    pages (see :class:`Appendix`) end the PDF. Raises
     :class:`CdsInputError` when the HTML is over
     ``max_html_bytes`` or the layout takes longer than ``timeout_s`` seconds; then
     nothing is written.
@@ -315,20 +401,21 @@ def html_to_pdf(html: str, out_path: str | os.PathLike, *, timeout_s: float = 60
         raise CdsInputError(ERR_TOO_LARGE.format(name=name, size=size, limit=max_html_bytes))
     with atomic_path(out_path) as tmp:
         if threading.current_thread() is threading.main_thread() and hasattr(signal, "setitimer"):
-            _write_pdf_with_alarm(html, tmp, timeout_s, name, figures)
+            _write_pdf_with_alarm(html, tmp, timeout_s, name, figures, appendix)
         else:
-            _write_pdf_in_child(html, tmp, timeout_s, name, figures)
+            _write_pdf_in_child(html, tmp, timeout_s, name, figures, appendix)
     return out_path
 
 
-def _write_pdf_with_alarm(html: str, tmp: Path, timeout_s: float, name: str, figures=None) -> list[str]:
+def _write_pdf_with_alarm(html: str, tmp: Path, timeout_s: float, name: str, figures=None,
+                          appendix=None) -> list[str]:
     def _on_alarm(signum, frame):
         raise _RenderTimeout()
 
     previous = signal.signal(signal.SIGALRM, _on_alarm)
     old_delay, _ = signal.setitimer(signal.ITIMER_REAL, max(float(timeout_s), 0.001))
     try:
-        return _write_pdf(html, tmp, figures)
+        return _write_pdf(html, tmp, figures, appendix)
     except _RenderTimeout:
         raise CdsInputError(ERR_TIMEOUT.format(name=name, timeout_s=timeout_s)) from None
     finally:
@@ -340,16 +427,19 @@ def _write_pdf_with_alarm(html: str, tmp: Path, timeout_s: float, name: str, fig
 
 def render_pdf(template_name: str, context: Mapping[str, Any], out_path: str | os.PathLike, *,
                timeout_s: float = 60, root: str | os.PathLike | None = None,
-               max_html_bytes: int = MAX_HTML_BYTES, figures: Mapping[str, bytes] | None = None) -> Path:
+               max_html_bytes: int = MAX_HTML_BYTES, figures: Mapping[str, bytes] | None = None,
+               appendix: Appendix | None = None) -> Path:
     """Render a packaged template with ``context`` to a PDF at ``out_path`` (atomic write).
 
     ``root``: when given, ``out_path`` must lie inside it (else :class:`CdsInputError`).
+    ``figures``: images the template refers to as ``cds-figure:NAME``; ``appendix``: the
+    shared pages that end the PDF (:class:`Appendix`).
     """
     if root is not None:
         ensure_inside(out_path, root)
     html = render_html(template_name, context)
     return html_to_pdf(html, out_path, timeout_s=timeout_s, name=Path(out_path).name, max_html_bytes=max_html_bytes,
-                       figures=figures)
+                       figures=figures, appendix=appendix)
 
 
 def _render_job(job: tuple[str, Mapping[str, Any], str, float]) -> str:
@@ -370,7 +460,7 @@ def render_many(jobs: Iterable[tuple[str, Mapping[str, Any], str | os.PathLike]]
     todo = [(t, dict(c), str(p), timeout_s) for t, c, p in jobs]
     if workers <= 1 or len(todo) <= 1:
         return [Path(_render_job(j)) for j in todo]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=warm_up) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=worker_init) as pool:
         return [Path(p) for p in pool.map(_render_job, todo, chunksize=max(1, len(todo) // (4 * workers)))]
 
 

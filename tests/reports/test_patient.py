@@ -58,11 +58,25 @@ def test_pdf_holds_the_stay_the_recommendation_and_the_rule(run):
     text = _text(run_dir / "reports" / "patients" / f"stay_{stay}.pdf")
     last = payload["steps"][-1]
     assert f"Stay {stay}" in text and "Model facts" in text and "Synthetic data" in text
-    assert f"Step {last['step']} (latest): {last['label']}." in text
+    assert f"{last['step']} · recommend {last['short']}" in text and f"latest: {last['label']} · Rule" in text
     flat = "".join(text.split())
     assert "".join(last["rule"]["text"].split()) in flat  # the rule path, in clinical units
-    for line in ("Intended use", "Not for", "Training data", "Performance", "Fairness", "Caveats"):
+    for line in ("Intended use", "Not for", "Training data", "Performance", "Fairness", "Caveats", "How to read"):
         assert line in text, line
+
+
+def test_the_last_page_is_the_runs_model_facts_the_same_in_every_report(run):
+    run_dir, _ = run
+    folder = run_dir / "reports" / "patients"
+    pages = {}
+    for pdf in sorted(folder.glob("*.pdf"))[:4]:
+        texts = [" ".join((pg.extract_text() or "").split()) for pg in PdfReader(str(pdf)).pages]
+        n = len(texts)
+        assert all(f"page {i} of {n}" in t for i, t in enumerate(texts, 1)), pdf.name  # the facts page counted
+        assert "Model facts" in texts[-1] and "Stay " not in texts[-1]  # nothing of the patient on it
+        assert "Model facts" not in " ".join(texts[:-1])
+        pages[pdf.name] = texts[-1].replace(f"page {n} of {n}", "")
+    assert len(set(pages.values())) == 1 and len(pages) >= 2, pages.keys()
 
 
 def test_reports_show_the_decisions_of_the_recommendations_table(run):

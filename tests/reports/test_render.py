@@ -143,3 +143,46 @@ def test_deadline_holds_outside_the_main_thread(tmp_path):
     th.join(30)
     assert errors and "took longer than 0.05 s" in errors[0]
     assert list(tmp_path.iterdir()) == []
+
+
+def _pages_text(path: Path) -> list[str]:
+    return [" ".join((p.extract_text() or "").split()) for p in PdfReader(str(path)).pages]
+
+
+def test_an_appendix_ends_the_pdf_and_is_laid_out_once(tmp_path):
+    from cds.reports import render as R
+
+    main = {"title": "Main", "sections": [{"heading": "h", "paragraphs": [f"main paragraph {i} " * 30 for i in range(40)]}]}
+    appendix = R.Appendix("generic.html", {"title": "Shared sheet", "sections": [
+        {"heading": "Same everywhere", "paragraphs": [HOSTILE_IMG]}]}, key="sheet-1")
+    R._APPENDIX_CACHE.clear()
+    a = _pages_text(render_pdf("generic.html", main, tmp_path / "a.pdf", appendix=appendix))
+    b = _pages_text(render_pdf("generic.html", main, tmp_path / "b.pdf"))
+    assert len(a) == len(b) + 1 and len(b) >= 2  # the main pages, then the one appendix page
+    assert "Shared sheet" in a[-1] and HOSTILE_IMG in a[-1] and "main paragraph" not in a[-1]  # escaped, as text
+    assert all(f"of {len(a)}" in page for page in a[:-1])  # the main pages' counter(pages) counts the appendix
+    cached = R._APPENDIX_CACHE[("generic.html", "sheet-1", len(a), len(a))]
+    render_pdf("generic.html", main, tmp_path / "c.pdf", appendix=appendix)
+    assert R._APPENDIX_CACHE[("generic.html", "sheet-1", len(a), len(a))] is cached  # laid out once per process
+    assert _pages_text(tmp_path / "c.pdf") == a
+    with pytest.raises(ValueError, match="no appendix mark"):
+        html_to_pdf("<p>not from _base.html</p>", tmp_path / "raw.pdf", appendix=appendix)
+    assert not (tmp_path / "raw.pdf").exists()
+
+
+def _worker_gc_state():
+    import gc
+
+    from cds.reports import render as R
+
+    R.worker_init()
+    return gc.get_threshold(), gc.get_freeze_count(), gc.isenabled(), R._stylesheet.cache_info().currsize
+
+
+def test_worker_init_loads_once_and_collects_less_often():
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:  # not in this process: it keeps its GC
+        threshold, frozen, enabled, sheets = pool.submit(_worker_gc_state).result(timeout=120)
+    assert threshold == (10_000, 50, 50) and frozen > 0 and enabled and sheets == 1

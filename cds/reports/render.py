@@ -348,7 +348,8 @@ def _write_pdf(html: str, target: Path, figures: Mapping[str, bytes] | None = No
         if APPENDIX_MARK not in html:
             raise ValueError(ERR_NO_MARK.format(name=target.name))
         k = appendix_page_count(appendix)
-        doc = _layout(html.replace(APPENDIX_MARK, APPENDIX_PAGE * k, 1), fetcher)
+        head, _, tail = html.rpartition(APPENDIX_MARK)  # the last one: _base.html puts it after all content
+        doc = _layout(head + APPENDIX_PAGE * k + tail, fetcher)
         n = len(doc.pages)  # the last k pages are the empty ones left for the appendix
         doc = doc.copy(doc.pages[: n - k] + _appendix_pages(appendix, n - k + 1, n))
     doc.write_pdf(str(target), attachments=None, uncompressed_pdf=False, full_fonts=True)

@@ -133,7 +133,7 @@ def _parse_data_uri(url: str) -> tuple[str, bytes]:
 @functools.cache
 def _headers(mime: str):
     """The response headers of one content type, built once: weasyprint only reads them,
-    and building an ``EmailMessage`` per figure was a few per cent of a patient report."""
+    and a patient report would otherwise build an ``EmailMessage`` for each of its figures."""
     from email.message import EmailMessage
 
     h = EmailMessage()
@@ -278,11 +278,10 @@ def warm_up() -> None:
 
 def worker_init() -> None:
     """Initializer of a rendering worker process: :func:`warm_up`, then fewer garbage
-    collections. weasyprint allocates millions of small objects per report; with what
-    ``warm_up`` loaded frozen out of the collector's scans and the youngest generation
-    collected every 10,000 allocations instead of every 700, a patient report took a few
-    per cent less CPU (measured in one process, interleaved with the defaults). Reference
-    cycles are still collected."""
+    collections. weasyprint allocates millions of small objects per report: what
+    ``warm_up`` loaded is frozen out of the collector's scans, and the youngest generation
+    is collected every 10,000 allocations instead of every 700. Reference cycles are
+    still collected."""
     import gc
 
     warm_up()

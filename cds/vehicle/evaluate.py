@@ -68,8 +68,9 @@ def rollout(policy, config: VehicleConfig, k: int, *, noise: float = 0.0, env=No
             on_step=None) -> EpisodeRecord:
     """Run evaluation episode ``k`` with ``policy``. With ``explainer`` (learned policies)
     the action is the explanation's recommendation (argmax Q of the same weights, one
-    forward pass for both) and the latency covers both; ``on_step(t, kin, action, env)``
-    is called before each step (the explanation CLI uses it)."""
+    forward pass for both) and the latency covers both; ``on_step(t, kin, action, env,
+    explanation)`` is called before each step (the explanation CLI uses it; the explanation
+    is None without ``explainer``)."""
     own = env is None
     env = env or make_env(config)
     try:
@@ -82,6 +83,7 @@ def rollout(policy, config: VehicleConfig, k: int, *, noise: float = 0.0, env=No
         while True:
             seen = add_sensor_noise(kin, noise, nrng) if noise > 0 else kin
             t0 = time.perf_counter()
+            e = None
             if explainer is not None:  # the recommendation and its explanation from one forward pass
                 e = explainer.explain(seen[None])[0]
                 a, over = e.action, e.shield.overridden
@@ -91,7 +93,7 @@ def rollout(policy, config: VehicleConfig, k: int, *, noise: float = 0.0, env=No
             rec.latency_ms.append((time.perf_counter() - t0) * 1e3)
             rec.overridden.append(bool(over))
             if on_step is not None:
-                on_step(rec.length, seen, a, env)
+                on_step(rec.length, seen, a, env, e)
             kin, r, terminated, truncated, info = env.step(a)
             rec.actions.append(int(a))
             rec.ret += float(r)
@@ -251,7 +253,7 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
     ``NAME_no_shield`` (same episodes, noise 0 only).
     Returns the ``--json`` document: {"policies": {name: metrics}, "noise": {level: {name:
     metrics}}, ...}."""
-    from .policies import check_vehicle_run, run_name
+    from .policies import check_vehicle_run, run_config, run_name
 
     config = None
     specs: dict[str, tuple] = {}
@@ -261,7 +263,7 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
         if name in specs:
             name = f"{name}:{run_dir.name}"
         specs[name] = ("run", str(run_dir), True)
-        run_cfg = VehicleConfig.from_dict(manifest["config"]["vehicle"])
+        run_cfg = run_config(manifest)
         if shield_ablation and run_cfg.shield:
             specs[f"{name}_no_shield"] = ("run", str(run_dir), True, False)
         if config is None:

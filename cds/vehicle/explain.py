@@ -37,8 +37,7 @@ from ..explain.explanation import (
 )
 from ..explain.lrp import EPSILON, LRPNet
 from ..explain.rules import RuleSet, load_rules
-from ..rl.learner import load_model
-from .config import KINEMATIC_FEATURES, OBSERVATION, VehicleConfig
+from .config import KINEMATIC_FEATURES, OBSERVATION
 from . import safety
 from .env import ACTION_LABELS, RULE_FEATURES, input_feature_names, rule_features, vehicle_token_names
 
@@ -69,16 +68,12 @@ class VehicleExplainer:
     @classmethod
     def from_run(cls, run, *, top_k: int = TOP_K, shield: bool | None = None) -> "VehicleExplainer":
         """``shield``: None = as the run was configured, False = without it."""
-        from .policies import check_vehicle_run, run_config
+        from .policies import load_run
 
-        run_dir, manifest = check_vehicle_run(run)
-        arts = manifest["artifacts"]
-        learner = load_model(run_dir / arts["model"]).learner
-        rules_path = run_dir / arts.get("rules", "rules.json")
+        run_dir, manifest, learner, cfg, settings = load_run(run, shield=shield)
+        rules_path = run_dir / manifest["artifacts"].get("rules", "rules.json")
         rules = load_rules(rules_path) if rules_path.is_file() else None
-        cfg = run_config(manifest)
-        return cls(learner, rules=rules, obs_config=cfg.env_config["observation"], top_k=top_k,
-                   shield=cfg.shield_rules if shield is not False else None)
+        return cls(learner, rules=rules, obs_config=cfg.env_config["observation"], top_k=top_k, shield=settings)
 
     def distances(self, kin: np.ndarray) -> np.ndarray:
         """(N, V) distance of each observed vehicle to the ego (m); 0 for the ego and absent rows."""
@@ -155,20 +150,18 @@ def explain_episode(run, *, episode: int, step: int | None = None, noise: float 
     """Replay evaluation episode ``episode`` with the run's greedy policy and explain each
     step (or only ``step``). Returns {"episode", "seed", "outcome": {...}, "steps": [StepExplanation]}."""
     from .evaluate import episode_seed, rollout
-    from .policies import load_run_policy
+    from .policies import RunPolicy, check_vehicle_run, run_config, run_name
 
     if episode < 0:
         raise CdsInputError(ERR_EPISODE.format(value=episode))
     explainer = VehicleExplainer.from_run(run)
-    policy = load_run_policy(run)
-    from .policies import check_vehicle_run
-
-    _, manifest = check_vehicle_run(run)
-    config = VehicleConfig.from_dict(manifest["config"]["vehicle"])
+    run_dir, manifest = check_vehicle_run(run)
+    config = run_config(manifest)
+    policy = RunPolicy(run_name(manifest), explainer.learner, run_dir, shield=explainer.shield,
+                       obs_config=explainer.obs_config)  # the explainer's weights: the model is loaded once
     steps: list[StepExplanation] = []
 
-    def on_step(t, kin, a, env):
-        e = explainer.explain(kin[None])[0]
+    def on_step(t, kin, a, env, e):  # e: the explanation rollout acted on
         feats = rule_features(kin, explainer.obs_config)
         steps.append(StepExplanation(t, dict(zip(RULE_FEATURES, feats.tolist())), e))
 

@@ -115,14 +115,19 @@ def run_config(manifest: dict):
     return VehicleConfig.from_dict(manifest["config"]["vehicle"])
 
 
-def load_run_policy(run, *, shield: bool | None = None) -> RunPolicy:
-    """The run's policy; ``shield`` None: as the run was configured, False: without it."""
+def load_run(run, *, shield: bool | None = None):
+    """(run_dir, manifest, learner, config, shield settings) of a vehicle run. ``shield``
+    None: the run's configured ``ShieldSettings`` (None for an unshielded run), False: None."""
     run_dir, manifest = check_vehicle_run(run)
     learner = load_model(run_dir / manifest["artifacts"]["model"]).learner
     cfg = run_config(manifest)
-    rules = cfg.shield_rules if shield is not False else None
-    return RunPolicy(run_name(manifest), learner, run_dir, shield=rules,
-                     obs_config=cfg.env_config["observation"])
+    return run_dir, manifest, learner, cfg, (cfg.shield_rules if shield is not False else None)
+
+
+def load_run_policy(run, *, shield: bool | None = None) -> RunPolicy:
+    """The run's policy; ``shield`` None: as the run was configured, False: without it."""
+    run_dir, manifest, learner, cfg, rules = load_run(run, shield=shield)
+    return RunPolicy(run_name(manifest), learner, run_dir, shield=rules, obs_config=cfg.env_config["observation"])
 
 
 # ----------------------------------------------------------------------------- the SB3 peer

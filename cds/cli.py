@@ -55,7 +55,7 @@ def cohort() -> None:
 @click.option("--out", "home", type=click.Path(file_okay=False), default=None, help="Cohort home folder (default: cohorts/).")
 @handle_errors
 def cohort_generate(name: str, patients: int | None, seed: int | None, home: str | None) -> None:
-    """Generate the synthetic MIMIC-style sepsis cohort NAME (e.g. synth_8000)."""
+    """Generate the synthetic MIMIC-style sepsis cohort NAME, such as synth_8000."""
     from .cohort.generate import generate_cohort
 
     path = generate_cohort(name, patients=patients, seed=seed, home=home)

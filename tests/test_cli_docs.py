@@ -4,6 +4,7 @@ with flags it accepts."""
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import re
 import shlex
 from pathlib import Path
@@ -190,3 +191,14 @@ def test_notebook_commands_exist_with_their_flags(path):
 def test_readme_shows_cds_commands():
     found = invocations((ROOT / "README.md").read_text(encoding="utf-8"))
     assert len(found) >= 10  # the README's cohort, train, explain, recommend, audit and report lines
+
+
+def test_short_help_is_one_plain_sentence():
+    """Group listings show each command's first sentence; click versions differ in where they
+    cut one that holds an inner ". " (abbreviations such as "e.g."), so none may hold one."""
+    gen = _gen()
+    for path, cmd in gen.walk(cli):
+        first = inspect.cleandoc(cmd.help or "").split("\n\n")[0].replace("\n", " ")
+        assert first.endswith("."), (path, first)
+        assert ". " not in first[:-1], (path, first)
+        assert cmd.get_short_help_str(limit=gen.WIDTH) == first, (path, first)

@@ -147,9 +147,11 @@ def test_conservation_with_biases_zeroed_is_exact_without_eps(norm, layers):
 
 
 def _conservation_error(net, x):
-    r = lrp_epsilon(zero_biases(net).double(), x.double())
-    # eps leaks about eps * sum|gradient| in absolute terms, so the relative error grows as
-    # Q(s, a) -> 0; the check is on states whose |Q(s, a)| is not tiny
+    # eps = 0: the bias-free network conserves exactly, so what is left is float64 rounding
+    # (about 1e-16 per operation over a few hundred operations); with eps > 0 the leak is
+    # about eps * sum|z|^-1 and depends on the trained weights, which is no test of the rule.
+    # The relative error is taken on states whose |Q(s, a)| is not tiny, where it is defined.
+    r = lrp_epsilon(zero_biases(net).double(), x.double(), eps=0.0)
     keep = np.abs(r.target) >= 0.05
     assert keep.sum() >= 10
     return (np.abs(r.relevance.sum(axis=1) - r.target) / np.abs(r.target))[keep]
@@ -160,13 +162,13 @@ def test_conservation_with_biases_zeroed_trained_attention_network(run_dir):
 
     policy, _ = load_policy(run_dir)
     obs = np.random.default_rng(0).normal(size=(300, policy.featurizer.n_features))
-    assert _conservation_error(policy.learner.online, torch.as_tensor(obs)).max() <= 1e-4
+    assert _conservation_error(policy.learner.online, torch.as_tensor(obs)).max() <= 1e-9
 
 
 def test_conservation_with_biases_zeroed_mlp():
     torch.manual_seed(3)
     net = MLPQNetwork(9, (64, 64), 5).double().eval()
-    assert _conservation_error(net, _states(200) * 3).max() <= 1e-4
+    assert _conservation_error(net, _states(200) * 3).max() <= 1e-9
 
 
 # ----------------------------------------------------------------------------- zennit

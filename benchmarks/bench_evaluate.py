@@ -43,7 +43,7 @@ def speed(args) -> None:
     from cds.simulator.admissions import admissions
     from cds.simulator.env import rollout
     from cds.simulator.policies import ClinicianPolicy
-    from cds.train import load_policy
+    from cds.runs import load_policy
 
     run_dir, cohort, prep = _load(args.run)
     hybrid = SimulatorPolicy(load_policy(run_dir)[0])

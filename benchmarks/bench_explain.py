@@ -51,7 +51,8 @@ def _setup(run: Path):
     from cds.explain import Explainer
     from cds.explain.pipeline import explain_run, split_states
     from cds.prepare import prepare
-    from cds.train import TrainOptions, load_policy
+    from cds.runs import load_policy
+    from cds.train import TrainOptions
 
     manifest = json.loads((run / "manifest.json").read_text())
     cohort = load_cohort(manifest["cohort"]["path"])

@@ -107,7 +107,7 @@ def main() -> None:
     from cds.runs import read_manifest
     from cds.simulator.admissions import admissions
     from cds.simulator.policies import ClinicianPolicy, FLUID_LEVELS
-    from cds.train import load_policy
+    from cds.runs import load_policy
 
     run = Path(args.run)
     manifest = read_manifest(run)

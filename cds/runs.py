@@ -17,6 +17,9 @@ from pathlib import Path
 from . import __version__
 from .errors import CdsInputError
 from .io import write_json
+from .policy import ModelPolicy
+from .prepare import Featurizer
+from .rl.learner import load_model
 
 DEFAULT_RUNS = Path("runs")
 ERR_NO_RUN = "run {run!r} not found: no manifest.json in {path}"
@@ -66,3 +69,12 @@ def read_manifest(run_dir: Path) -> dict:
 
 def write_manifest(run_dir: Path, manifest: dict) -> Path:
     return write_json(Path(run_dir) / "manifest.json", manifest)
+
+
+def load_policy(run_dir: Path, *, shield: bool | None = None) -> tuple[ModelPolicy, dict]:
+    """The trained policy of a run, from its safetensors model and featurizer JSON."""
+    manifest = read_manifest(run_dir)
+    model = load_model(run_dir / manifest["artifacts"]["model"])
+    feat = Featurizer.load(run_dir / manifest["artifacts"]["featurizer"])
+    use_shield = manifest["config"]["train"]["shield"] if shield is None else shield
+    return ModelPolicy(model.learner, feat, shield=use_shield), manifest

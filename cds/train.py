@@ -20,10 +20,10 @@ from .cohort.store import cohort_path, load_cohort, read_meta
 from .errors import CdsInputError
 from .io import atomic_path, write_json
 from .policy import ModelPolicy, SimulatorPolicy
-from .prepare import Featurizer, Prepared, prepare
+from .prepare import Prepared, prepare
 from .prepare.split import Split
 from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
-from .rl.learner import load_model, save_model, train_offline
+from .rl.learner import save_model, train_offline
 from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
 
 TRAIN_CONFIG_VERSION = 1
@@ -352,12 +352,3 @@ def simulator_metrics(cohort, split: Split, policy: ModelPolicy, opts: TrainOpti
         "evaluation": {"patients": int(len(adm)), "repeats": opts.eval_repeats,
                        "note": "counterfactual rollouts of the test patients, same admissions and seed for every policy"},
     }
-
-
-def load_policy(run_dir: Path, *, shield: bool | None = None) -> tuple[ModelPolicy, dict]:
-    """The trained policy of a run, from its safetensors model and featurizer JSON."""
-    manifest = read_manifest(run_dir)
-    model = load_model(run_dir / manifest["artifacts"]["model"])
-    feat = Featurizer.load(run_dir / manifest["artifacts"]["featurizer"])
-    use_shield = manifest["config"]["train"]["shield"] if shield is None else shield
-    return ModelPolicy(model.learner, feat, shield=use_shield), manifest

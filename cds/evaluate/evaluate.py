@@ -312,7 +312,7 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts: Evaluate
     from ..policy import ModelPolicy, SimulatorPolicy
     from ..rl.config import LearnerConfig
     from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
-    from ..train import load_policy
+    from ..runs import load_policy
     from .d3rlpy_baselines import D3rlpyPolicy
     from .d3rlpy_baselines import msbe as d3rlpy_msbe
 

@@ -355,7 +355,7 @@ class Explainer:
     @classmethod
     def from_run(cls, run_dir: str | Path, *, shield: bool | None = None, top_k: int = TOP_K) -> "Explainer":
         """The explainer of a run: its policy, and ``rules.json`` / ``ood.json`` if the run has them."""
-        from ..train import load_policy
+        from ..runs import load_policy
 
         run_dir = Path(run_dir)
         policy, manifest = load_policy(run_dir, shield=shield)

@@ -65,7 +65,7 @@ def test_record_has_exactly_the_documented_keys(ctx):
 
 
 def test_explanations_recommend_what_the_policy_recommends(ctx, run_dir):
-    from cds.train import load_policy
+    from cds.runs import load_policy
 
     policy, _ = load_policy(run_dir)
     test = ctx["test"]

@@ -158,7 +158,7 @@ def _conservation_error(net, x):
 
 
 def test_conservation_with_biases_zeroed_trained_attention_network(run_dir):
-    from cds.train import load_policy
+    from cds.runs import load_policy
 
     policy, _ = load_policy(run_dir)
     obs = np.random.default_rng(0).normal(size=(300, policy.featurizer.n_features))

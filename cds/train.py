@@ -13,17 +13,17 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 import numpy as np
-import pandas as pd
 
 from .cohort.generate import NAME_RE, generate_cohort
 from .cohort.store import cohort_path, load_cohort, read_meta
 from .errors import CdsInputError
 from .io import atomic_path, write_json
-from .policy import ModelPolicy, SimulatorPolicy
+from .policy import ModelPolicy
 from .prepare import Prepared, prepare
-from .prepare.split import Split
 from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
 from .rl.learner import save_model, train_offline
+from .evaluate.recommendations import recommendations_table
+from .evaluate.survival import simulator_metrics
 from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
 
 TRAIN_CONFIG_VERSION = 1
@@ -291,64 +291,3 @@ def _train_metrics(history: list[dict]) -> dict:
     return {"epochs": len(history), "steps": last["step"], "loss": last["loss"], "msbe_train": last["msbe_train"],
             "msbe_val": last["msbe_val"], "steps_per_s_median": float(np.median([h["steps_per_s"] for h in history])),
             "loss_curve": [h["loss"] for h in history], "msbe_val_curve": [h["msbe_val"] for h in history]}
-
-
-def recommendations_table(cohort, prep: Prepared, policy: ModelPolicy) -> pd.DataFrame:
-    """One row per test (stay_id, step): recommendation, clinician and oracle action, Q-values."""
-    tl = cohort.timeline[cohort.timeline["stay_id"].isin(prep.split.test)].sort_values(["stay_id", "step"])
-    tl = tl.reset_index(drop=True)
-    attrs = tl[["stay_id"]].merge(cohort.stays, on="stay_id", how="left")
-    clinical = prep.featurizer.clinical(tl)
-    dec = policy.decide(clinical, prep.featurizer.scale(clinical, attrs if prep.featurizer.sensitive else None))
-    out = {"stay_id": tl["stay_id"].to_numpy(), "step": tl["step"].to_numpy()}
-    for a in cohort.sensitive:
-        if a in attrs:
-            out[a] = attrs[a].astype(str).to_numpy()
-    out["clinician_action"] = tl["action"].to_numpy(np.int64)
-    out["recommended_action"] = dec.actions.astype(np.int64)
-    out["greedy_action"] = dec.greedy.astype(np.int64)
-    if cohort.has_simulator:
-        out["oracle_action"] = logged_oracle_actions(cohort, tl)
-    for j in range(dec.q_values.shape[1]):
-        out[f"q_{j}"] = dec.q_values[:, j].astype(np.float32)
-    out["shield_overridden"] = dec.overridden
-    if policy.shield:
-        from .simulator.safety import is_unsafe
-
-        vals = policy.values(clinical)
-        out["clinician_unsafe"] = is_unsafe(vals, out["clinician_action"])
-        out["recommended_unsafe"] = is_unsafe(vals, out["recommended_action"])
-    out["behaviour_prob"] = tl["behaviour_prob"].to_numpy(np.float64)
-    out["reward"] = tl["reward"].to_numpy(np.float64)
-    outcome = cohort.stays.set_index("stay_id")["outcome"]
-    out["outcome"] = outcome.loc[tl["stay_id"]].to_numpy(np.int64)
-    return pd.DataFrame(out)
-
-
-def logged_oracle_actions(cohort, tl: pd.DataFrame) -> np.ndarray:
-    from .simulator import physiology as phys
-    from .simulator.policies import oracle_actions
-
-    lat = tl[["stay_id", "step"]].merge(cohort.tables["truth_latent"].rename(columns={"bloc": "step"}),
-                                        on=["stay_id", "step"], how="left")
-    par = tl[["stay_id"]].merge(cohort.tables["truth_params"], on="stay_id", how="left")
-    state = phys.LatentState(**{k: lat[k].to_numpy(float) for k in phys.LATENT_NAMES})
-    params = phys.PatientParams(**{k: par[k].to_numpy(float) for k in phys.PARAM_NAMES})
-    return oracle_actions(state, params).astype(np.int64)
-
-
-def simulator_metrics(cohort, split: Split, policy: ModelPolicy, opts: TrainOptions) -> dict:
-    from .evaluate.survival import replay, rollout_summary
-    from .simulator.admissions import admissions
-    from .simulator.policies import ClinicianPolicy, OraclePolicy
-
-    adm = admissions(cohort, split.test)
-    pols = {opts.algo: SimulatorPolicy(policy), "clinician": ClinicianPolicy(), "oracle": OraclePolicy()}
-    summaries = {name: rollout_summary(replay(p, adm, repeats=opts.eval_repeats, seed=opts.seed + 1))
-                 for name, p in pols.items()}
-    return {
-        "survival": {k: s["survival"] for k, s in summaries.items()},
-        "simulator": {k: {m: s[m] for m in ("tcr", "ss", "er", "mean_return", "episodes")} for k, s in summaries.items()},
-        "evaluation": {"patients": int(len(adm)), "repeats": opts.eval_repeats,
-                       "note": "counterfactual rollouts of the test patients, same admissions and seed for every policy"},
-    }

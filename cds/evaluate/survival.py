@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from statsmodels.stats.proportion import proportion_confint
 
+from ..policy import ModelPolicy, SimulatorPolicy
+from ..prepare.split import Split
 from ..simulator.admissions import Admissions
 from ..simulator.env import Rollout, SimConfig, rollout
 
@@ -49,3 +51,19 @@ def rollout_summary(r: Rollout) -> dict:
 def discounted_returns(r: Rollout, gamma: float) -> np.ndarray:
     """Per-episode discounted return G_i = sum_t gamma^t r_it (blocks after the exit pay 0)."""
     return r.rewards @ (gamma ** np.arange(r.rewards.shape[1]))
+
+
+def simulator_metrics(cohort, split: Split, policy: ModelPolicy, opts) -> dict:
+    from ..simulator.admissions import admissions
+    from ..simulator.policies import ClinicianPolicy, OraclePolicy
+
+    adm = admissions(cohort, split.test)
+    pols = {opts.algo: SimulatorPolicy(policy), "clinician": ClinicianPolicy(), "oracle": OraclePolicy()}
+    summaries = {name: rollout_summary(replay(p, adm, repeats=opts.eval_repeats, seed=opts.seed + 1))
+                 for name, p in pols.items()}
+    return {
+        "survival": {k: s["survival"] for k, s in summaries.items()},
+        "simulator": {k: {m: s[m] for m in ("tcr", "ss", "er", "mean_return", "episodes")} for k, s in summaries.items()},
+        "evaluation": {"patients": int(len(adm)), "repeats": opts.eval_repeats,
+                       "note": "counterfactual rollouts of the test patients, same admissions and seed for every policy"},
+    }

@@ -365,7 +365,7 @@ def vehicle_evaluate(run, peers, episodes, noise, noise_episodes, workers, shiel
 @handle_errors
 def vehicle_explain(run, episode, step, as_json) -> None:
     """Replay an evaluation episode and explain each recommendation."""
-    from .vehicle.explain import explain_episode
+    from .vehicle.episode import explain_episode
 
     res = explain_episode(run, episode=episode, step=step)
     if as_json:

@@ -18,7 +18,7 @@ tokens (d = 64, 2 heads of 32, two post-LN blocks), ddqn/dqn an MLP (256, 256) l
 SB3 peer's.
 
 The hybrid drives with its safety shield (``shield``; thresholds in ``shield_settings``,
-``cds.vehicle.safety.ShieldSettings``): unsafe meta-actions are masked when it explores and
+``cds.vehicle.spec.ShieldSettings``): unsafe meta-actions are masked when it explores and
 acts during training and when it recommends; ddqn/dqn are the plain algorithms.
 
 ``paper``: the same schedule with the paper's Table 1 learner (lr 3e-5 without decay,
@@ -34,28 +34,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..rl.config import ERR_BAD_CHOICE, ERR_BAD_VALUE, ERR_UNKNOWN_KEY, LearnerConfig, NetworkConfig, PRESETS
+from .spec import KINEMATIC_FEATURES, OBSERVATION, ShieldSettings
 
 ENV_IDS = ("highway-fast-v0", "highway-v0")
 ALGOS = ("hybrid", "ddqn", "dqn")
-KINEMATIC_FEATURES = ("presence", "x", "y", "vx", "vy")
-VEHICLES_COUNT = 5  # observed vehicles: the ego vehicle first, then the 4 nearest
-
-# The observation, set explicitly (highway-env's own defaults would depend on the road):
-# rows are vehicles (ego first, then the nearest, sorted by distance), columns
-# KINEMATIC_FEATURES; x, y, vx, vy relative to the ego vehicle (its own row absolute),
-# mapped linearly from features_range to [-1, 1] and clipped.
-OBSERVATION = {
-    "type": "Kinematics",
-    "vehicles_count": VEHICLES_COUNT,
-    "features": list(KINEMATIC_FEATURES),
-    "features_range": {"x": [-100.0, 100.0], "y": [-12.0, 12.0], "vx": [-40.0, 40.0], "vy": [-40.0, 40.0]},
-    "absolute": False,
-    "normalize": True,
-    "clip": True,
-    "order": "sorted",
-    "see_behind": False,
-    "observe_intentions": False,
-}
 ENV_CONFIG = {"observation": OBSERVATION, "action": {"type": "DiscreteMetaAction"}}
 
 
@@ -110,8 +92,6 @@ class VehicleConfig:
             raise _err("learner", self.learner.algo, f"algo must be one of {', '.join(ALGOS)}")
         if not isinstance(self.shield, bool):
             raise _err("shield", self.shield, "must be true or false")
-        from .safety import ShieldSettings
-
         valid = [f.name for f in dataclasses.fields(ShieldSettings)]
         if not isinstance(self.shield_settings, dict) or any(k not in valid for k in self.shield_settings):
             raise _err("shield_settings", self.shield_settings, f"keys must be among {', '.join(valid)}")
@@ -120,8 +100,6 @@ class VehicleConfig:
     @property
     def shield_rules(self):
         """The ``ShieldSettings`` of a shielded config, else None."""
-        from .safety import ShieldSettings
-
         return ShieldSettings(**self.shield_settings) if self.shield else None
 
     @property

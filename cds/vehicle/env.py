@@ -1,7 +1,7 @@
 """The highway-env environment, its observation, the rule features and the safety measures.
 
 ``make_env(config)`` builds the gymnasium environment with the observation set explicitly
-(``cds.vehicle.config.OBSERVATION``): a (vehicles x features) Kinematics matrix, ego first.
+(``cds.vehicle.spec.OBSERVATION``): a (vehicles x features) Kinematics matrix, ego first.
 highway-env builds that matrix through pandas, about a quarter of a step here (profiled:
 41 ms of 160 ms);
 ``FastKinematics`` computes the same numbers with numpy (tests/vehicle check it against
@@ -24,12 +24,9 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from .config import KINEMATIC_FEATURES, VehicleConfig
+from .config import VehicleConfig
+from .spec import KINEMATIC_FEATURES, LANE_WIDTH, NO_VEHICLE_GAP, OBSERVATION, VEHICLE_LENGTH, denormalise
 
-ACTION_LABELS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")  # DiscreteMetaAction
-VEHICLE_LENGTH = 5.0  # m, highway-env's Vehicle.LENGTH
-LANE_WIDTH = 4.0  # m, highway-env's AbstractLane.DEFAULT_WIDTH
-NO_VEHICLE_GAP = 100.0  # m: the gap reported when no vehicle is observed ahead (the x range)
 RULE_FEATURES = ("ego_speed", "lane", "front_gap", "front_rel_speed", "left_gap", "right_gap")
 RULE_UNITS = ("m/s", "", "m", "m/s", "m", "m")
 ERR_KIN_SHAPE = "kinematics: expected a ({n}, {f}) matrix (or a batch of them), got shape {shape}"
@@ -123,18 +120,6 @@ def observe(env) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- rule features
-def _denorm(kin: np.ndarray, config_obs: dict) -> dict[str, np.ndarray]:
-    rng = config_obs["features_range"]
-    out = {}
-    for j, f in enumerate(KINEMATIC_FEATURES):
-        col = kin[..., j].astype(np.float64)
-        if f in rng:
-            lo, hi = rng[f]
-            col = lo + (col + 1.0) * (hi - lo) / 2.0  # inverse of the linear map to [-1, 1]
-        out[f] = col
-    return out
-
-
 def rule_features(kin: np.ndarray, obs_config: dict | None = None) -> np.ndarray:
     """Named physical features (``RULE_FEATURES``) of kinematics matrices.
 
@@ -149,8 +134,6 @@ def rule_features(kin: np.ndarray, obs_config: dict | None = None) -> np.ndarray
     * left_gap / right_gap: the same gap in the lane at y = -4 m / +4 m; 0 where that lane
       does not exist (the ego is in the leftmost / rightmost of ``lanes`` lanes).
     """
-    from .config import OBSERVATION
-
     obs_config = obs_config or OBSERVATION
     kin = np.asarray(kin)
     single = kin.ndim == 2
@@ -159,7 +142,7 @@ def rule_features(kin: np.ndarray, obs_config: dict | None = None) -> np.ndarray
     V, nf = obs_config["vehicles_count"], len(KINEMATIC_FEATURES)
     if kin.ndim != 3 or kin.shape[1:] != (V, nf):
         raise ValueError(ERR_KIN_SHAPE.format(n=V, f=nf, shape=kin.shape if not single else kin.shape[1:]))
-    d = _denorm(kin, obs_config)
+    d = denormalise(kin, obs_config)
     lanes = int(round((obs_config["features_range"]["y"][1]) / LANE_WIDTH))  # y range = lanes x 4 m
     ego_speed = d["vx"][:, 0]
     lane = np.rint(d["y"][:, 0] / LANE_WIDTH)

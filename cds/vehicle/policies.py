@@ -31,7 +31,8 @@ from ..rl.config import LearnerConfig, NetworkConfig
 from ..rl.learner import Learner, load_model, save_model
 from ..runs import code_version, read_manifest, resolve_run, unique_run_dir, write_manifest
 from .config import vehicle_preset
-from .env import ACTION_LABELS, drive_ego_by_idm, input_feature_names, make_env
+from .env import drive_ego_by_idm, input_feature_names, make_env
+from .spec import ACTION_LABELS
 
 ERR_NOT_VEHICLE = "{run}: not a vehicle run (its manifest has no domain 'vehicle')"
 SB3_SETTINGS = dict(learning_rate=5e-4, buffer_size=15_000, learning_starts=200, batch_size=32, gamma=0.8,

@@ -10,7 +10,8 @@ import numpy as np
 from ..reports import figure_data_uri, new_figure, render_pdf
 from ..reports.render import safe_filename
 from . import safety
-from .env import ACTION_LABELS
+from .episode import explain_episode
+from .spec import ACTION_LABELS
 
 TEMPLATE = "vehicle_episode.html"
 NOTES = (
@@ -43,8 +44,6 @@ def _figure(record) -> str:
 def episode_report(run, *, episode: int, out: str | Path | None = None) -> Path:
     """Explain evaluation episode ``episode`` of ``run`` and render its PDF; returns the path
     (default: <run>/reports/vehicle-episode-<k>.pdf)."""
-    from .explain import explain_episode
-
     res = explain_episode(run, episode=episode)
     rec = res["record"]
     run_dir = Path(res["run"])

@@ -27,31 +27,11 @@ the network's choice; ``violations(kin, action)`` names the rules an action brea
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import numpy as np
 
-from .config import OBSERVATION
-from .env import ACTION_LABELS, LANE_WIDTH, VEHICLE_LENGTH, _denorm
+from .spec import ACTION_LABELS, DEFAULT_SETTINGS, LANE_WIDTH, OBSERVATION, VEHICLE_LENGTH, ShieldSettings, denormalise
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(len(ACTION_LABELS))
-
-
-@dataclass(frozen=True)
-class ShieldSettings:
-    faster_headway_s: float = 2.0
-    faster_ttc_s: float = 6.0
-    keep_headway_s: float = 1.0
-    keep_ttc_s: float = 3.0
-    change_gap_m: float = 5.0
-    change_ttc_s: float = 3.0
-    change_behind_m: float = 5.0
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-DEFAULT_SETTINGS = ShieldSettings()
 
 
 def rule_texts(s: ShieldSettings = DEFAULT_SETTINGS) -> dict[str, str]:
@@ -85,7 +65,7 @@ def lane_traffic(kin: np.ndarray, obs_config: dict | None = None) -> dict[str, n
     kin = np.asarray(kin, dtype=np.float64)
     if kin.ndim == 2:
         kin = kin[None]
-    d = _denorm(kin, obs_config)
+    d = denormalise(kin, obs_config)
     v = d["vx"][:, 0]
     lane = np.rint(d["y"][:, 0] / LANE_WIDTH)
     present = kin[:, 1:, 0] > 0.5

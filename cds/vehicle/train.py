@@ -35,9 +35,8 @@ from ..rl.replay import PrioritizedReplay, UniformReplay
 from ..rl.transitions import Transitions
 from ..runs import code_version, unique_run_dir, write_manifest
 from . import safety
-from .config import KINEMATIC_FEATURES, VehicleConfig, vehicle_preset
+from .config import VehicleConfig, vehicle_preset
 from .env import (
-    ACTION_LABELS,
     RULE_FEATURES,
     RULE_UNITS,
     drive_ego_by_idm,
@@ -45,6 +44,7 @@ from .env import (
     make_env,
     rule_features,
 )
+from .spec import ACTION_LABELS, KINEMATIC_FEATURES
 
 DATA_FORMAT = "cds-vehicle-transitions"
 ERR_DATA = "{path}: not a cds vehicle transitions file ({reason})"

@@ -5,7 +5,7 @@ from click.testing import CliRunner
 from pypdf import PdfReader
 
 from cds.cli import cli
-from cds.vehicle.env import ACTION_LABELS
+from cds.vehicle.spec import ACTION_LABELS
 
 
 def _run(args):

@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from cds.vehicle.config import OBSERVATION, VehicleConfig, vehicle_preset
+from cds.vehicle.config import VehicleConfig, vehicle_preset
+from cds.vehicle.spec import OBSERVATION
 from cds.vehicle.env import (
     NO_VEHICLE_GAP,
     RULE_FEATURES,

@@ -1,4 +1,8 @@
-"""The ``cds`` command line: argument parsing only; every command calls a plain function."""
+"""The ``cds`` command line: argument parsing only; every command calls a plain function.
+
+Each command imports its code when it runs (the one place in cds with function-local imports
+of cds modules), so that ``cds --help`` and a mistyped option answer without loading torch.
+"""
 
 from __future__ import annotations
 

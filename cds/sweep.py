@@ -18,13 +18,23 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from .cohort.store import cohort_home
 from .errors import CdsInputError
 from .io import write_json
+from .rl.config import NetworkConfig
+from .runs import unique_run_dir
+from .train import TrainOptions, ensure_cohort, train
 
 ERR_READ = "sweep config {path}: {msg}"
 ERR_SUFFIX = "sweep config {path}: expected a .toml or .json file"
@@ -45,8 +55,6 @@ LEARNER_KEYS = ("gamma", "lr", "lr_decay", "batch_size", "tau", "replay_capacity
 
 
 def _network_keys() -> tuple[str, ...]:
-    from .rl.config import NetworkConfig
-
     return tuple(f"network.{f.name}" for f in dataclasses.fields(NetworkConfig))
 
 
@@ -67,13 +75,11 @@ class SweepConfig:
 
     def options(self, params: dict[str, Any], out: str | Path):
         """TrainOptions of one trial; bad values raise CdsInputError naming the trial."""
-        from .train import TrainOptions
-
         merged = {**self.base, **params}
-        train = {k: v for k, v in merged.items() if k in TRAIN_KEYS}
+        known = {k: v for k, v in merged.items() if k in TRAIN_KEYS}
         overrides = {k: v for k, v in merged.items() if k not in TRAIN_KEYS}
         try:
-            opts = TrainOptions(**train, out=str(out), learner_overrides=overrides)
+            opts = TrainOptions(**known, out=str(out), learner_overrides=overrides)
             opts.learner_config()
         except (CdsInputError, TypeError, ValueError) as exc:
             raise CdsInputError(ERR_TRIAL.format(path=self.source, params=json.dumps(params), msg=exc)) from None
@@ -92,10 +98,6 @@ def load_config(path: str | Path) -> SweepConfig:
     try:
         text = path.read_text()
         if suffix == ".toml":
-            try:
-                import tomllib
-            except ImportError:  # Python 3.10
-                import tomli as tomllib
             raw = tomllib.loads(text)
         else:
             raw = json.loads(text)
@@ -137,15 +139,11 @@ def trial_metrics(run_dir: str | Path) -> dict[str, Any]:
 
 
 def _run_trial(cfg: SweepConfig, params: dict, runs_dir: str) -> dict:
-    from .train import train
-
     run = train(cfg.options(params, runs_dir), progress=False)
     return {"params": params, "metrics": trial_metrics(run), "run": str(run)}
 
 
 def new_sweep_dir(out: str | Path) -> Path:
-    from .runs import unique_run_dir
-
     path = unique_run_dir(Path(out), "sweep-" + time.strftime("%Y%m%d-%H%M%S"))
     path.mkdir(parents=True)
     return path
@@ -161,7 +159,6 @@ def run_sweep(config: SweepConfig, *, out: str | Path = "runs", address: str | N
     results: dict[str, Any] = {"config": config.to_dict(), "trials": []}
     path = sweep_dir / "results.json"
     trials = config.trials()
-    from .train import ensure_cohort
 
     for name in dict.fromkeys(config.options(p, runs_dir).cohort for p in trials):
         ensure_cohort(name)  # generated once here, not by trials racing each other on a cluster
@@ -180,6 +177,7 @@ def run_sweep(config: SweepConfig, *, out: str | Path = "runs", address: str | N
 
 def _import_ray():
     try:
+        # lazy: ray is the optional `sweep` extra, needed only for `cds sweep --address`
         import ray
         from ray import tune
     except ImportError:
@@ -189,7 +187,6 @@ def _import_ray():
 
 def _run_ray(config: SweepConfig, trials: list[dict], runs_dir: str, address: str, storage: str) -> list[dict]:
     ray, tune = _import_ray()
-    from .cohort.store import cohort_home
 
     env = {"CDS_COHORTS": str(Path(cohort_home()).resolve()), "RAY_CHDIR_TO_TRIAL_DIR": "0"}
 

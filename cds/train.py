@@ -12,18 +12,25 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
 import numpy as np
+import torch
 
 from .cohort.generate import NAME_RE, generate_cohort
 from .cohort.store import cohort_path, load_cohort, read_meta
 from .errors import CdsInputError
+from .evaluate.ope import wis_summary
+from .evaluate.recommendations import recommendations_table
+from .evaluate.survival import simulator_metrics
+from .explain.pipeline import RuleRefitter, explain_run
+from .fairness.reweight import ERR_ATTRIBUTE, GroupReweighter, stay_groups, summary
+from .fairness.run import audit_run
 from .io import atomic_path, write_json
 from .policy import ModelPolicy
 from .prepare import Prepared, prepare
+from .reports.patient import write_patient_reports
 from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
 from .rl.learner import save_model, train_offline
-from .evaluate.recommendations import recommendations_table
-from .evaluate.survival import simulator_metrics
 from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
 
 TRAIN_CONFIG_VERSION = 1
@@ -134,8 +141,6 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     rollouts of these small networks are fastest that way on CPU (two threads made the
     explanation step of a small run 8x slower on a busy 2-core machine).
     """
-    import torch
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -172,7 +177,6 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
 
     log(f"training {opts.algo} ({opts.preset} preset) on {cohort.name}: {len(prep.train)} train / "
         f"{len(prep.val)} val transitions, {prep.featurizer.n_features} features, {cohort.n_actions} actions")
-    from .explain.pipeline import RuleRefitter
 
     refit = RuleRefitter(cohort, prep, shield=opts.shield)  # Algorithm 1, step 12, every 10 epochs
     reweight, fair_attr = _reweighter(opts, cohort, prep)
@@ -190,8 +194,6 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
     policy = ModelPolicy(learner, prep.featurizer, shield=opts.shield)
     metrics = {"train": _train_metrics(history), "shield": {"enabled": policy.shield}}
     if reweight is not None:
-        from .fairness.reweight import summary
-
         metrics["fairness_reweight"] = summary(history, fair_attr)
     recs = recommendations_table(cohort, prep, policy)
     with atomic_path(run_dir / "recommendations.parquet") as tmp:
@@ -202,8 +204,6 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
         log(f"evaluating on {len(prep.split.test)} test patients x {opts.eval_repeats} counterfactual rollouts")
         metrics.update(simulator_metrics(cohort, prep.split, policy, opts))
     else:
-        from .evaluate.ope import wis_summary
-
         metrics["ope"] = wis_summary(prep, policy, cohort)
     timings["evaluate_s"] = time.perf_counter() - t
     artifacts = {"config": "config.json", "model": "model.safetensors", "featurizer": "featurizer.json",
@@ -211,7 +211,6 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
                  "recommendations": "recommendations.parquet", "checkpoint": "checkpoint"}
 
     t = time.perf_counter()
-    from .explain.pipeline import explain_run
 
     log("explanations: rules, attention and LRP; fidelity, faithfulness and latency")
     artifacts.update(explain_run(run_dir, cohort, prep, policy, opts))
@@ -236,14 +235,11 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
     write_manifest(run_dir, manifest)
     # steps that read the finished run and add their artifacts to its manifest
     t = time.perf_counter()
-    from .fairness.run import audit_run
 
     log("fairness audit of the test split" + (" (JSON and PDF)" if opts.reports else " (JSON)"))
     audit_run(run_dir, write_pdf=opts.reports)
     _add_timing(run_dir, "audit_s", time.perf_counter() - t, t0)
     if opts.reports:
-        from .reports.patient import write_patient_reports
-
         t = time.perf_counter()
         log(f"patient reports of the {len(prep.split.test)} test stays")
         done = write_patient_reports(run_dir, split="test")
@@ -256,7 +252,6 @@ def fairness_attribute(opts: TrainOptions, cohort) -> str | None:
     """The attribute ``--fairness-reweight`` balances (checked before anything is written)."""
     if not opts.fairness_reweight:
         return None
-    from .fairness.reweight import ERR_ATTRIBUTE
 
     choices = [a for a in cohort.sensitive if a in cohort.stays.columns]
     attr = opts.fairness_attribute or ("race" if "race" in choices else (choices[0] if choices else None))
@@ -269,7 +264,6 @@ def _reweighter(opts: TrainOptions, cohort, prep: Prepared):
     """The group re-weighter of ``--fairness-reweight`` (or None) and its attribute."""
     if not opts.fairness_reweight:
         return None, None
-    from .fairness.reweight import GroupReweighter, stay_groups
 
     attr = fairness_attribute(opts, cohort)
     groups, names = stay_groups(prep.train.stay_id, cohort.stays, attr)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 BLOCK_HOURS = 4
 
 
@@ -110,7 +112,5 @@ ACTION_LABELS: tuple[str, ...] = tuple(action_label(a) for a in range(N_ACTIONS)
 
 def age_band(age):
     """Map ages in years (scalar or array) onto AGE_BANDS labels."""
-    import numpy as np
-
     idx = np.searchsorted(np.asarray(AGE_BAND_EDGES[1:-1]), np.asarray(age), side="right")
     return np.asarray(AGE_BANDS, dtype=object)[idx]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .catalog import ANTIBIOTIC_LEVELS, FLUID_LEVELS, FLUID_NAMES
 from .store import load_cohort
 
 
@@ -43,8 +44,6 @@ def cohort_summary(name: str) -> dict:
         out["mortality"]["90d"] = round(float(icu["mortality_90d"].mean()), 4)
         out["mortality"]["discharged_alive"] = round(float(icu["discharged_alive"].mean()), 4)
     if c.kind == "synthetic":
-        from .catalog import ANTIBIOTIC_LEVELS, FLUID_LEVELS, FLUID_NAMES
-
         ab = np.bincount(tl["action"].to_numpy() // FLUID_LEVELS, minlength=ANTIBIOTIC_LEVELS) / len(tl)
         fl = np.bincount(tl["action"].to_numpy() % FLUID_LEVELS, minlength=FLUID_LEVELS) / len(tl)
         out["antibiotic_levels"] = {str(i): round(float(x), 4) for i, x in enumerate(ab)}

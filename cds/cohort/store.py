@@ -23,6 +23,7 @@ import pandas as pd
 
 from ..errors import CdsInputError
 from ..io import atomic_dir, sha256_file
+from .catalog import age_band
 
 SCHEMA_VERSION = 1
 COHORT_KINDS = ("synthetic", "transitions", "aiclinician")
@@ -157,8 +158,6 @@ def load_cohort(name_or_path: str | os.PathLike, *, verify: bool = True) -> Coho
 
 
 def _synthetic_stays(tables: dict[str, pd.DataFrame]) -> pd.DataFrame:
-    from .catalog import age_band
-
     st = tables["icustays"].merge(tables["patients"], on="subject_id", how="left")
     out = pd.DataFrame(
         {

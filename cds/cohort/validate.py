@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from ..errors import CdsInputError
 
@@ -137,9 +139,6 @@ def _read_csv(path: Path, label: str) -> pd.DataFrame:
 
 
 def _read_parquet(path: Path, label: str) -> pd.DataFrame:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     try:
         schema = pq.read_schema(path)
         check_unique_columns(schema.names, file=label)

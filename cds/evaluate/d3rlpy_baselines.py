@@ -7,11 +7,20 @@ update every 8000 steps), except the learning rate, which matches our preset.
 
 from __future__ import annotations
 
+import json
+import logging
 import os
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
+from ..cohort.catalog import VARIABLE_NAMES
+from ..errors import CdsLoadError
+from ..io import atomic_path
 from ..rl.transitions import Transitions
 
 D3RLPY_ALGOS = ("dqn", "doubledqn", "cql", "bcq", "bc")
@@ -20,6 +29,7 @@ D3RLPY_ALGOS = ("dqn", "doubledqn", "cql", "bcq", "bc")
 def _quiet_import():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        # lazy: d3rlpy takes seconds to import and only the d3rlpy baselines use it
         import d3rlpy
     _quiet_logs()
     return d3rlpy
@@ -28,9 +38,7 @@ def _quiet_import():
 def _quiet_logs() -> None:
     """d3rlpy logs every fit through structlog to stdout; keep warnings only, on stderr
     (stdout carries the commands' JSON)."""
-    import logging
-    import sys
-
+    # lazy: structlog is d3rlpy's logger, configured only once d3rlpy is imported
     import structlog
 
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING),
@@ -77,8 +85,6 @@ class D3rlpyPolicy:
     deterministic = True
 
     def __init__(self, algo, featurizer):
-        from ..cohort.catalog import VARIABLE_NAMES
-
         self.algo, self.featurizer = algo, featurizer
         self.cols = [VARIABLE_NAMES.index(f) for f in featurizer.features]
 
@@ -99,13 +105,6 @@ ERR_D3RLPY_FILE = "{path}: not a cds d3rlpy weights file ({reason})"
 def save_algo(path, algo, name: str, *, n_features: int, n_actions: int, batch_size: int = 64,
               learning_rate: float = 3e-4, gamma: float = 0.99, meta: dict | None = None):
     """Write a fitted algorithm's torch modules (state_dicts) to one safetensors file. Atomic."""
-    import json
-    from pathlib import Path
-
-    from safetensors.torch import save_file
-
-    from ..io import atomic_path
-
     tensors = {f"{mod}.{k}": v.detach().clone().contiguous()
                for mod, m in algo.impl.modules.get_torch_modules().items() for k, v in m.state_dict().items()}
     md = {"format": D3RLPY_FORMAT, "algo": name, "n_features": str(n_features), "n_actions": str(n_actions),
@@ -119,13 +118,6 @@ def save_algo(path, algo, name: str, *, n_features: int, n_actions: int, batch_s
 
 def load_algo(path):
     """(algo, metadata) from a file written by :func:`save_algo`; refuses anything else."""
-    import json
-    from pathlib import Path
-
-    from safetensors import SafetensorError, safe_open
-
-    from ..errors import CdsLoadError
-
     path = Path(path)
     if path.suffix != ".safetensors" or not path.is_file():
         raise CdsLoadError(ERR_D3RLPY_FILE.format(path=path, reason="missing or not .safetensors"))

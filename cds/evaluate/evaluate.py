@@ -29,12 +29,27 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from .. import __version__
+from ..cohort.store import load_cohort
 from ..errors import CdsInputError
+from ..explain.explanation import Explainer
 from ..io import write_json
-from ..runs import read_manifest, resolve_run, write_manifest
+from ..policy import ModelPolicy, SimulatorPolicy
+from ..prepare import prepare
+from ..prepare.split import Split
+from ..rl.config import LearnerConfig, preset
+from ..rl.learner import load_model, save_model, train_offline
+from ..runs import load_policy, read_manifest, resolve_run, write_manifest
+from ..simulator.admissions import admissions
+from ..simulator.env import SimConfig, rollout
+from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
 from . import stats
+from .d3rlpy_baselines import D3rlpyPolicy, fit, load_algo, save_algo
+from .d3rlpy_baselines import msbe as d3rlpy_msbe
+from .ope import ope_estimates
+from .report import write_evaluation_pdf
 from .survival import discounted_returns, proportion
 
 POLICY_NAMES = ("hybrid", "ddqn", "dqn", "clinician", "random", "oracle", "d3rlpy_dqn", "d3rlpy_doubledqn",
@@ -235,9 +250,6 @@ def _cache_ok(folder: Path, expected: dict) -> bool:
 
 def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions: int, data_sha: str):
     """Our ddqn / dqn with the run's preset, step budget, epoch length and seed; cached."""
-    from ..rl.config import preset
-    from ..rl.learner import load_model, save_model, train_offline
-
     cfg = preset(train_opts.get("preset", "default"), name, max_steps=lcfg.max_steps,
                  steps_per_epoch=lcfg.steps_per_epoch, seed=lcfg.seed)
     expected = {"version": CACHE_VERSION, "name": name, "config": cfg.to_dict(), "data_sha256": data_sha}
@@ -245,7 +257,6 @@ def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions
         meta = json.loads((folder / "baseline.json").read_text())
         return load_model(folder / "model.safetensors").learner, {**_train_info(meta), "cached": True}
     log(f"training baseline {name}: {cfg.max_steps} gradient steps on {len(prep.train)} transitions")
-    import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -266,8 +277,6 @@ def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions
 
 def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha: str):
     """d3rlpy's algorithm on the same transitions, batch size, learning rate, gamma and step budget."""
-    from .d3rlpy_baselines import fit, load_algo, save_algo
-
     algo_name = D3RLPY_NAMES[name]
     settings = {"algo": algo_name, "steps": lcfg.max_steps, "batch_size": lcfg.batch_size,
                 "learning_rate": lcfg.lr, "gamma": lcfg.gamma, "seed": lcfg.seed}
@@ -276,7 +285,6 @@ def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha:
         meta = json.loads((folder / "baseline.json").read_text())
         return load_algo(folder / "model.safetensors")[0], {**_train_info(meta), "cached": True}
     log(f"training baseline {name} (d3rlpy): {lcfg.max_steps} gradient steps on {len(prep.train)} transitions")
-    import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -309,21 +317,12 @@ def _d3rlpy_decide(algo):
 
 
 def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts: EvaluateOptions) -> list[Contender]:
-    from ..policy import ModelPolicy, SimulatorPolicy
-    from ..rl.config import LearnerConfig
-    from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
-    from ..runs import load_policy
-    from .d3rlpy_baselines import D3rlpyPolicy
-    from .d3rlpy_baselines import msbe as d3rlpy_msbe
-
     train_opts = manifest["config"]["train"]
     lcfg = LearnerConfig.from_dict(manifest["config"]["learner"])
     n_actions = cohort.n_actions
     data_sha = _data_sha(prep.train)
     test = prep.test
     out = []
-
-    from ..explain.explanation import Explainer
 
     hybrid, _ = load_policy(run_dir)
     explainer = Explainer.from_run(run_dir)
@@ -371,10 +370,6 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts: Evaluate
 
 # ----------------------------------------------------------------------------- run
 def _load_run_data(run_dir: Path, manifest: dict):
-    from ..cohort.store import load_cohort
-    from ..prepare import prepare
-    from ..prepare.split import Split
-
     run_id = manifest.get("run_id", run_dir.name)
     c = manifest.get("cohort", {})
     cohort = load_cohort(c.get("path") or c.get("name"))
@@ -394,8 +389,6 @@ def _load_run_data(run_dir: Path, manifest: dict):
 
 
 def _rollout(contender: Contender, eps, *, seed: int, noise: float, with_oracle: bool):
-    from ..simulator.env import SimConfig, rollout
-
     is_oracle = contender.name == "oracle"
     r = rollout(contender.sim, eps.params, eps.state, eps.demographics, np.random.default_rng(seed),
                 SimConfig(sensor_noise=noise), with_oracle=with_oracle and not is_oracle)
@@ -411,8 +404,6 @@ def evaluate_run(run: str | os.PathLike, *, options: EvaluateOptions = EvaluateO
     ``<run>/reports/evaluation.pdf`` and records both in the manifest. Torch runs on one thread
     (as in ``cds train``): the batched forward passes of the rollouts are fastest so on a shared
     2-core machine."""
-    import torch
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -429,7 +420,6 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     run_dir = resolve_run(run)
     manifest = read_manifest(run_dir)
     run_id = manifest.get("run_id", run_dir.name)
-    from ..rl.config import LearnerConfig
 
     lcfg = LearnerConfig.from_dict(manifest["config"]["learner"])
     gamma = lcfg.gamma
@@ -440,8 +430,6 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     t = time.perf_counter()
     contenders = build_contenders(run_dir, manifest, cohort, prep, options)
     timings["baselines_s"] = time.perf_counter() - t
-
-    from ..simulator.admissions import admissions
 
     adm = admissions(cohort, prep.split.test)
     eps = adm.resample(options.episodes, np.random.default_rng(options.seed))
@@ -517,8 +505,6 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     json_out = Path(json_path) if json_path is not None else run_dir / DEFAULT_JSON
     pdf_out = Path(pdf_path) if pdf_path is not None else run_dir / DEFAULT_PDF
     if options.pdf:
-        from .report import write_evaluation_pdf
-
         write_evaluation_pdf(evaluation, pdf_out)
     write_json(json_out, evaluation)
     if update_manifest:
@@ -599,8 +585,6 @@ def noise_block(contenders, eps, per, levels, *, seed: int, gamma: float) -> dic
 def ope_block(prep, cohort, contenders, per, options: EvaluateOptions, gamma: float) -> dict:
     """OPE estimates (cds.evaluate.ope.ope_estimates) of the deterministic policies that act on the
     logged observations, with the simulator's true value and each estimate's error."""
-    from .ope import ope_estimates
-
     deciders = {c.name: c.decide for c in contenders if c.decide is not None}
     if not deciders:
         return {}

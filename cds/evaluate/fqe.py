@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import torch
 
 from .d3rlpy_baselines import _quiet_import
 
@@ -34,8 +35,6 @@ class _PolicyAlgo:
         self.impl = self
 
     def predict_best_action(self, x):
-        import torch
-
         a = np.asarray(self._policy(x.detach().cpu().numpy()), dtype=np.int64)
         return torch.as_tensor(a, device=x.device)
 
@@ -61,7 +60,6 @@ def fit_fqe(obs: np.ndarray, action: np.ndarray, reward: np.ndarray, end: np.nda
     config = d3rlpy.ope.FQEConfig(learning_rate=learning_rate, batch_size=batch_size, gamma=gamma,
                                   target_update_interval=target_update_interval)
     fqe = d3rlpy.ope.DiscreteFQE(algo=_PolicyAlgo(policy), config=config, device="cpu:0")
-    import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: one thread is the fastest on CPU (as in cds train)

@@ -12,9 +12,13 @@ each with a bootstrap 95% interval over episodes. docs/metrics.md defines them.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 
 import numpy as np
+from sklearn.linear_model import LogisticRegression
+
+from .fqe import fit_fqe, q_matrix
 
 EPS = 0.01
 CI_LEVEL = 95.0
@@ -67,7 +71,6 @@ def behaviour_probs(prep, cohort, split: str = "test") -> np.ndarray:
     bp = tr.behaviour_prob.astype(float)
     if np.isfinite(bp).all() and (bp > 0).all():
         return bp
-    from sklearn.linear_model import LogisticRegression
 
     clf = LogisticRegression(max_iter=300)
     clf.fit(prep.train.obs, prep.train.action)
@@ -197,10 +200,6 @@ def ope_estimates(prep, cohort, policies: Mapping[str, Policy], *, split: str = 
     the end of the observation window, so Q depends on the time left. Its interval resamples the
     evaluated episodes' start values with the fitted Q held fixed: it leaves out the fitting error.
     """
-    import time
-
-    from .fqe import fit_fqe, q_matrix
-
     A = cohort.n_actions
     tr = prep.of(split)
     order = _sorted(tr)

@@ -8,6 +8,9 @@ import pandas as pd
 
 from ..policy import ModelPolicy
 from ..prepare import Prepared
+from ..simulator import physiology as phys
+from ..simulator.policies import oracle_actions
+from ..simulator.safety import is_unsafe
 
 
 def recommendations_table(cohort, prep: Prepared, policy: ModelPolicy) -> pd.DataFrame:
@@ -30,8 +33,6 @@ def recommendations_table(cohort, prep: Prepared, policy: ModelPolicy) -> pd.Dat
         out[f"q_{j}"] = dec.q_values[:, j].astype(np.float32)
     out["shield_overridden"] = dec.overridden
     if policy.shield:
-        from ..simulator.safety import is_unsafe
-
         vals = policy.values(clinical)
         out["clinician_unsafe"] = is_unsafe(vals, out["clinician_action"])
         out["recommended_unsafe"] = is_unsafe(vals, out["recommended_action"])
@@ -43,9 +44,6 @@ def recommendations_table(cohort, prep: Prepared, policy: ModelPolicy) -> pd.Dat
 
 
 def logged_oracle_actions(cohort, tl: pd.DataFrame) -> np.ndarray:
-    from ..simulator import physiology as phys
-    from ..simulator.policies import oracle_actions
-
     lat = tl[["stay_id", "step"]].merge(cohort.tables["truth_latent"].rename(columns={"bloc": "step"}),
                                         on=["stay_id", "step"], how="left")
     par = tl[["stay_id"]].merge(cohort.tables["truth_params"], on="stay_id", how="left")

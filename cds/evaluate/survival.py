@@ -14,8 +14,9 @@ from statsmodels.stats.proportion import proportion_confint
 
 from ..policy import ModelPolicy, SimulatorPolicy
 from ..prepare.split import Split
-from ..simulator.admissions import Admissions
+from ..simulator.admissions import Admissions, admissions
 from ..simulator.env import Rollout, SimConfig, rollout
+from ..simulator.policies import ClinicianPolicy, OraclePolicy
 
 
 def proportion(k: int, n: int) -> dict:
@@ -54,9 +55,6 @@ def discounted_returns(r: Rollout, gamma: float) -> np.ndarray:
 
 
 def simulator_metrics(cohort, split: Split, policy: ModelPolicy, opts) -> dict:
-    from ..simulator.admissions import admissions
-    from ..simulator.policies import ClinicianPolicy, OraclePolicy
-
     adm = admissions(cohort, split.test)
     pols = {opts.algo: SimulatorPolicy(policy), "clinician": ClinicianPolicy(), "oracle": OraclePolicy()}
     summaries = {name: rollout_summary(replay(p, adm, repeats=opts.eval_repeats, seed=opts.seed + 1))

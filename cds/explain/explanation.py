@@ -28,8 +28,11 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+from safetensors import safe_open
 
 from ..cohort.catalog import ACTION_LABELS, BY_NAME, N_ACTIONS
+from ..policy import ModelPolicy
+from ..runs import load_policy
 from ..simulator.safety import RULE_NAMES, SAFETY_RULES
 from .lrp import EPSILON, LRPNet
 from .ood import OODModel
@@ -343,8 +346,6 @@ class Explainer:
 
     def refresh(self) -> None:
         """Snapshot the network's weights (again)."""
-        from ..policy import ModelPolicy
-
         self.lrp = LRPNet(self.policy.learner.online, eps=self.eps)
         self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
         # the policy's own decision logic (allowed actions, shield), fed with the Q-values of
@@ -355,8 +356,6 @@ class Explainer:
     @classmethod
     def from_run(cls, run_dir: str | Path, *, shield: bool | None = None, top_k: int = TOP_K) -> "Explainer":
         """The explainer of a run: its policy, and ``rules.json`` / ``ood.json`` if the run has them."""
-        from ..runs import load_policy
-
         run_dir = Path(run_dir)
         policy, manifest = load_policy(run_dir, shield=shield)
         arts = manifest.get("artifacts", {})
@@ -495,8 +494,6 @@ class _GivenQ:
 
 def _model_action_labels(model_path: Path) -> list[str] | None:
     """The action labels saved in the model's safetensors metadata (None if absent)."""
-    from safetensors import safe_open
-
     try:
         with safe_open(str(model_path), framework="np") as f:
             meta = json.loads((f.metadata() or {}).get("meta", "{}"))

@@ -35,6 +35,7 @@ its drivers are all of them.
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
 from ..cohort.catalog import FLUID_LEVELS, N_ACTIONS, decode_action
 
@@ -132,7 +133,6 @@ def deletion_curves(
 def _one_row_attrs(feat):
     if not feat.sensitive:
         return None
-    import pandas as pd
 
     return pd.DataFrame({a: [feat.categories[a][0]] for a in feat.sensitive})
 

@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from ..io import write_json
+from ..policy import ModelPolicy
 from .explanation import Explainer, feature_units
 from .faithfulness import K_MAX, alignment, deletion_curves
 from .ood import QUANTILE, OODModel
@@ -229,7 +230,6 @@ class RuleRefitter:
     def __call__(self, learner, record: dict) -> None:
         if (record["epoch"] + 1) % self.every:
             return
-        from ..policy import ModelPolicy
 
         t = time.perf_counter()
         explainer = Explainer(ModelPolicy(learner, self.featurizer, shield=self.shield), top_k=self.options.top_k)

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+from sklearn.tree import DecisionTreeClassifier
 
 from ..errors import CdsLoadError
 from ..io import atomic_path, write_json
@@ -389,8 +390,6 @@ def fit_rules(
     ``viper``: weight states by max Q - min Q (needs ``q_values``). Cheap enough (about a
     second for 50,000 states) to be called periodically during training and at the end.
     """
-    from sklearn.tree import DecisionTreeClassifier
-
     X = np.asarray(states, dtype=np.float32)
     y = np.asarray(actions, dtype=np.int64)
     if len(X) == 0:

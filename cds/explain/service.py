@@ -25,8 +25,10 @@ import pandas as pd
 
 from ..cohort import validate as v
 from ..cohort.catalog import BY_NAME
+from ..cohort.store import load_cohort
 from ..errors import CdsInputError
 from ..io import _json_default, atomic_path
+from ..runs import read_manifest, resolve_run
 from .explanation import Explainer, Explanation
 
 OUT_SUFFIXES = (".parquet", ".pq", ".jsonl")
@@ -55,16 +57,12 @@ class StepExplanation:
 
 
 def _run_and_explainer(run) -> tuple[Path, dict, Explainer]:
-    from ..runs import read_manifest, resolve_run
-
     run_dir = resolve_run(run)
     return run_dir, read_manifest(run_dir), Explainer.from_run(run_dir)
 
 
 def explain_stay(run, *, stay: int, step: int | None = None) -> list[StepExplanation]:
     """Explanations for one stay of the run's cohort: every step, or only ``step``."""
-    from ..cohort.store import load_cohort
-
     run_dir, manifest, explainer = _run_and_explainer(run)
     cohort = load_cohort(manifest["cohort"]["path"])
     tl = cohort.timeline

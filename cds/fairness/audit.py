@@ -34,6 +34,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from fairlearn.metrics import MetricFrame, selection_rate
+from scipy.stats import chi2 as chi2_dist
+from statsmodels.stats.multitest import multipletests
+from statsmodels.stats.proportion import proportions_chisquare
 
 from ..errors import CdsInputError
 from .bootstrap import group_totals, percentile_ci, stay_weights
@@ -153,8 +157,6 @@ def _as_columns(y) -> np.ndarray:
 
 def _columnwise_selection_rate(y_true: np.ndarray, y_pred: np.ndarray, sample_weight: np.ndarray) -> np.ndarray:
     """fairlearn's ``selection_rate`` on each column of a 2-D indicator matrix."""
-    from fairlearn.metrics import selection_rate
-
     y_true, y_pred = _as_columns(y_true), _as_columns(y_pred)
     return np.array([selection_rate(y_true[:, k], y_pred[:, k], sample_weight=sample_weight)
                      for k in range(y_pred.shape[1])], dtype=float)
@@ -164,8 +166,6 @@ def _columnwise_conditional_rate(y_true: np.ndarray, y_pred: np.ndarray, sample_
                                  positive: bool) -> np.ndarray:
     """TPR (``positive``) or FPR per column: fairlearn's ``selection_rate`` among the rows whose
     label is positive (negative); NaN where there are none."""
-    from fairlearn.metrics import selection_rate
-
     y_true, y_pred = _as_columns(y_true), _as_columns(y_pred)
     out = np.full(y_pred.shape[1], np.nan)
     for k in range(y_pred.shape[1]):
@@ -191,8 +191,6 @@ def _fairlearn_rates(recs: pd.DataFrame, cols: Sequence[str], pols: Mapping[str,
     sample weights; ``y_pred`` is the 2-D matrix of per-(policy, class) indicators and
     ``y_true`` the label's per-class indicators (tiled per policy).
     """
-    from fairlearn.metrics import MetricFrame
-
     keys = list(dict.fromkeys([*cols, *([label_col] if label_col else []), *pols.values()]))
     frame = recs[keys].copy()
     for c in cols:
@@ -267,9 +265,6 @@ def _all_groups_spread(pt: np.ndarray) -> tuple[float, float]:
 
 def _chi2_test(sel: np.ndarray, n: np.ndarray, boot_rates: np.ndarray, mask: np.ndarray) -> dict:
     """Chi-square test of equal selection rates across the masked groups, Rao–Scott corrected."""
-    from scipy.stats import chi2 as chi2_dist
-    from statsmodels.stats.proportion import proportions_chisquare
-
     if mask.sum() < 2:
         return {"test": "chi-square (Rao–Scott)", "groups": int(mask.sum()), "statistic": None, "df": None,
                 "p_value_rows": None, "design_effect": None, "p_value": None, "note": "fewer than two assessed groups"}
@@ -543,8 +538,6 @@ def _di_reason(di_g: dict, verdict: str, worst: str | None, ref: str) -> str:
 
 def _adjust_tests(tests: list[tuple[str, str, str, dict]], *, alpha: float, method: str) -> None:
     """Multiple-comparison correction across all tests of one policy (in place)."""
-    from statsmodels.stats.multitest import multipletests
-
     for p in dict.fromkeys(t[0] for t in tests):
         mine = [t[3] for t in tests if t[0] == p and t[3].get("p_value") is not None]
         if not mine:

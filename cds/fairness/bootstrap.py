@@ -17,6 +17,7 @@ a matrix product of B x U_g by U_g x M.
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 
 def stay_weights(n_stays: int, n_boot: int, seed: int) -> np.ndarray:
@@ -29,8 +30,6 @@ def stay_weights(n_stays: int, n_boot: int, seed: int) -> np.ndarray:
 
 def sum_by(index: np.ndarray, X: np.ndarray, n: int) -> np.ndarray:
     """``out[k] = X[index == k].sum(axis=0)`` for k in 0..n-1 (a sparse indicator matrix product)."""
-    from scipy.sparse import csr_matrix
-
     ind = csr_matrix((np.ones(len(index)), (np.asarray(index, np.int64), np.arange(len(index)))), shape=(n, len(index)))
     return np.asarray(ind @ X)
 

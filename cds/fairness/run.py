@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Sequence
@@ -11,11 +12,13 @@ from pathlib import Path
 import pandas as pd
 
 from .. import __version__
+from ..cohort.store import read_meta
 from ..errors import CdsInputError
 from ..io import write_json
 from ..runs import read_manifest, resolve_run, write_manifest
 from .audit import audit_frame
 from .classes import classes_for
+from .report import write_audit_pdf
 from .verdict import Thresholds
 
 POLICY_COLUMNS = {"model": "recommended_action", "clinician": "clinician_action"}
@@ -44,8 +47,6 @@ class AuditResult:
 
 
 def _cohort_meta(manifest: dict) -> dict | None:
-    from ..cohort.store import read_meta
-
     path = manifest.get("cohort", {}).get("path")
     if not path:
         return None
@@ -152,8 +153,6 @@ def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None =
     pdf_out = Path(pdf_path) if pdf_path is not None else run_dir / DEFAULT_PDF
     write_json(json_out, audit)
     if write_pdf:
-        from .report import write_audit_pdf
-
         write_audit_pdf(audit, pdf_out)
     if update_manifest:
         _record_artifacts(run_dir, json_out, pdf_out if write_pdf else None)
@@ -162,8 +161,6 @@ def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None =
 
 def _mitigation(run_dir: Path, manifest: dict) -> dict | None:
     """The run's fairness re-weighting, as training recorded it in metrics.json (None if unused)."""
-    import json
-
     path = run_dir / manifest.get("artifacts", {}).get("metrics", "metrics.json")
     try:
         return json.loads(path.read_text()).get("fairness_reweight")

@@ -67,6 +67,7 @@ written authorization from the Gnome Foundation or Bitstream Inc., respectively.
 
 
 def subset_font(path: Path) -> bytes:
+    # lazy: fontTools is needed only to rebuild the bundled fonts, not at run time
     from fontTools import subset
     from fontTools.ttLib import TTFont
 

@@ -19,21 +19,29 @@ written with its stay, file, step count and flags.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import multiprocessing as mp
 import os
 import time
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from .. import __version__
+from ..cohort.catalog import ACTION_LABELS, ANTIBIOTIC_LEVELS, BY_NAME, FLUID_LEVELS
+from ..cohort.store import load_cohort
 from ..errors import CdsInputError
+from ..explain.explanation import Explainer
 from ..io import sha256_file, write_json
-from .render import FIGURE_SCHEME, Appendix, ensure_inside, output_path, render_pdf, worker_init
+from ..runs import read_manifest, resolve_run, write_manifest
 from .raster import SERIES, Canvas, bar_panel, fmt, legend, line_panel, step_panel
+from .render import FIGURE_SCHEME, Appendix, ensure_inside, output_path, render_pdf, worker_init
 
 TEMPLATE = "patient.html"
 FACTS_TEMPLATE = "patient_facts.html"
@@ -162,8 +170,6 @@ def model_facts(run_dir: Path, manifest: dict) -> dict:
 def _action_parts(labels: Sequence[str]):
     """(panels of the action plot, function action -> per-panel levels): the sepsis
     domain's dose and fluid levels, or the action id for any other action space."""
-    from ..cohort.catalog import ACTION_LABELS, ANTIBIOTIC_LEVELS, FLUID_LEVELS
-
     if tuple(labels) == ACTION_LABELS:
         return ([("Antibiotic dose level", [str(i) for i in range(ANTIBIOTIC_LEVELS)]),
                  ("IV fluids", ["none", "maint.", "bolus"])],
@@ -192,7 +198,6 @@ def patient_payloads(run_dir: Path, manifest: dict, cohort, explainer, stay_ids:
     labels = explainer.ctx.action_labels
     panels, split_action = _action_parts(labels)
     tvars = [v for v in TIMELINE_VARS if v in feat.features] or list(feat.features[:5])
-    from ..cohort.catalog import BY_NAME
 
     col = {f: i for i, f in enumerate(feat.features)}
     split_of = {}
@@ -437,8 +442,6 @@ def facts_context(p: dict) -> dict:
 
 def facts_appendix(p: dict) -> Appendix:
     """The run's last page as an :class:`Appendix`, keyed by a hash of its context."""
-    import hashlib
-
     ctx = facts_context(p)
     key = hashlib.sha256(json.dumps(ctx, sort_keys=True, default=str).encode()).hexdigest()
     return Appendix(FACTS_TEMPLATE, ctx, key)
@@ -474,10 +477,6 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
     Stays are explained in batches of ``batch`` in this process and rendered by ``jobs``
     worker processes (default: the number of CPU cores). Returns the paths and the time.
     """
-    from ..cohort.store import load_cohort
-    from ..explain.explanation import Explainer
-    from ..runs import read_manifest, resolve_run, write_manifest
-
     if jobs is not None and jobs < 1:
         raise CdsInputError(ERR_JOBS.format(value=jobs))
     t0 = time.perf_counter()
@@ -501,17 +500,12 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
                 index.append(_index_entry(payload, target))
                 yield payload, str(target), timeout_s
 
-    import torch
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the workers have the other cores
     try:
         if workers == 1:
             paths = [Path(render_patient(j)) for j in jobs()]
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                      initializer=worker_init) as pool:
                 paths = [Path(d) for d in pool.map(render_patient, jobs(), chunksize=2)]

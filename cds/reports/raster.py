@@ -20,6 +20,9 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+import matplotlib
+from PIL import Image, ImageDraw, ImageFont
+
 POS, NEG, BAR, HILITE = (31, 95, 168), (181, 67, 27), (120, 140, 160), (224, 194, 74)
 GRID, FRAME, TEXT, MUTED, BAND = (236, 236, 236), (170, 170, 170), (30, 30, 30), (95, 95, 95), (227, 239, 227)
 SERIES = ((194, 87, 26), (31, 95, 168), (46, 125, 50), (106, 61, 154))
@@ -28,9 +31,6 @@ SERIES = ((194, 87, 26), (31, 95, 168), (46, 125, 50), (106, 61, 154))
 @functools.cache
 def font(size: int, bold: bool = False):
     """DejaVu Sans at ``size`` px (loaded once per process)."""
-    import matplotlib
-    from PIL import ImageFont
-
     name = "DejaVuSans-Bold.ttf" if bold else "DejaVuSans.ttf"
     path = str(Path(matplotlib.get_data_path()) / "fonts" / "ttf" / name)
     return ImageFont.truetype(path, size, layout_engine=ImageFont.Layout.BASIC)  # no shaping needed: Latin labels
@@ -40,8 +40,6 @@ def font(size: int, bold: bool = False):
 def _glyphs(text: str, size: int, bold: bool, anchor: str):
     """(coverage mask, x offset, y offset) of a label, rendered once per process: the
     same feature names, action labels and ticks recur in every report."""
-    from PIL import Image, ImageDraw
-
     f = font(size, bold)
     x0, y0, x1, y1 = f.getbbox(text, anchor=anchor)
     if x1 <= x0 or y1 <= y0:
@@ -87,8 +85,6 @@ class Canvas:
     """A white RGB image with a drawing context; ``scale`` px per nominal unit."""
 
     def __init__(self, width: int, height: int, *, scale: float = 1.0):
-        from PIL import Image, ImageDraw
-
         self.scale = scale
         self.image = Image.new("RGB", (int(width * scale), int(height * scale)), "white")
         self.draw = ImageDraw.Draw(self.image)

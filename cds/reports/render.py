@@ -25,21 +25,27 @@ from __future__ import annotations
 
 import base64
 import functools
+import gc
 import hashlib
 import io
 import math
+import multiprocessing as mp
 import os
+import queue as queue_mod
 import re
 import signal
 import threading
 import unicodedata
 import urllib.parse
 from collections.abc import Iterable, Mapping
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from email.message import EmailMessage
 from pathlib import Path
 from typing import Any
 
-from markupsafe import Markup
+import jinja2
+from markupsafe import Markup, escape
 
 from ..errors import CdsInputError
 from ..io import atomic_path
@@ -134,8 +140,6 @@ def _parse_data_uri(url: str) -> tuple[str, bytes]:
 def _headers(mime: str):
     """The response headers of one content type, built once: weasyprint only reads them,
     and a patient report would otherwise build an ``EmailMessage`` for each of its figures."""
-    from email.message import EmailMessage
-
     h = EmailMessage()
     h["Content-Type"] = mime
     return h
@@ -143,6 +147,7 @@ def _headers(mime: str):
 
 @functools.cache
 def _fetcher_class():
+    # lazy: weasyprint loads pango through cffi; only PDF rendering needs it
     from weasyprint.urls import URLFetcher, URLFetcherResponse
 
     class DataOnlyFetcher(URLFetcher):
@@ -221,16 +226,12 @@ def _is_num(v: Any) -> bool:
 
 def banner_html(text: str = BANNER_TEXT) -> Markup:
     """The visible disclaimer banner, as escaped HTML to drop into any template."""
-    from markupsafe import escape
-
     return Markup(f'<div class="banner" role="note">{escape(text)}</div>')
 
 
 @functools.cache
 def environment():
     """The process-wide jinja2 environment (autoescape on, undefined names are errors)."""
-    import jinja2
-
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(TEMPLATE_DIR)),
         autoescape=True,
@@ -246,8 +247,6 @@ def environment():
 
 def render_html(template_name: str, context: Mapping[str, Any]) -> str:
     """The HTML of a packaged template (escaped; the banner text is always available)."""
-    import jinja2
-
     try:
         template = environment().get_template(template_name)
     except jinja2.TemplateNotFound:
@@ -257,6 +256,7 @@ def render_html(template_name: str, context: Mapping[str, Any]) -> str:
 
 @functools.cache
 def _font_config():
+    # lazy: weasyprint loads pango through cffi; only PDF rendering needs it
     from weasyprint.text.fonts import FontConfiguration
 
     return FontConfiguration()
@@ -264,6 +264,7 @@ def _font_config():
 
 @functools.cache
 def _stylesheet():
+    # lazy: weasyprint loads pango through cffi; only PDF rendering needs it
     from weasyprint import CSS
 
     css = "\n".join((TEMPLATE_DIR / name).read_text(encoding="utf-8") for name in STYLESHEETS)
@@ -282,8 +283,6 @@ def worker_init() -> None:
     ``warm_up`` loaded is frozen out of the collector's scans, and the youngest generation
     is collected every 10,000 allocations instead of every 700. Reference cycles are
     still collected."""
-    import gc
-
     warm_up()
     gc.collect()
     gc.freeze()
@@ -315,6 +314,7 @@ _APPENDIX_CACHE_MAX = 64
 
 
 def _layout(html: str, fetcher):
+    # lazy: weasyprint loads pango through cffi; only PDF rendering needs it
     from weasyprint import HTML
 
     return HTML(string=html, base_url=None, url_fetcher=fetcher).render(stylesheets=[_stylesheet()],
@@ -364,9 +364,6 @@ def _child_write(html: str, target: str, queue, figures=None, appendix=None) -> 
 
 def _write_pdf_in_child(html: str, target: Path, timeout_s: float, name: str, figures=None,
                         appendix=None) -> list[str]:
-    import multiprocessing as mp
-    import queue as queue_mod
-
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     proc = ctx.Process(target=_child_write, args=(html, str(target), q, figures, appendix), daemon=True)
@@ -454,9 +451,6 @@ def render_many(jobs: Iterable[tuple[str, Mapping[str, Any], str | os.PathLike]]
     Each worker loads templates, stylesheet and fonts once and renders in its own main
     thread, so the per-PDF deadline applies there too.
     """
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
     todo = [(t, dict(c), str(p), timeout_s) for t, c, p in jobs]
     if workers <= 1 or len(todo) <= 1:
         return [Path(_render_job(j)) for j in todo]
@@ -467,6 +461,7 @@ def render_many(jobs: Iterable[tuple[str, Mapping[str, Any], str | os.PathLike]]
 # ----------------------------------------------------------------------------- figures
 def new_figure(width_in: float = 6.0, height_in: float = 3.0, *, constrained: bool = True):
     """A matplotlib Figure on the Agg canvas, without pyplot (no global state, no leaks)."""
+    # lazy: matplotlib's figure machinery loads only for the PDFs that draw charts with it
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width_in, height_in), layout="constrained" if constrained else None)
@@ -474,6 +469,7 @@ def new_figure(width_in: float = 6.0, height_in: float = 3.0, *, constrained: bo
 
 def figure_data_uri(fig, *, fmt: str = "svg", dpi: int = 120) -> str:
     """Encode a matplotlib figure as a ``data:`` URI (SVG with text as paths, or PNG)."""
+    # lazy: matplotlib's figure machinery loads only for the PDFs that draw charts with it
     import matplotlib
 
     if fmt not in ("svg", "png"):
@@ -481,6 +477,7 @@ def figure_data_uri(fig, *, fmt: str = "svg", dpi: int = 120) -> str:
     buf = io.BytesIO()
     with matplotlib.rc_context({"svg.fonttype": "path", "svg.hashsalt": "cds"}):
         if fig.canvas is None or type(fig.canvas).__name__ == "FigureCanvasBase":
+            # lazy: matplotlib's figure machinery loads only for the PDFs that draw charts with it
             from matplotlib.backends.backend_agg import FigureCanvasAgg
 
             FigureCanvasAgg(fig)

@@ -44,7 +44,8 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from ..errors import CdsLoadError
-from ..io import atomic_path, write_json
+from ..io import _json_default as d
+from ..io import atomic_path, sha256_file, write_json
 from . import fastpath
 from .config import LearnerConfig
 from .networks import FeatureTokenAttention, build_bc_network, build_network
@@ -665,8 +666,6 @@ def _save_checkpoint(
 
 
 def _sha256(path: Path) -> str:
-    from ..io import sha256_file
-
     return sha256_file(path)
 
 
@@ -738,8 +737,6 @@ def save_model(path: str | os.PathLike, learner: Learner, meta: dict | None = No
 
 
 def _json_default(o):
-    from ..io import _json_default as d
-
     return d(o)
 
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..cohort.catalog import age_band
 from ..cohort.store import Cohort
 from ..errors import CdsInputError
 from . import physiology as phys
@@ -46,7 +47,6 @@ def admissions(cohort: Cohort, stay_ids=None) -> Admissions:
     f = first.loc[ids]
     stays = cohort.tables["icustays"].merge(cohort.tables["patients"], on="subject_id").set_index("stay_id").loc[ids]
     demo = {k: stays[k].to_numpy() for k in ("gender", "anchor_age", "race", "weight", "elixhauser", "re_admission")}
-    from ..cohort.catalog import age_band
 
     demo["age_band"] = age_band(demo["anchor_age"])
     return Admissions(

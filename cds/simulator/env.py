@@ -17,6 +17,7 @@ import numpy as np
 
 from ..cohort.catalog import BY_NAME, N_ACTIONS, VARIABLE_NAMES, VARIABLES
 from . import physiology as phys
+from .policies import oracle_actions
 from .rewards import RewardConfig
 from .safety import is_critical, is_unsafe
 
@@ -184,8 +185,6 @@ def rollout(policy, params: phys.PatientParams, state: phys.LatentState, demogra
     died, discharged, timeout = (np.zeros(n, bool) for _ in range(3))
     length = np.zeros(n, np.int64)
     policy.reset(sim.view)
-    if with_oracle:
-        from .policies import oracle_actions
     for t in range(T):
         view = sim.view
         active = sim.active.copy()

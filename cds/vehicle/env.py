@@ -43,6 +43,7 @@ def input_feature_names(n: int) -> tuple[str, ...]:
 
 # ----------------------------------------------------------------------------- the observation
 def _fast_kinematics_class():
+    # lazy: highway-env imports pygame and registers its environments; the rule features and the shield need neither
     from highway_env.envs.common.observation import KinematicObservation
 
     class FastKinematics(KinematicObservation):
@@ -86,6 +87,7 @@ def _fast_kinematics_class():
 
 def make_env(config: VehicleConfig, *, render_mode: str | None = None, fast: bool = True):
     """The gymnasium environment of ``config`` with its observation set explicitly."""
+    # lazy: highway-env imports pygame and registers its environments; the rule features and the shield need neither
     import highway_env  # noqa: F401  (registers the highway environments)
 
     env = gym.make(config.env_id, config=config.env_config, render_mode=render_mode)
@@ -216,6 +218,7 @@ def add_sensor_noise(kin: np.ndarray, level: float, rng: np.random.Generator) ->
 def drive_ego_by_idm(env) -> None:
     """Replace the ego vehicle by highway-env's ``IDMVehicle`` at the same state (IDM
     longitudinal control, MOBIL lane changes; it ignores the actions passed to ``step``)."""
+    # lazy: highway-env imports pygame and registers its environments; the rule features and the shield need neither
     from highway_env.vehicle.behavior import IDMVehicle
 
     u = env.unwrapped

@@ -23,13 +23,20 @@ return and speed are both at least the peer's (``tcr_counts``).
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+import torch
+from scipy import stats
+from statsmodels.stats.proportion import proportion_confint
 
-from .config import VehicleConfig
+from ..errors import CdsInputError
+from .config import VehicleConfig, vehicle_preset
 from .env import SafetyThresholds, add_sensor_noise, make_env, safety_measures
+from .explain import VehicleExplainer
+from .policies import IDMPolicy, RandomPolicy, check_vehicle_run, load_run_policy, run_config, run_name
 
 EVAL_SEED_BASE = 100_000
 PEER = "sb3_dqn"
@@ -115,8 +122,6 @@ def rollout(policy, config: VehicleConfig, k: int, *, noise: float = 0.0, env=No
 
 # ----------------------------------------------------------------------------- metrics
 def wilson(k: int, n: int, alpha: float = 0.05) -> list[float]:
-    from statsmodels.stats.proportion import proportion_confint
-
     if n == 0:
         return [math.nan, math.nan]
     lo, hi = proportion_confint(k, n, alpha=alpha, method="wilson")
@@ -124,8 +129,6 @@ def wilson(k: int, n: int, alpha: float = 0.05) -> list[float]:
 
 
 def t_interval(x, alpha: float = 0.05) -> list[float]:
-    from scipy import stats
-
     x = np.asarray(x, dtype=np.float64)
     if x.size < 2:
         return [math.nan, math.nan]
@@ -171,8 +174,6 @@ def metrics(records: list[EpisodeRecord], thresholds: SafetyThresholds = SafetyT
 
 
 def parse_noise(text: str) -> list[float]:
-    from ..errors import CdsInputError
-
     try:
         levels = [float(x) for x in str(text).split(",") if x.strip() != ""]
     except ValueError:
@@ -184,8 +185,6 @@ def parse_noise(text: str) -> list[float]:
 
 # ----------------------------------------------------------------------------- many policies
 def _make_policy(spec: tuple):
-    from .policies import IDMPolicy, RandomPolicy, load_run_policy
-
     kind = spec[0]
     if kind == "random":
         return RandomPolicy(), None
@@ -195,8 +194,6 @@ def _make_policy(spec: tuple):
     policy = load_run_policy(spec[1], shield=shield)
     explainer = None
     if spec[2]:
-        from .explain import VehicleExplainer
-
         explainer = VehicleExplainer.from_run(spec[1], shield=shield)
     return policy, explainer
 
@@ -223,8 +220,6 @@ def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: fl
     """Episodes ``start .. start + episodes - 1`` of the policy ``spec`` (``("random",)``,
     ``("idm",)``, ``("run", path, explain)`` or ``("run", path, explain, False)``: without the
     run's safety shield), in ``workers`` processes."""
-    import torch
-
     ks = list(range(start, start + episodes))
     cdict = config.to_dict()
     threads = torch.get_num_threads()
@@ -233,8 +228,6 @@ def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: fl
         if workers <= 1:
             out = _episodes_job((spec, cdict, ks, noise))
         else:
-            import multiprocessing as mp
-
             chunks = [ks[i::workers] for i in range(workers) if ks[i::workers]]
             with mp.get_context("spawn").Pool(len(chunks)) as pool:
                 parts = pool.map(_episodes_job, [(spec, cdict, c, noise) for c in chunks])
@@ -253,8 +246,6 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
     ``NAME_no_shield`` (same episodes, noise 0 only).
     Returns the ``--json`` document: {"policies": {name: metrics}, "noise": {level: {name:
     metrics}}, ...}."""
-    from .policies import check_vehicle_run, run_config, run_name
-
     config = None
     specs: dict[str, tuple] = {}
     for run in runs:
@@ -269,8 +260,6 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
         if config is None:
             config = run_cfg
     if config is None:
-        from .config import vehicle_preset
-
         config = vehicle_preset()
     for b in baselines:
         specs[b] = (b,)

@@ -36,6 +36,7 @@ from ..explain.lrp import EPSILON, LRPNet
 from ..explain.rules import RuleSet, load_rules
 from . import safety
 from .env import RULE_FEATURES, input_feature_names, rule_features, vehicle_token_names
+from .policies import load_run
 from .spec import ACTION_LABELS, KINEMATIC_FEATURES, OBSERVATION
 
 ATTENTION_MEANING = ("where the model looked (the ego vehicle's query over the vehicle tokens, ego included); "
@@ -63,8 +64,6 @@ class VehicleExplainer:
     @classmethod
     def from_run(cls, run, *, top_k: int = TOP_K, shield: bool | None = None) -> "VehicleExplainer":
         """``shield``: None = as the run was configured, False = without it."""
-        from .policies import load_run
-
         run_dir, manifest, learner, cfg, settings = load_run(run, shield=shield)
         rules_path = run_dir / manifest["artifacts"].get("rules", "rules.json")
         rules = load_rules(rules_path) if rules_path.is_file() else None

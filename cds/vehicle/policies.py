@@ -24,13 +24,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ..errors import CdsInputError
 from ..io import write_json
 from ..rl.config import LearnerConfig, NetworkConfig
 from ..rl.learner import Learner, load_model, save_model
 from ..runs import code_version, read_manifest, resolve_run, unique_run_dir, write_manifest
-from .config import vehicle_preset
+from . import safety
+from .config import VehicleConfig, vehicle_preset
 from .env import drive_ego_by_idm, input_feature_names, make_env
 from .spec import ACTION_LABELS
 
@@ -65,10 +67,8 @@ class RunPolicy:
         obs = np.asarray(obs, dtype=np.float32)
         if self.shield is None:
             return self.learner.greedy(obs), np.zeros(len(obs), bool)
-        from .safety import shield
-
         kin = obs.reshape(len(obs), -1, 5)
-        a, over, _ = shield(self.learner.q_values(obs), kin, self.shield, self.obs_config)
+        a, over, _ = safety.shield(self.learner.q_values(obs), kin, self.shield, self.obs_config)
         return a.astype(np.int64), over
 
 
@@ -111,8 +111,6 @@ def run_name(manifest: dict) -> str:
 
 
 def run_config(manifest: dict):
-    from .config import VehicleConfig
-
     return VehicleConfig.from_dict(manifest["config"]["vehicle"])
 
 
@@ -141,8 +139,6 @@ def _sb3_learner_config(seed: int, steps: int) -> LearnerConfig:
 def sb3_to_learner(model, config: LearnerConfig, n_features: int) -> Learner:
     """Copy an SB3 DQN's online Q-network (Flatten -> Linear/ReLU ... -> Linear) into the
     cds MLP Q-network of the same shape."""
-    import torch
-
     src = [m for m in model.policy.q_net.q_net if isinstance(m, torch.nn.Linear)]
     learner = Learner(config, n_features, len(ACTION_LABELS), for_training=False)
     dst = [m for m in learner.online.head.layers if isinstance(m, torch.nn.Linear)]
@@ -164,10 +160,10 @@ def train_sb3_run(*, steps: int | None = None, seed: int = 42, env_id: str = "hi
     """Train SB3 DQN for ``steps`` environment steps (default: the default preset's) and write
     a vehicle run directory; returns its path."""
     try:
+        # lazy: stable-baselines3 is the optional `vehicle-bench` extra (the sb3_dqn peer)
         from stable_baselines3 import DQN
     except ImportError:
         raise CdsInputError("--algo sb3_dqn needs stable-baselines3: pip install -e '.[vehicle-bench]'") from None
-    import torch
 
     t0 = time.perf_counter()
     vcfg = vehicle_preset("default", algo="dqn", seed=seed, steps=steps, env_id=env_id)
@@ -188,6 +184,7 @@ def train_sb3_run(*, steps: int | None = None, seed: int = 42, env_id: str = "hi
     learner = sb3_to_learner(model, lcfg, vcfg.n_features)
     run_dir = unique_run_dir(Path(out), f"{time.strftime('%Y%m%d-%H%M%S')}-{env_id}-sb3_dqn")
     run_dir.mkdir(parents=True)
+    # lazy: stable-baselines3 is the optional `vehicle-bench` extra (the sb3_dqn peer)
     import stable_baselines3
 
     cfg = {"vehicle": vcfg.replace(learner=lcfg).to_dict(), "sb3": {**SB3_SETTINGS, "net_arch": list(SB3_NET_ARCH),

@@ -27,8 +27,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.numpy import save_file
 
 from ..errors import CdsInputError
+from ..explain.rules import fidelity, fit_rules
 from ..io import atomic_path, write_json
 from ..rl.learner import Learner, save_model, train_offline
 from ..rl.replay import PrioritizedReplay, UniformReplay
@@ -44,6 +48,7 @@ from .env import (
     make_env,
     rule_features,
 )
+from .policies import RunPolicy, load_run_policy
 from .spec import ACTION_LABELS, KINEMATIC_FEATURES
 
 DATA_FORMAT = "cds-vehicle-transitions"
@@ -73,8 +78,6 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     epsilon, mean loss, env steps/s); info holds the replay's states (for the rules) and
     the totals.
     """
-    import torch
-
     lc = config.learner
     n_features, n_actions = config.n_features, len(ACTION_LABELS)
     learner = Learner(lc, n_features, n_actions)
@@ -186,6 +189,7 @@ def idm_action(env) -> int:
     """The discrete meta-action nearest to what highway-env's IDM + MOBIL model would do in
     the ego's place: a lane change if MOBIL picks another lane, else FASTER / SLOWER when
     the IDM acceleration exceeds +-0.5 m/s^2 (and the speed can still change), else IDLE."""
+    # lazy: highway-env imports pygame and registers its environments; the rule features and the shield need neither
     from highway_env.vehicle.behavior import IDMVehicle
 
     u = env.unwrapped
@@ -215,7 +219,6 @@ def collect(config: VehicleConfig, *, steps: int, behaviour: str = "idm", epsilo
         run = Path(behaviour)
         if not (run / "manifest.json").is_file():
             raise CdsInputError(ERR_BEHAVIOUR.format(value=behaviour))
-        from .policies import load_run_policy
 
         greedy = load_run_policy(run)
     n_actions = len(ACTION_LABELS)
@@ -278,8 +281,6 @@ _FIELDS = ("obs", "action", "reward", "next_obs", "terminal", "timeout", "behavi
 
 def save_transitions(path: str | Path, tr: Transitions, meta: dict) -> Path:
     """Transitions as safetensors (numpy arrays; ``timeout`` as uint8), ``meta`` as JSON."""
-    from safetensors.numpy import save_file
-
     path = Path(path)
     arrays = {f: np.ascontiguousarray(getattr(tr, f)) for f in _FIELDS}
     arrays["timeout"] = arrays["timeout"].astype(np.uint8)
@@ -289,8 +290,6 @@ def save_transitions(path: str | Path, tr: Transitions, meta: dict) -> Path:
 
 
 def load_transitions(path: str | Path) -> tuple[Transitions, dict]:
-    from safetensors import safe_open
-
     path = Path(path)
     if not path.is_file():
         raise CdsInputError(ERR_DATA.format(path=path, reason="no such file"))
@@ -310,9 +309,6 @@ def load_transitions(path: str | Path) -> tuple[Transitions, dict]:
 def distill_rules(learner, states: np.ndarray, *, seed: int = 0, shield=None, obs_config: dict | None = None):
     """The CART tree fitted to the policy's actions on ``states`` (rule features): the
     greedy actions, or with ``shield`` (``ShieldSettings``) the shielded ones, as recommended."""
-    from ..explain.rules import fidelity, fit_rules
-    from .policies import RunPolicy
-
     states = states[-RULE_STATES:]
     actions, _ = RunPolicy("rules", learner, shield=shield, obs_config=obs_config).act_batch(states)
     X = rule_features(states.reshape(len(states), -1, 5))
@@ -356,8 +352,6 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
         info.pop("actions")
         train_metrics = {k: v for k, v in info.items()}
     else:
-        import torch
-
         log(f"training {algo} offline on {len(tr)} logged transitions ({config.learner.max_steps} gradient steps)")
         threads = torch.get_num_threads()
         torch.set_num_threads(1)

@@ -24,7 +24,6 @@ import tempfile
 import time
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).parent))
 from _results import update_section  # noqa: E402
 
@@ -41,7 +40,7 @@ def _data():
 
 def ours_steps_per_s(prep, preset: str, algo: str, steps: int) -> float:
     from cds.rl.config import preset as make_preset
-    from cds.rl.learner import train_offline
+    from cds.rl.loop import train_offline
 
     stamps = []
     cfg = make_preset(preset, algo, max_steps=steps, steps_per_epoch=steps, early_stop_patience=0,
@@ -101,7 +100,7 @@ def quality(args) -> None:
     from cds.evaluate.survival import replay, rollout_summary
     from cds.policy import ModelPolicy, SimulatorPolicy
     from cds.rl.config import PRESETS, preset
-    from cds.rl.learner import train_offline
+    from cds.rl.loop import train_offline
     from cds.simulator.admissions import admissions
     from cds.simulator.policies import ClinicianPolicy, OraclePolicy
 

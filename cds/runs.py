@@ -19,7 +19,7 @@ from .errors import CdsInputError
 from .io import write_json
 from .policy import ModelPolicy
 from .prepare import Featurizer
-from .rl.learner import load_model
+from .rl.model_io import load_model
 
 DEFAULT_RUNS = Path("runs")
 ERR_NO_RUN = "run {run!r} not found: no manifest.json in {path}"

@@ -30,7 +30,8 @@ from .policy import ModelPolicy
 from .prepare import Prepared, prepare
 from .reports.patient import write_patient_reports
 from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
-from .rl.learner import save_model, train_offline
+from .rl.loop import train_offline
+from .rl.model_io import save_model
 from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
 
 TRAIN_CONFIG_VERSION = 1

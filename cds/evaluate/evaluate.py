@@ -40,7 +40,8 @@ from ..policy import ModelPolicy, SimulatorPolicy
 from ..prepare import prepare
 from ..prepare.split import Split
 from ..rl.config import LearnerConfig, preset
-from ..rl.learner import load_model, save_model, train_offline
+from ..rl.loop import train_offline
+from ..rl.model_io import load_model, save_model
 from ..runs import load_policy, read_manifest, resolve_run, write_manifest
 from ..simulator.admissions import admissions
 from ..simulator.env import SimConfig, rollout

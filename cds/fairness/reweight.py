@@ -54,7 +54,7 @@ class GroupReweighter:
     """Per-transition loss weights by group, adapted once per epoch.
 
     ``groups``: (N,) group index of each training transition; ``names``: the group labels.
-    Used by :func:`cds.rl.learner.train_offline` through ``weights(idx)``, ``observe(idx,
+    Used by :func:`cds.rl.loop.train_offline` through ``weights(idx)``, ``observe(idx,
     td_abs)`` and ``end_epoch(record)`` (which adds the weights to the epoch's record, so
     a resumed run restores them from its history with ``restore(history)``).
     """

@@ -1,7 +1,9 @@
 """The learner core: transitions, targets, replay, networks, config and the offline learner."""
 
 from .config import PRESETS, LearnerConfig, NetworkConfig
-from .learner import Learner, LoadedModel, load_model, save_model, train_offline
+from .learner import Learner
+from .loop import train_offline
+from .model_io import LoadedModel, load_model, save_model
 from .networks import (
     AttentionQNetwork,
     ConvTrunk,

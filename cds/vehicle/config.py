@@ -33,7 +33,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..rl.config import ERR_BAD_CHOICE, ERR_BAD_VALUE, ERR_UNKNOWN_KEY, LearnerConfig, NetworkConfig, PRESETS
+from ..rl.config import ERR_BAD_CHOICE, ERR_BAD_VALUE, ERR_UNKNOWN_KEY, PRESETS, LearnerConfig, NetworkConfig
 from .spec import KINEMATIC_FEATURES, OBSERVATION, ShieldSettings
 
 ENV_IDS = ("highway-fast-v0", "highway-v0")

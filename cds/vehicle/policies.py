@@ -29,7 +29,8 @@ import torch
 from ..errors import CdsInputError
 from ..io import write_json
 from ..rl.config import LearnerConfig, NetworkConfig
-from ..rl.learner import Learner, load_model, save_model
+from ..rl.learner import Learner
+from ..rl.model_io import load_model, save_model
 from ..runs import code_version, read_manifest, resolve_run, unique_run_dir, write_manifest
 from . import safety
 from .config import VehicleConfig, vehicle_preset

@@ -29,7 +29,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .spec import ACTION_LABELS, DEFAULT_SETTINGS, LANE_WIDTH, OBSERVATION, VEHICLE_LENGTH, ShieldSettings, denormalise
+from .spec import (
+    ACTION_LABELS,
+    DEFAULT_SETTINGS,
+    LANE_WIDTH,
+    OBSERVATION,
+    VEHICLE_LENGTH,
+    ShieldSettings,
+    denormalise,
+)
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(len(ACTION_LABELS))
 

@@ -1,5 +1,5 @@
 """Training in the vehicle domain: online (epsilon-greedy, PER, soft targets) with the
-shared ``cds.rl.learner.Learner``, or offline on logged transitions with ``train_offline``.
+shared ``cds.rl.learner.Learner``, or offline on logged transitions with ``cds.rl.loop.train_offline``.
 
 The online loop, top to bottom, once per environment step t:
 
@@ -34,7 +34,9 @@ from safetensors.numpy import save_file
 from ..errors import CdsInputError
 from ..explain.rules import fidelity, fit_rules
 from ..io import atomic_path, write_json
-from ..rl.learner import Learner, save_model, train_offline
+from ..rl.learner import Learner
+from ..rl.loop import train_offline
+from ..rl.model_io import save_model
 from ..rl.replay import PrioritizedReplay, UniformReplay
 from ..rl.transitions import Transitions
 from ..runs import code_version, unique_run_dir, write_manifest

@@ -47,7 +47,7 @@ def test_reweighter_epoch_record_and_restore():
 def test_one_group_trains_exactly_like_no_reweighting():
     """With a single group every weight stays 1, so training is bit-identical."""
     from cds.rl.config import preset
-    from cds.rl.learner import train_offline
+    from cds.rl.loop import train_offline
     from cds.rl.transitions import Transitions
 
     rng = np.random.default_rng(0)

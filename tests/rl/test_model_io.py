@@ -10,7 +10,8 @@ from safetensors.torch import save_file
 
 from cds.errors import CdsLoadError
 from cds.rl import Learner, LearnerConfig, NetworkConfig, load_model, save_model
-from cds.rl.learner import (
+from cds.rl.learner import ERR_NOT_TRAINABLE
+from cds.rl.model_io import (
     ERR_LOAD_CORRUPT,
     ERR_LOAD_MISSING_TENSOR,
     ERR_LOAD_NOT_FOUND,
@@ -19,7 +20,6 @@ from cds.rl.learner import (
     ERR_LOAD_PICKLE,
     ERR_LOAD_SHAPE,
     ERR_LOAD_UNKNOWN_TENSOR,
-    ERR_NOT_TRAINABLE,
 )
 
 NET = NetworkConfig(d_model=8, n_heads=2, d_k=4, d_ff=16, fc_hidden=(16,))

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from cds.vehicle.config import VehicleConfig, vehicle_preset
-from cds.vehicle.spec import OBSERVATION
 from cds.vehicle.env import (
     NO_VEHICLE_GAP,
     RULE_FEATURES,
@@ -14,6 +13,7 @@ from cds.vehicle.env import (
     make_env,
     rule_features,
 )
+from cds.vehicle.spec import OBSERVATION
 
 
 def _row(x=0.0, y=0.0, vx=0.0, vy=0.0, present=1.0):

@@ -7,11 +7,10 @@ import pytest
 from cds.rl.learner import Learner
 from cds.vehicle import safety
 from cds.vehicle.config import VehicleConfig, vehicle_preset
-from cds.vehicle.spec import ACTION_LABELS
 from cds.vehicle.explain import VehicleExplainer
 from cds.vehicle.policies import RunPolicy
 from cds.vehicle.safety import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
-from cds.vehicle.spec import ShieldSettings
+from cds.vehicle.spec import ACTION_LABELS, ShieldSettings
 from tests.vehicle.test_env import _row
 
 

@@ -1,0 +1,191 @@
+"""The offline training loop: ``train_offline`` samples minibatches from a replay buffer and
+calls ``Learner.update`` on them.
+
+It runs epochs of ``steps_per_epoch`` sampled steps, logs the mean loss and the mean squared
+Bellman error on train (and val) per epoch, decays the lr per epoch, stops early when
+|delta mean loss| < 1e-4 for 10 epochs, and writes atomic checkpoints (checkpoint.py:
+safetensors + JSON, never pickle) from which ``resume=True`` continues bit-exactly.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import _data_sha256, _latest_checkpoint, _load_checkpoint, _save_checkpoint
+from .config import LearnerConfig
+from .learner import Learner
+from .replay import PrioritizedReplay, UniformReplay
+from .transitions import Transitions
+
+
+def _make_replay(config: LearnerConfig, n: int):
+    rng = np.random.default_rng(config.seed)
+    if config.prioritized:
+        return PrioritizedReplay(
+            n,
+            alpha=config.per_alpha,
+            beta0=config.per_beta0,
+            beta_steps=config.max_steps,
+            eps=config.per_eps,
+            capacity=config.replay_capacity,
+            rng=rng,
+        )
+    return UniformReplay(n, capacity=config.replay_capacity, rng=rng)
+
+
+def _eval_subset(transitions: Transitions, max_rows: int | None) -> Transitions:
+    """Evenly spaced rows (deterministic, no RNG), all rows if max_rows is None or >= N."""
+    n = len(transitions)
+    if max_rows is None or n <= max_rows:
+        return transitions
+    return transitions.subset(np.linspace(0, n - 1, max_rows).round().astype(np.int64))
+
+
+def train_offline(
+    transitions: Transitions,
+    config: LearnerConfig,
+    *,
+    val: Transitions | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    checkpoint_every: int = 1000,
+    resume: bool = False,
+    progress: Callable[[int, int, dict], None] | None = None,
+    progress_every: int | None = None,
+    n_actions: int | None = None,
+    on_epoch: Callable[["Learner", dict], None] | None = None,
+    reweight=None,
+) -> tuple[Learner, list[dict]]:
+    """Train on ``transitions`` for up to ``config.max_steps`` gradient steps.
+
+    Returns (learner, history); history has one dict per epoch: epoch, step, loss (mean
+    training loss), msbe_train, msbe_val (None without ``val``), lr, steps_per_s, elapsed_s.
+    ``progress(step, total, dict(loss, msbe, steps_per_s, epoch, lr))`` is called at the end
+    of each epoch (and every ``progress_every`` steps if given). With ``checkpoint_dir``,
+    a checkpoint is written every ``checkpoint_every`` steps and at the end; ``resume=True``
+    continues from the newest one there (or starts afresh if there is none) and ends with
+    the same weights as an uninterrupted run. ``n_actions`` defaults to max(action) + 1.
+    ``reweight``: per-transition loss weights (e.g. ``cds.fairness.reweight.GroupReweighter``):
+    ``weights(idx)`` multiplies the PER weights, ``observe(idx, td_abs)`` sees each batch,
+    ``end_epoch(record)`` adapts them, ``restore(history)`` on resume.
+    """
+    n = len(transitions)
+    if n == 0:
+        raise ValueError("train_offline: no transitions")
+    if checkpoint_every < 1:
+        raise ValueError(f"train_offline: checkpoint_every must be >= 1, got {checkpoint_every}")
+    n_actions = int(n_actions if n_actions is not None else transitions.action.max() + 1)
+    if transitions.action.max() >= n_actions:
+        raise ValueError(f"train_offline: action id {int(transitions.action.max())} >= n_actions {n_actions}")
+    learner = Learner(config, transitions.n_features, n_actions)
+    replay = _make_replay(config, n)
+    loop = {
+        "step": 0,
+        "epoch": 0,
+        "epoch_loss_sum": 0.0,
+        "epoch_steps": 0,
+        "stable_epochs": 0,
+        "prev_loss": None,
+        "done": False,
+    }
+    history: list[dict] = []
+    ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    data_sha = _data_sha256(transitions) if ckpt_dir is not None else None
+    if ckpt_dir is not None and resume:
+        found = _latest_checkpoint(ckpt_dir)
+        if found is not None:
+            loop, history = _load_checkpoint(found, learner, replay, config, data_sha)
+            if reweight is not None:
+                reweight.restore(history)
+    if loop["done"]:
+        return learner, history
+
+    # the data as torch tensors (shared memory, no copies); batches are gathered with index_select
+    obs_t, next_t = torch.from_numpy(transitions.obs), torch.from_numpy(transitions.next_obs)
+    act_t, rew_t = torch.from_numpy(transitions.action), torch.from_numpy(transitions.reward)
+    term_t = torch.from_numpy(transitions.terminal)
+    train_eval = _eval_subset(transitions, config.eval_max_transitions)
+    val_eval = _eval_subset(val, config.eval_max_transitions) if val is not None else None
+    total, spe, B = config.max_steps, config.steps_per_epoch, config.batch_size
+    last_msbe = history[-1]["msbe_train"] if history else None
+    t_epoch, steps_timed, t_start = time.perf_counter(), 0, time.perf_counter()
+    steps_per_s = float("nan")
+
+    while loop["step"] < total and not loop["done"]:
+        idx, w = replay.sample(B)
+        if reweight is not None:
+            w = w * reweight.weights(idx)
+        it = torch.from_numpy(idx)
+        out = learner.update(
+            obs_t.index_select(0, it),
+            act_t.index_select(0, it),
+            rew_t.index_select(0, it),
+            next_t.index_select(0, it),
+            term_t.index_select(0, it),
+            torch.from_numpy(w),
+        )
+        replay.update_priorities(idx, out["td_abs"])
+        if reweight is not None:
+            reweight.observe(idx, out["td_abs"])
+        loop["step"] += 1
+        loop["epoch_steps"] += 1
+        loop["epoch_loss_sum"] += out["loss"]
+        steps_timed += 1
+        step = loop["step"]
+
+        end_epoch = loop["epoch_steps"] >= spe or step >= total
+        if end_epoch:
+            now = time.perf_counter()
+            steps_per_s = steps_timed / max(now - t_epoch, 1e-9)
+            mean_loss = loop["epoch_loss_sum"] / loop["epoch_steps"]
+            last_msbe = learner.msbe(train_eval)
+            record = {
+                "epoch": loop["epoch"],
+                "step": step,
+                "loss": mean_loss,
+                "msbe_train": last_msbe,
+                "msbe_val": learner.msbe(val_eval) if val_eval is not None else None,
+                "lr": learner.optimizer.param_groups[0]["lr"],
+                "beta": replay.beta,
+                "steps_per_s": steps_per_s,
+                "elapsed_s": now - t_start,
+            }
+            if reweight is not None:
+                reweight.end_epoch(record)
+            history.append(record)
+            if on_epoch is not None:  # e.g. refit the rules (Algorithm 1, step 12); must not draw random numbers
+                on_epoch(learner, record)
+            learner.scheduler.step()  # lr decay once per epoch
+            prev = loop["prev_loss"]
+            if prev is not None and abs(mean_loss - prev) < config.early_stop_delta:
+                loop["stable_epochs"] += 1
+            else:
+                loop["stable_epochs"] = 0
+            loop["prev_loss"] = mean_loss
+            if config.early_stop_patience and loop["stable_epochs"] >= config.early_stop_patience:
+                loop["done"] = True
+            loop["epoch"] += 1
+            loop["epoch_loss_sum"], loop["epoch_steps"] = 0.0, 0
+            t_epoch, steps_timed = time.perf_counter(), 0
+        if step >= total:
+            loop["done"] = True
+        if ckpt_dir is not None and (step % checkpoint_every == 0 or loop["done"]):
+            _save_checkpoint(ckpt_dir, learner, replay, loop, history, data_sha)
+        if progress is not None and (end_epoch or (progress_every and step % progress_every == 0)):
+            progress(
+                step,
+                total,
+                {
+                    "loss": out["loss"] if not end_epoch else history[-1]["loss"],
+                    "msbe": last_msbe,
+                    "steps_per_s": steps_per_s,
+                    "epoch": loop["epoch"],
+                    "lr": learner.optimizer.param_groups[0]["lr"],
+                },
+            )
+    return learner, history

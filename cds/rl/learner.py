@@ -34,7 +34,7 @@ import torch
 from . import fastpath
 from .config import LearnerConfig
 from .networks import FeatureTokenAttention, build_bc_network, build_network
-from .targets import bcq_mask, cql_penalty, double_dqn_target, dqn_target
+from .targets import bcq_mask, cql_penalty, td_terms
 from .transitions import Transitions
 
 ERR_NOT_TRAINABLE = "this learner was built without an optimizer (for_training=False); it cannot be updated"
@@ -81,7 +81,6 @@ class Learner:
             self._bc_flat, self._bc_flat_grad = _flatten_parameters(self.bc)
             if for_training:
                 self.bc_optimizer = torch.optim.Adam([self._bc_flat], lr=config.lr, fused=True)
-        self._target_fn = double_dqn_target if config.double else dqn_target
         # buffers (BatchNorm statistics): floats are soft-updated like the weights, counters copied
         self._soft_src, self._soft_dst, self._copy_src, self._copy_dst = [], [], [], []
         for (_, src), (_, dst) in zip(self.online.named_buffers(), self.target.named_buffers()):
@@ -188,11 +187,8 @@ class Learner:
         else:
             q_all, q_next_online = self.online(obs), None
 
-        with torch.no_grad():
-            y = self._target_fn(rewards, terminal, q_next_online, q_next_target, cfg.gamma, mask)
-        q_sa = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
-        td = y - q_sa
-        td_loss = (weights * td.square()).sum() / B
+        td, td_loss = td_terms(q_all, actions, rewards, terminal, q_next_target, cfg.gamma,
+                               q_next_online=q_next_online, mask=mask, weights=weights)[2:]
         loss = td_loss
         out: dict[str, Any] = {}
         if cfg.cql_alpha > 0:
@@ -213,12 +209,10 @@ class Learner:
             q_all, q_next_online = q_cat[:B], q_cat[B:]
         else:
             (q_all, cache), q_next_online = self._kernel.forward(obs, keep=B), None
-        y = self._target_fn(rewards, terminal, q_next_online, q_next_target, cfg.gamma, mask)
-        a = actions.unsqueeze(1)
-        q_sa = q_all.gather(1, a).squeeze(1)
-        td = y - q_sa
-        td_loss = (weights * td.square()).sum() / B
+        _, q_sa, td, td_loss = td_terms(q_all, actions, rewards, terminal, q_next_target, cfg.gamma,
+                                        q_next_online=q_next_online, mask=mask, weights=weights)
         loss = td_loss
+        a = actions.unsqueeze(1)
         # dL/dQ(s_i, a_i) = -2 w_i td_i / B; zero for the other actions
         dq = torch.zeros_like(q_all).scatter_(1, a, (weights * td).mul_(-2.0 / B).unsqueeze(1))
         out: dict[str, Any] = {}
@@ -302,16 +296,10 @@ class Learner:
                 mask = bcq_mask(
                     torch.softmax(self._eval_forward(self.bc, nxt), dim=1), self.config.bcq_threshold
                 )
-            y = self._target_fn(
-                torch.from_numpy(transitions.reward[sl]),
-                torch.from_numpy(transitions.terminal[sl]),
-                q_next_online,
-                q_next_target,
-                self.config.gamma,
-                mask,
-            )
-            q_sa = q_all.gather(1, torch.from_numpy(transitions.action[sl]).unsqueeze(1)).squeeze(1)
-            total += float((y - q_sa).double().square().sum())
+            td = td_terms(q_all, torch.from_numpy(transitions.action[sl]), torch.from_numpy(transitions.reward[sl]),
+                          torch.from_numpy(transitions.terminal[sl]), q_next_target, self.config.gamma,
+                          q_next_online=q_next_online, mask=mask).error
+            total += float(td.double().square().sum())
         return total / n
 
     # ------------------------------------------------------------------ state

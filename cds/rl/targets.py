@@ -6,6 +6,8 @@ out by hand (tests/rl/test_targets.py).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
@@ -55,6 +57,44 @@ def dqn_target(
         q_next_target = q_next_target.masked_fill(~mask, float("-inf"))
     target_max = q_next_target.max(dim=1).values
     return reward + gamma * (1.0 - terminal) * target_max
+
+
+class TDTerms(NamedTuple):
+    target: torch.Tensor  # y_i, (B,), no gradient
+    q_taken: torch.Tensor  # Q(s_i, a_i; theta), (B,)
+    error: torch.Tensor  # delta_i = y_i - Q(s_i, a_i; theta), (B,)
+    loss: torch.Tensor  # sum_i w_i delta_i^2 / B, a scalar
+
+
+def td_terms(
+    q_all: torch.Tensor,  # (B, A)  Q(s, .; theta)
+    actions: torch.Tensor,  # (B,) int64
+    reward: torch.Tensor,  # (B,)
+    terminal: torch.Tensor,  # (B,) 1.0 = no bootstrap
+    q_next_target: torch.Tensor,  # (B, A)  Q(s', .; theta^-)
+    gamma: float,
+    *,
+    q_next_online: torch.Tensor | None = None,  # (B, A)  Q(s', .; theta): given = the double-DQN target
+    mask: torch.Tensor | None = None,  # (B, A) bool, allowed next actions
+    weights: torch.Tensor | None = None,  # (B,) importance weights; None = 1
+) -> TDTerms:
+    """The TD step of every learner and of the MSBE, in one place (CleanRL's dqn.py, inline):
+
+        y     = double_dqn_target(...)  if q_next_online is given, else dqn_target(...)   (no grad)
+        q_sa  = Q(s, .).gather(1, a)
+        delta = y - q_sa
+        loss  = sum_i w_i delta_i^2 / B
+    """
+    with torch.no_grad():
+        if q_next_online is not None:
+            y = double_dqn_target(reward, terminal, q_next_online, q_next_target, gamma, mask)
+        else:
+            y = dqn_target(reward, terminal, None, q_next_target, gamma, mask)
+    q_sa = q_all.gather(1, actions.unsqueeze(1)).squeeze(1)
+    td = y - q_sa
+    sq = td.square()
+    loss = (sq if weights is None else weights * sq).sum() / q_all.shape[0]
+    return TDTerms(y, q_sa, td, loss)
 
 
 def per_importance_weights(priorities_sampled: np.ndarray, total: float, n: int, beta: float) -> np.ndarray:

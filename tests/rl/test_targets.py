@@ -13,6 +13,7 @@ from cds.rl.targets import (
     double_dqn_target,
     dqn_target,
     per_importance_weights,
+    td_terms,
 )
 
 # 3 transitions, 2 actions, gamma = 0.5 (exact in binary)
@@ -97,3 +98,22 @@ def test_bcq_mask_by_hand():
     assert np.array_equal(bcq_mask(probs, 0.6), [[True, True, False], [False, False, True]])  # 0.3/0.5 >= 0.6
     assert bcq_mask(probs, 0.0).all()  # threshold 0: unconstrained
     assert np.array_equal(bcq_mask(probs, 1.0), [[True, False, False], [False, False, True]])  # greedy BC
+
+
+def test_td_terms_by_hand():
+    # Q(s, .) rows and the logged actions: Q(s_i, a_i) = 4, 1, -2
+    q_all = torch.tensor([[2.0, 4.0], [1.0, 3.0], [0.0, -2.0]], requires_grad=True)
+    a = torch.tensor([1, 0, 1])
+    # double target y = 11, 15.5, -1 (test_double_dqn_target_by_hand): delta = 7, 14.5, 1
+    t = td_terms(q_all, a, R, TERM, Q_NEXT_TARGET, 0.5, q_next_online=Q_NEXT_ONLINE)
+    assert torch.equal(t.target, torch.tensor([11.0, 15.5, -1.0]))
+    assert torch.equal(t.q_taken.detach(), torch.tensor([4.0, 1.0, -2.0]))
+    assert torch.equal(t.error.detach(), torch.tensor([7.0, 14.5, 1.0]))
+    assert float(t.loss) == (49.0 + 210.25 + 1.0) / 3  # 86.75, exact
+    # the gradient reaches Q(s_i, a_i) only: dL/dQ(s_i, a_i) = -2 delta_i / B; y carries none
+    t.loss.backward()
+    assert torch.allclose(q_all.grad, torch.tensor([[0.0, -14.0], [-29.0, 0.0], [0.0, -2.0]]) / 3)
+    # without q_next_online: the DQN target (y = 11, 20.5, -1); weights scale each squared error
+    t = td_terms(q_all.detach(), a, R, TERM, Q_NEXT_TARGET, 0.5, weights=torch.tensor([1.0, 0.5, 2.0]))
+    assert torch.equal(t.error, torch.tensor([7.0, 19.5, 1.0]))
+    assert float(t.loss) == pytest.approx((49.0 + 0.5 * 380.25 + 2.0) / 3, rel=1e-7)

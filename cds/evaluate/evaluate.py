@@ -19,7 +19,6 @@ One plain function, :func:`evaluate_run`, strings the steps together:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import sys
@@ -231,13 +230,6 @@ class Contender:
     info: dict = dataclasses.field(default_factory=dict)
 
 
-def _data_sha(tr) -> str:
-    h = hashlib.sha256()
-    for a in (tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal, tr.timeout):
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
-
-
 def _cache_ok(folder: Path, expected: dict) -> bool:
     meta_path = folder / "baseline.json"
     if not (meta_path.is_file() and (folder / "model.safetensors").is_file()):
@@ -321,7 +313,7 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts: Evaluate
     train_opts = manifest["config"]["train"]
     lcfg = LearnerConfig.from_dict(manifest["config"]["learner"])
     n_actions = cohort.n_actions
-    data_sha = _data_sha(prep.train)
+    data_sha = prep.train.sha256()
     test = prep.test
     out = []
 

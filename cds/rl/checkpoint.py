@@ -7,12 +7,10 @@ the same weights as an uninterrupted run (tests/rl/test_checkpoint.py).
 from __future__ import annotations
 
 import glob
-import hashlib
 import json
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
 from safetensors.torch import save_file
 
@@ -21,19 +19,10 @@ from ..io import atomic_path, sha256_file, write_json
 from .config import LearnerConfig
 from .learner import Learner
 from .model_io import ERR_LOAD_NOT_MODEL, FORMAT_VERSION, _assign, _read_safetensors
-from .transitions import Transitions
 
 CHECKPOINT_FORMAT = "cds-checkpoint"
 ERR_CKPT_HASH = "{path}: checkpoint tensors do not match the sha256 recorded in {json}"
 ERR_CKPT_MISMATCH = "{path}: checkpoint was written for a different {what}; refusing to resume"
-
-
-def _data_sha256(tr: Transitions) -> str:
-    h = hashlib.sha256()
-    for arr in (tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal):
-        h.update(str(arr.shape).encode())
-        h.update(np.ascontiguousarray(arr).data)
-    return h.hexdigest()
 
 
 def _optim_state(opt: torch.optim.Optimizer, prefix: str) -> tuple[dict[str, torch.Tensor], dict]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import _data_sha256, _latest_checkpoint, _load_checkpoint, _save_checkpoint
+from .checkpoint import _latest_checkpoint, _load_checkpoint, _save_checkpoint
 from .config import LearnerConfig
 from .learner import Learner
 from .replay import PrioritizedReplay, UniformReplay
@@ -95,7 +95,7 @@ def train_offline(
     }
     history: list[dict] = []
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
-    data_sha = _data_sha256(transitions) if ckpt_dir is not None else None
+    data_sha = transitions.sha256() if ckpt_dir is not None else None
     if ckpt_dir is not None and resume:
         found = _latest_checkpoint(ckpt_dir)
         if found is not None:

@@ -8,6 +8,7 @@ a real observation and the target bootstraps from it as usual.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -98,6 +99,17 @@ class Transitions:
     def n_features(self) -> int:
         """F for ``(N, F)`` observations, the channel count C for images."""
         return int(self.obs.shape[1])
+
+    def sha256(self) -> str:
+        """The identity of the data a learner trains on: sha256 over the shape, dtype and bytes
+        of obs, action, reward, next_obs, terminal and timeout (checkpoints and the baseline
+        cache of ``cds evaluate`` refuse data with another hash)."""
+        h = hashlib.sha256()
+        for name in ("obs", "action", "reward", "next_obs", "terminal", "timeout"):
+            arr = np.ascontiguousarray(getattr(self, name))
+            h.update(f"{name}{arr.shape}{arr.dtype.str}".encode())
+            h.update(arr.data)
+        return h.hexdigest()
 
     def subset(self, idx) -> Transitions:
         """Rows ``idx`` (integer indices or a boolean mask) as a new ``Transitions``."""

@@ -78,3 +78,17 @@ def test_bad_values():
     f["terminal"][3] = 0.5
     with pytest.raises(ValueError, match="values must be 0.0 or 1.0, row 3"):
         Transitions(**f)
+
+
+def test_sha256_names_the_training_arrays_timeout_and_shape_included():
+    tr = make_transitions(20, 4, 3, seed=0)
+    assert tr.sha256() == make_transitions(20, 4, 3, seed=0).sha256()
+    assert tr.sha256() == tr.subset(np.arange(20)).sha256()  # a copy of the same data
+    flipped = tr.subset(np.arange(20))
+    flipped.timeout[0] = not flipped.timeout[0]
+    assert flipped.sha256() != tr.sha256()
+    # the same bytes in another shape are other data
+    reshaped = Transitions(**{**{f: getattr(tr, f) for f in ("action", "reward", "terminal", "timeout",
+                                                                "behaviour_prob", "stay_id", "step")},
+                              "obs": tr.obs.reshape(20, 2, 2, 1), "next_obs": tr.next_obs.reshape(20, 2, 2, 1)})
+    assert reshaped.sha256() != tr.sha256()

@@ -2,7 +2,7 @@
 
 from .config import PRESETS, LearnerConfig, NetworkConfig
 from .learner import Learner
-from .loop import train_offline
+from .loop import TrainResult, train_offline
 from .model_io import LoadedModel, load_model, save_model
 from .networks import (
     AttentionQNetwork,
@@ -31,6 +31,7 @@ __all__ = [
     "NetworkConfig",
     "PrioritizedReplay",
     "SumTree",
+    "TrainResult",
     "Transitions",
     "UniformReplay",
     "attention_rollout",

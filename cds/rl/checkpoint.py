@@ -57,10 +57,10 @@ def _load_optim_state(opt: torch.optim.Optimizer, prefix: str, tensors: dict, me
 
 
 def _save_checkpoint(
-    ckpt_dir: Path, learner: Learner, replay, loop: dict, history: list, data_sha: str
+    ckpt_dir: Path, learner: Learner, replay, loop, history: list, data_sha: str
 ) -> Path:
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    step = loop["step"]
+    step = loop.step
     stem = f"ckpt-{step:010d}"
     tensors = {k: v.detach().clone().contiguous() for k, v in learner.tensors().items()}
     opt_t, opt_meta = _optim_state(learner.optimizer, "optim")
@@ -85,7 +85,7 @@ def _save_checkpoint(
         "n_features": learner.n_features,
         "n_actions": learner.n_actions,
         "data_sha256": data_sha,
-        "loop": loop,
+        "loop": loop.to_dict(),
         "history": history,
         "optimizer": opt_meta,
         "bc_optimizer": bc_meta,
@@ -141,4 +141,4 @@ def _load_checkpoint(json_path: Path, learner: Learner, replay, config: LearnerC
         rstate["priorities"] = tensors["replay.priorities"].numpy()
     replay.load_state_dict(rstate)
     torch.set_rng_state(tensors["rng.torch"])
-    return meta["loop"], meta["history"]
+    return meta["loop"], meta["history"]  # (the loop state as a dict: LoopState.from_dict)

@@ -9,10 +9,13 @@ safetensors + JSON, never pickle) from which ``resume=True`` continues bit-exact
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -22,6 +25,34 @@ from .config import LearnerConfig
 from .learner import Learner
 from .replay import PrioritizedReplay, UniformReplay
 from .transitions import Transitions
+
+
+@dataclass
+class LoopState:
+    """Where the loop is; saved in every checkpoint (as JSON) and restored on resume."""
+
+    step: int = 0  # gradient steps taken
+    epoch: int = 0  # epochs completed
+    epoch_loss_sum: float = 0.0  # sum of the losses of the current epoch's steps
+    epoch_steps: int = 0  # steps in the current epoch
+    stable_epochs: int = 0  # consecutive epochs whose mean loss moved less than early_stop_delta
+    prev_loss: float | None = None  # the previous epoch's mean loss
+    done: bool = False  # finished: the step budget is spent or the loss has settled
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LoopState":
+        return cls(**d)
+
+
+class TrainResult(NamedTuple):
+    """What ``train_offline`` returns: the trained learner and one record per epoch
+    (unpacks as ``learner, history``)."""
+
+    learner: Learner
+    history: list[dict]
 
 
 def _make_replay(config: LearnerConfig, n: int):
@@ -60,10 +91,10 @@ def train_offline(
     n_actions: int | None = None,
     on_epoch: Callable[["Learner", dict], None] | None = None,
     reweight=None,
-) -> tuple[Learner, list[dict]]:
+) -> TrainResult:
     """Train on ``transitions`` for up to ``config.max_steps`` gradient steps.
 
-    Returns (learner, history); history has one dict per epoch: epoch, step, loss (mean
+    Returns ``TrainResult(learner, history)``; history has one dict per epoch: epoch, step, loss (mean
     training loss), msbe_train, msbe_val (None without ``val``), lr, steps_per_s, elapsed_s.
     ``progress(step, total, dict(loss, msbe, steps_per_s, epoch, lr))`` is called at the end
     of each epoch (and every ``progress_every`` steps if given). With ``checkpoint_dir``,
@@ -84,26 +115,19 @@ def train_offline(
         raise ValueError(f"train_offline: action id {int(transitions.action.max())} >= n_actions {n_actions}")
     learner = Learner(config, transitions.n_features, n_actions)
     replay = _make_replay(config, n)
-    loop = {
-        "step": 0,
-        "epoch": 0,
-        "epoch_loss_sum": 0.0,
-        "epoch_steps": 0,
-        "stable_epochs": 0,
-        "prev_loss": None,
-        "done": False,
-    }
+    loop = LoopState()
     history: list[dict] = []
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
     data_sha = transitions.sha256() if ckpt_dir is not None else None
     if ckpt_dir is not None and resume:
         found = _latest_checkpoint(ckpt_dir)
         if found is not None:
-            loop, history = _load_checkpoint(found, learner, replay, config, data_sha)
+            state, history = _load_checkpoint(found, learner, replay, config, data_sha)
+            loop = LoopState.from_dict(state)
             if reweight is not None:
                 reweight.restore(history)
-    if loop["done"]:
-        return learner, history
+    if loop.done:
+        return TrainResult(learner, history)
 
     # the data as torch tensors (shared memory, no copies); batches are gathered with index_select
     obs_t, next_t = torch.from_numpy(transitions.obs), torch.from_numpy(transitions.next_obs)
@@ -116,7 +140,7 @@ def train_offline(
     t_epoch, steps_timed, t_start = time.perf_counter(), 0, time.perf_counter()
     steps_per_s = float("nan")
 
-    while loop["step"] < total and not loop["done"]:
+    while loop.step < total and not loop.done:
         idx, w = replay.sample(B)
         if reweight is not None:
             w = w * reweight.weights(idx)
@@ -132,20 +156,20 @@ def train_offline(
         replay.update_priorities(idx, out["td_abs"])
         if reweight is not None:
             reweight.observe(idx, out["td_abs"])
-        loop["step"] += 1
-        loop["epoch_steps"] += 1
-        loop["epoch_loss_sum"] += out["loss"]
+        loop.step += 1
+        loop.epoch_steps += 1
+        loop.epoch_loss_sum += out["loss"]
         steps_timed += 1
-        step = loop["step"]
+        step = loop.step
 
-        end_epoch = loop["epoch_steps"] >= spe or step >= total
+        end_epoch = loop.epoch_steps >= spe or step >= total
         if end_epoch:
             now = time.perf_counter()
             steps_per_s = steps_timed / max(now - t_epoch, 1e-9)
-            mean_loss = loop["epoch_loss_sum"] / loop["epoch_steps"]
+            mean_loss = loop.epoch_loss_sum / loop.epoch_steps
             last_msbe = learner.msbe(train_eval)
             record = {
-                "epoch": loop["epoch"],
+                "epoch": loop.epoch,
                 "step": step,
                 "loss": mean_loss,
                 "msbe_train": last_msbe,
@@ -161,20 +185,20 @@ def train_offline(
             if on_epoch is not None:  # e.g. refit the rules (Algorithm 1, step 12); must not draw random numbers
                 on_epoch(learner, record)
             learner.scheduler.step()  # lr decay once per epoch
-            prev = loop["prev_loss"]
+            prev = loop.prev_loss
             if prev is not None and abs(mean_loss - prev) < config.early_stop_delta:
-                loop["stable_epochs"] += 1
+                loop.stable_epochs += 1
             else:
-                loop["stable_epochs"] = 0
-            loop["prev_loss"] = mean_loss
-            if config.early_stop_patience and loop["stable_epochs"] >= config.early_stop_patience:
-                loop["done"] = True
-            loop["epoch"] += 1
-            loop["epoch_loss_sum"], loop["epoch_steps"] = 0.0, 0
+                loop.stable_epochs = 0
+            loop.prev_loss = mean_loss
+            if config.early_stop_patience and loop.stable_epochs >= config.early_stop_patience:
+                loop.done = True
+            loop.epoch += 1
+            loop.epoch_loss_sum, loop.epoch_steps = 0.0, 0
             t_epoch, steps_timed = time.perf_counter(), 0
         if step >= total:
-            loop["done"] = True
-        if ckpt_dir is not None and (step % checkpoint_every == 0 or loop["done"]):
+            loop.done = True
+        if ckpt_dir is not None and (step % checkpoint_every == 0 or loop.done):
             _save_checkpoint(ckpt_dir, learner, replay, loop, history, data_sha)
         if progress is not None and (end_epoch or (progress_every and step % progress_every == 0)):
             progress(
@@ -184,8 +208,8 @@ def train_offline(
                     "loss": out["loss"] if not end_epoch else history[-1]["loss"],
                     "msbe": last_msbe,
                     "steps_per_s": steps_per_s,
-                    "epoch": loop["epoch"],
+                    "epoch": loop.epoch,
                     "lr": learner.optimizer.param_groups[0]["lr"],
                 },
             )
-    return learner, history
+    return TrainResult(learner, history)

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .cohort.generate import NAME_RE, generate_cohort
 from .cohort.store import cohort_path, load_cohort, read_meta
@@ -33,6 +32,7 @@ from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
 from .rl.loop import train_offline
 from .rl.model_io import save_model
 from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
+from .threads import single_thread
 
 TRAIN_CONFIG_VERSION = 1
 ERR_PRESET = "--preset {value!r} is not one of {choices}"
@@ -142,12 +142,8 @@ def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: boo
     rollouts of these small networks are fastest that way on CPU (two threads made the
     explanation step of a small run 8x slower on a busy 2-core machine).
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         return _train(opts, resume=resume, progress=progress)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> Path:

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .. import __version__
 from ..cohort.store import load_cohort
@@ -45,6 +44,7 @@ from ..runs import load_policy, read_manifest, resolve_run, write_manifest
 from ..simulator.admissions import admissions
 from ..simulator.env import SimConfig, rollout
 from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
+from ..threads import single_thread
 from . import stats
 from .d3rlpy_baselines import D3rlpyPolicy, fit, load_algo, save_algo
 from .d3rlpy_baselines import msbe as d3rlpy_msbe
@@ -251,13 +251,9 @@ def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions
         return load_model(folder / "model.safetensors").learner, {**_train_info(meta), "cached": True}
     log(f"training baseline {name}: {cfg.max_steps} gradient steps on {len(prep.train)} transitions")
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     t = time.perf_counter()
-    try:
+    with single_thread():
         learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions)
-    finally:
-        torch.set_num_threads(threads)
     train_s = time.perf_counter() - t
     folder.mkdir(parents=True, exist_ok=True)
     save_model(folder, learner, {"baseline": name})
@@ -279,15 +275,11 @@ def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha:
         return load_algo(folder / "model.safetensors")[0], {**_train_info(meta), "cached": True}
     log(f"training baseline {name} (d3rlpy): {lcfg.max_steps} gradient steps on {len(prep.train)} transitions")
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     t = time.perf_counter()
-    try:
+    with single_thread():
         algo = fit(algo_name, prep.train, n_actions, steps=lcfg.max_steps, seed=lcfg.seed,
                    batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma,
                    steps_per_epoch=lcfg.max_steps)
-    finally:
-        torch.set_num_threads(threads)
     train_s = time.perf_counter() - t
     folder.mkdir(parents=True, exist_ok=True)
     save_algo(folder / "model.safetensors", algo, algo_name, n_features=prep.train.n_features,
@@ -397,13 +389,9 @@ def evaluate_run(run: str | os.PathLike, *, options: EvaluateOptions = EvaluateO
     ``<run>/reports/evaluation.pdf`` and records both in the manifest. Torch runs on one thread
     (as in ``cds train``): the batched forward passes of the rollouts are fastest so on a shared
     2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         return _evaluate_run(run, options=options, json_path=json_path, pdf_path=pdf_path,
                              update_manifest=update_manifest)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_manifest: bool) -> EvaluationResult:

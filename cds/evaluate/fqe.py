@@ -22,6 +22,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from ..threads import single_thread
 from .d3rlpy_baselines import _quiet_import
 
 ERR_UNENDED = "fit_fqe: the last row must end an episode (end[-1] == 1)"
@@ -61,13 +62,9 @@ def fit_fqe(obs: np.ndarray, action: np.ndarray, reward: np.ndarray, end: np.nda
                                   target_update_interval=target_update_interval)
     fqe = d3rlpy.ope.DiscreteFQE(algo=_PolicyAlgo(policy), config=config, device="cpu:0")
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small matrices: one thread is the fastest on CPU (as in cds train)
-    try:
+    with single_thread():  # small matrices: one thread is the fastest on CPU (as in cds train)
         fqe.fit(dataset, n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
                 logger_adapter=d3rlpy.logging.NoopAdapterFactory(), save_interval=10**9)
-    finally:
-        torch.set_num_threads(threads)
     return fqe
 
 

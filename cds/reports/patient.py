@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .. import __version__
 from ..cohort.catalog import ACTION_LABELS, ANTIBIOTIC_LEVELS, BY_NAME, FLUID_LEVELS
@@ -40,6 +39,7 @@ from ..errors import CdsInputError
 from ..explain.explanation import Explainer
 from ..io import sha256_file, write_json
 from ..runs import read_manifest, resolve_run, write_manifest
+from ..threads import single_thread
 from .raster import SERIES, Canvas, bar_panel, fmt, legend, line_panel, step_panel
 from .render import FIGURE_SCHEME, Appendix, ensure_inside, output_path, render_pdf, worker_init
 
@@ -500,17 +500,13 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
                 index.append(_index_entry(payload, target))
                 yield payload, str(target), timeout_s
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the workers have the other cores
-    try:
+    with single_thread():  # the workers have the other cores
         if workers == 1:
             paths = [Path(render_patient(j)) for j in jobs()]
         else:
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                      initializer=worker_init) as pool:
                 paths = [Path(d) for d in pool.map(render_patient, jobs(), chunksize=2)]
-    finally:
-        torch.set_num_threads(threads)
     seconds = time.perf_counter() - t0
     index_path = write_json(out_dir / INDEX, {"schema": "cds.patient_reports/1", "run_id": manifest.get("run_id"),
                                               "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "seconds": seconds,

@@ -28,11 +28,11 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import torch
 from scipy import stats
 from statsmodels.stats.proportion import proportion_confint
 
 from ..errors import CdsInputError
+from ..threads import single_thread
 from .config import VehicleConfig, vehicle_preset
 from .env import SafetyThresholds, add_sensor_noise, make_env, safety_measures
 from .explain import VehicleExplainer
@@ -222,9 +222,7 @@ def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: fl
     run's safety shield), in ``workers`` processes."""
     ks = list(range(start, start + episodes))
     cdict = config.to_dict()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         if workers <= 1:
             out = _episodes_job((spec, cdict, ks, noise))
         else:
@@ -232,8 +230,6 @@ def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: fl
             with mp.get_context("spawn").Pool(len(chunks)) as pool:
                 parts = pool.map(_episodes_job, [(spec, cdict, c, noise) for c in chunks])
             out = sorted((d for p in parts for d in p), key=lambda d: d["episode"])
-    finally:
-        torch.set_num_threads(threads)
     return [EpisodeRecord(**d) for d in out]
 
 

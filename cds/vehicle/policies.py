@@ -32,10 +32,11 @@ from ..rl.config import LearnerConfig, NetworkConfig
 from ..rl.learner import Learner
 from ..rl.model_io import load_model, save_model
 from ..runs import code_version, read_manifest, resolve_run, unique_run_dir, write_manifest
+from ..threads import single_thread
 from . import safety
 from .config import VehicleConfig, vehicle_preset
 from .env import drive_ego_by_idm, input_feature_names, make_env
-from .spec import ACTION_LABELS
+from .spec import ACTION_LABELS, KINEMATIC_FEATURES
 
 ERR_NOT_VEHICLE = "{run}: not a vehicle run (its manifest has no domain 'vehicle')"
 SB3_SETTINGS = dict(learning_rate=5e-4, buffer_size=15_000, learning_starts=200, batch_size=32, gamma=0.8,
@@ -68,7 +69,7 @@ class RunPolicy:
         obs = np.asarray(obs, dtype=np.float32)
         if self.shield is None:
             return self.learner.greedy(obs), np.zeros(len(obs), bool)
-        kin = obs.reshape(len(obs), -1, 5)
+        kin = obs.reshape(len(obs), -1, len(KINEMATIC_FEATURES))
         a, over, _ = safety.shield(self.learner.q_values(obs), kin, self.shield, self.obs_config)
         return a.astype(np.int64), over
 
@@ -170,14 +171,10 @@ def train_sb3_run(*, steps: int | None = None, seed: int = 42, env_id: str = "hi
     vcfg = vehicle_preset("default", algo="dqn", seed=seed, steps=steps, env_id=env_id)
     n = vcfg.steps
     env = make_env(vcfg)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_thread():
         model = DQN("MlpPolicy", env, policy_kwargs=dict(net_arch=list(SB3_NET_ARCH)), seed=seed,
                     verbose=1 if progress else 0, device="cpu", **SB3_SETTINGS)
         model.learn(total_timesteps=n, log_interval=50 if progress else None)
-    finally:
-        torch.set_num_threads(threads)
     wall = time.perf_counter() - t0
     full_env_config = json.loads(json.dumps(env.unwrapped.config, default=str))
     env.close()

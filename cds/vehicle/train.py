@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
@@ -40,6 +39,7 @@ from ..rl.model_io import save_model
 from ..rl.replay import PrioritizedReplay, UniformReplay
 from ..rl.transitions import Transitions
 from ..runs import code_version, unique_run_dir, write_manifest
+from ..threads import single_thread
 from . import safety
 from .config import VehicleConfig, vehicle_preset
 from .env import (
@@ -105,64 +105,62 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     rules = config.shield_rules
     obs_config = config.env_config["observation"]
     masked_steps = 0
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        for t in range(config.steps):
-            eps = config.epsilon(t)
-            allowed = None
-            if rules is not None:  # shielded exploration and control: unsafe actions are never taken
-                allowed = ~safety.unsafe_mask(obs.reshape(1, -1, len(KINEMATIC_FEATURES)), rules, obs_config)[0]
-                masked_steps += int(not allowed.all())
-            if rng.random() < eps:
-                a = int(rng.integers(n_actions)) if allowed is None else int(rng.choice(np.flatnonzero(allowed)))
-            else:
-                a = int(learner.greedy(obs[None], None if allowed is None else allowed[None])[0])
-            nxt, r, terminated, truncated, _ = env.step(a)
-            nxt = nxt.reshape(-1)
-            i = int(replay.add(1)[0])
-            obs_buf[i], next_buf[i], act_buf[i], rew_buf[i] = obs, nxt, a, r
-            term_buf[i] = float(terminated)
-            ep_ret += float(r)
-            ep_len += 1
-            if terminated or truncated:
-                episodes.append(Episode(ep_ret, ep_len, bool(terminated)))
-                ep_ret, ep_len = 0.0, 0
-                obs, _ = env.reset()
-                obs = obs.reshape(-1)
-            else:
-                obs = nxt
-            if t >= config.learning_starts and (t - config.learning_starts) % config.train_every == 0:
-                idx, w = replay.sample(lc.batch_size)
-                out = learner.update(obs_buf[idx], act_buf[idx], rew_buf[idx], next_buf[idx], term_buf[idx], w)
-                replay.update_priorities(idx, out["td_abs"])
-                losses.append(out["loss"])
-                grad_steps += 1
-                if grad_steps % lc.steps_per_epoch == 0:
-                    learner.scheduler.step()
-            if (t + 1) % log_every == 0 or t + 1 == config.steps:
-                now = time.perf_counter()
-                win = episodes[ep_win:]
-                rec = {
-                    "step": t + 1,
-                    "episodes": len(episodes),
-                    "mean_return": float(np.mean([e.ret for e in win])) if win else None,
-                    "crash_share": float(np.mean([e.crashed for e in win])) if win else None,
-                    "epsilon": eps,
-                    "loss": float(np.mean(losses)) if losses else None,
-                    "gradient_steps": grad_steps,
-                    "steps_per_s": log_every / max(now - t_win, 1e-9) if (t + 1) % log_every == 0 else None,
-                    "elapsed_s": now - t0,
-                }
-                history.append(rec)
-                losses, t_win, ep_win = [], now, len(episodes)
-                if progress:
-                    log(f"step {t + 1}/{config.steps}  episodes {len(episodes)}  "
-                        f"return {_fmt(rec['mean_return'])}  crashes {_fmt(rec['crash_share'])}  "
-                        f"eps {eps:.3f}  loss {_fmt(rec['loss'])}  {_fmt(rec['steps_per_s'])} steps/s")
-    finally:
-        torch.set_num_threads(threads)
-        env.close()
+    with single_thread():
+        try:
+            for t in range(config.steps):
+                eps = config.epsilon(t)
+                allowed = None
+                if rules is not None:  # shielded exploration and control: unsafe actions are never taken
+                    allowed = ~safety.unsafe_mask(obs.reshape(1, -1, len(KINEMATIC_FEATURES)), rules, obs_config)[0]
+                    masked_steps += int(not allowed.all())
+                if rng.random() < eps:
+                    a = int(rng.integers(n_actions)) if allowed is None else int(rng.choice(np.flatnonzero(allowed)))
+                else:
+                    a = int(learner.greedy(obs[None], None if allowed is None else allowed[None])[0])
+                nxt, r, terminated, truncated, _ = env.step(a)
+                nxt = nxt.reshape(-1)
+                i = int(replay.add(1)[0])
+                obs_buf[i], next_buf[i], act_buf[i], rew_buf[i] = obs, nxt, a, r
+                term_buf[i] = float(terminated)
+                ep_ret += float(r)
+                ep_len += 1
+                if terminated or truncated:
+                    episodes.append(Episode(ep_ret, ep_len, bool(terminated)))
+                    ep_ret, ep_len = 0.0, 0
+                    obs, _ = env.reset()
+                    obs = obs.reshape(-1)
+                else:
+                    obs = nxt
+                if t >= config.learning_starts and (t - config.learning_starts) % config.train_every == 0:
+                    idx, w = replay.sample(lc.batch_size)
+                    out = learner.update(obs_buf[idx], act_buf[idx], rew_buf[idx], next_buf[idx], term_buf[idx], w)
+                    replay.update_priorities(idx, out["td_abs"])
+                    losses.append(out["loss"])
+                    grad_steps += 1
+                    if grad_steps % lc.steps_per_epoch == 0:
+                        learner.scheduler.step()
+                if (t + 1) % log_every == 0 or t + 1 == config.steps:
+                    now = time.perf_counter()
+                    win = episodes[ep_win:]
+                    rec = {
+                        "step": t + 1,
+                        "episodes": len(episodes),
+                        "mean_return": float(np.mean([e.ret for e in win])) if win else None,
+                        "crash_share": float(np.mean([e.crashed for e in win])) if win else None,
+                        "epsilon": eps,
+                        "loss": float(np.mean(losses)) if losses else None,
+                        "gradient_steps": grad_steps,
+                        "steps_per_s": log_every / max(now - t_win, 1e-9) if (t + 1) % log_every == 0 else None,
+                        "elapsed_s": now - t0,
+                    }
+                    history.append(rec)
+                    losses, t_win, ep_win = [], now, len(episodes)
+                    if progress:
+                        log(f"step {t + 1}/{config.steps}  episodes {len(episodes)}  "
+                            f"return {_fmt(rec['mean_return'])}  crashes {_fmt(rec['crash_share'])}  "
+                            f"eps {eps:.3f}  loss {_fmt(rec['loss'])}  {_fmt(rec['steps_per_s'])} steps/s")
+        finally:
+            env.close()
     filled = replay.size
     info = {
         "states": obs_buf[:filled],
@@ -238,7 +236,7 @@ def collect(config: VehicleConfig, *, steps: int, behaviour: str = "idm", epsilo
                 base = int(rng.integers(n_actions))
                 eps = 1.0
             else:
-                base = idm_action(env) if greedy is None else int(greedy.act(obs.reshape(-1, 5), env))
+                base = idm_action(env) if greedy is None else int(greedy.act(obs.reshape(-1, len(KINEMATIC_FEATURES)), env))
                 eps = epsilon
             a = int(rng.integers(n_actions)) if rng.random() < eps else base
             prob = eps / n_actions + (1 - eps) * (a == base)
@@ -313,7 +311,7 @@ def distill_rules(learner, states: np.ndarray, *, seed: int = 0, shield=None, ob
     greedy actions, or with ``shield`` (``ShieldSettings``) the shielded ones, as recommended."""
     states = states[-RULE_STATES:]
     actions, _ = RunPolicy("rules", learner, shield=shield, obs_config=obs_config).act_batch(states)
-    X = rule_features(states.reshape(len(states), -1, 5))
+    X = rule_features(states.reshape(len(states), -1, len(KINEMATIC_FEATURES)))
     rules = fit_rules(X, actions, feature_names=RULE_FEATURES, units=RULE_UNITS, action_labels=ACTION_LABELS,
                       seed=seed)
     fid = fidelity(rules.predict(X), actions)
@@ -355,12 +353,8 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
         train_metrics = {k: v for k, v in info.items()}
     else:
         log(f"training {algo} offline on {len(tr)} logged transitions ({config.learner.max_steps} gradient steps)")
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
+        with single_thread():
             learner, history = train_offline(tr, config.learner, n_actions=len(ACTION_LABELS))
-        finally:
-            torch.set_num_threads(threads)
         states = tr.obs
         train_metrics = {"transitions": len(tr), "gradient_steps": int(history[-1]["step"]) if history else 0,
                          "data": str(offline), "data_meta": data_meta}

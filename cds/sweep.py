@@ -32,6 +32,7 @@ else:  # pragma: no cover
 from .cohort.store import cohort_home
 from .errors import CdsInputError
 from .io import write_json
+from .progress import progress
 from .rl.config import NetworkConfig
 from .runs import unique_run_dir
 from .train import TrainOptions, ensure_cohort, train
@@ -163,11 +164,16 @@ def run_sweep(config: SweepConfig, *, out: str | Path = "runs", address: str | N
     for name in dict.fromkeys(config.options(p, runs_dir).cohort for p in trials):
         ensure_cohort(name)  # generated once here, not by trials racing each other on a cluster
     if address is None:
-        for i, params in enumerate(trials):
-            if log:
-                log(f"trial {i + 1}/{len(trials)}: {json.dumps(params)}")
-            results["trials"].append(_run_trial(config, params, runs_dir))
-            write_json(path, results)  # the trials done so far, should a later one fail
+        bar = progress(total=len(trials), desc="sweep", unit="trials", enabled=log is not None)
+        try:
+            for i, params in enumerate(trials):
+                if log:
+                    log(f"trial {i + 1}/{len(trials)}: {json.dumps(params)}")
+                results["trials"].append(_run_trial(config, params, runs_dir))
+                write_json(path, results)  # the trials done so far, should a later one fail
+                bar.update(1)
+        finally:
+            bar.close()
     else:
         results["trials"] = _run_ray(config, trials, runs_dir, address, str(sweep_dir / "ray"))
         results["ray"] = {"address": address}

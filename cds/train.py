@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from .fairness.run import audit_run
 from .io import atomic_path, write_json
 from .policy import ModelPolicy
 from .prepare import Prepared, prepare
+from .progress import StepProgress, log
 from .reports.patient import write_patient_reports
 from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
 from .rl.loop import train_offline
@@ -109,32 +109,6 @@ def ensure_cohort(name: str):
     return load_cohort(name)
 
 
-class _Progress:
-    """A one-line progress bar on stderr: step, steps/s, loss and MSBE."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled and sys.stderr.isatty()
-        self.last = 0.0
-
-    def __call__(self, step: int, total: int, info: dict) -> None:
-        now = time.perf_counter()
-        if not self.enabled or (now - self.last < 0.5 and step < total):
-            return
-        self.last = now
-        frac = step / total
-        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        msbe = info.get("msbe")
-        sys.stderr.write(f"\r[{bar}] {step}/{total}  {info.get('steps_per_s', float('nan')):.0f} steps/s  "
-                         f"loss {info.get('loss', float('nan')):.4f}  msbe {msbe if msbe is None else f'{msbe:.4f}'}   ")
-        if step >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
-def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def train(opts: TrainOptions, *, resume: str | Path | None = None, progress: bool = True) -> Path:
     """Run the whole job; returns the run directory (its manifest.json is written last).
 
@@ -178,10 +152,14 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
     refit = RuleRefitter(cohort, prep, shield=opts.shield)  # Algorithm 1, step 12, every 10 epochs
     reweight, fair_attr = _reweighter(opts, cohort, prep)
     t = time.perf_counter()
-    learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
-                                     checkpoint_every=opts.checkpoint_every, resume=resume is not None,
-                                     progress=_Progress(progress), n_actions=cohort.n_actions,
-                                     on_epoch=refit, reweight=reweight)
+    bar = StepProgress(desc=f"training {opts.algo}", enabled=progress)
+    try:
+        learner, history = train_offline(prep.train, lcfg, val=prep.val, checkpoint_dir=run_dir / "checkpoint",
+                                         checkpoint_every=opts.checkpoint_every, resume=resume is not None,
+                                         progress=bar, n_actions=cohort.n_actions, on_epoch=refit,
+                                         reweight=reweight)
+    finally:
+        bar.close()
     timings["train_s"] = time.perf_counter() - t
     save_model(run_dir, learner, {"cohort": cohort.name, "features": prep.featurizer.names,
                                   "action_labels": cohort.action_labels})

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -44,6 +43,7 @@ from ..runs import load_policy, read_manifest, resolve_run, write_manifest
 from ..simulator.admissions import admissions
 from ..simulator.env import SimConfig, rollout
 from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
+from ..progress import log, progress
 from ..threads import single_thread
 from . import stats
 from .d3rlpy_baselines import D3rlpyPolicy, fit, load_algo, save_algo
@@ -167,10 +167,6 @@ class EvaluationResult:
     pdf_path: Path | None
 
 
-def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 # ----------------------------------------------------------------------------- metrics of a rollout
 def rollout_metrics(r, *, gamma: float) -> dict:
     """TCR, SS, DA, ER and survival with Wilson intervals, counts, and the discounted value of a
@@ -241,27 +237,54 @@ def _cache_ok(folder: Path, expected: dict) -> bool:
     return all(meta.get(k) == v for k, v in expected.items())
 
 
+def _cached_baseline(name: str, folder: Path, *, settings: dict, data_sha: str, kind: str, steps: int,
+                     transitions: int, fit: Callable, save: Callable, load: Callable):
+    """A baseline trained once and cached in ``folder`` (baseline.json + model.safetensors),
+    reused while its settings and training data (sha256) are the same; returns (model, info).
+
+    ``fit(bar)`` trains it, advancing the progress bar by gradient steps, and returns
+    (model, steps taken); ``save(path, model)`` writes it and returns the model to evaluate;
+    ``load(path)`` reads a cached one."""
+    expected = {"version": CACHE_VERSION, "name": name, "config": settings, "data_sha256": data_sha}
+    if _cache_ok(folder, expected):
+        meta = json.loads((folder / "baseline.json").read_text())
+        return load(folder / "model.safetensors"), {**_train_info(meta), "cached": True}
+    log(f"training baseline {name}{' (d3rlpy)' if kind == 'd3rlpy' else ''}: {steps} gradient steps on "
+        f"{transitions} transitions")
+    t = time.perf_counter()
+    bar = progress(total=steps, desc=f"baseline {name}", unit="steps")
+    try:
+        with single_thread():
+            model, steps_taken = fit(bar)
+    finally:
+        bar.close()
+    train_s = time.perf_counter() - t
+    folder.mkdir(parents=True, exist_ok=True)
+    model = save(folder / "model.safetensors", model)
+    meta = {**expected, "kind": kind, "steps": int(steps_taken), "train_s": round(train_s, 3),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    write_json(folder / "baseline.json", meta)
+    return model, {**_train_info(meta), "cached": False}
+
+
 def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions: int, data_sha: str):
     """Our ddqn / dqn with the run's preset, step budget, epoch length and seed; cached."""
     cfg = preset(train_opts.get("preset", "default"), name, max_steps=lcfg.max_steps,
                  steps_per_epoch=lcfg.steps_per_epoch, seed=lcfg.seed)
-    expected = {"version": CACHE_VERSION, "name": name, "config": cfg.to_dict(), "data_sha256": data_sha}
-    if _cache_ok(folder, expected):
-        meta = json.loads((folder / "baseline.json").read_text())
-        return load_model(folder / "model.safetensors").learner, {**_train_info(meta), "cached": True}
-    log(f"training baseline {name}: {cfg.max_steps} gradient steps on {len(prep.train)} transitions")
 
-    t = time.perf_counter()
-    with single_thread():
-        learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions)
-    train_s = time.perf_counter() - t
-    folder.mkdir(parents=True, exist_ok=True)
-    save_model(folder, learner, {"baseline": name})
-    meta = {**expected, "kind": "cds", "steps": int(history[-1]["step"]) if history else 0,
-            "train_s": round(train_s, 3), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    write_json(folder / "baseline.json", meta)
-    # evaluate what was saved (target = online, as for the run's own model), so a cached rerun is identical
-    return load_model(folder / "model.safetensors").learner, {**_train_info(meta), "cached": False}
+    def fit(bar):
+        learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions,
+                                         progress=lambda step, total, info: bar.update(step - bar.n))
+        return learner, history[-1]["step"] if history else 0
+
+    def save(path, learner):
+        save_model(path, learner, {"baseline": name})
+        # evaluate what was saved (target = online, as for the run's own model), so a cached rerun is identical
+        return load_model(path).learner
+
+    return _cached_baseline(name, folder, settings=cfg.to_dict(), data_sha=data_sha, kind="cds",
+                            steps=cfg.max_steps, transitions=len(prep.train), fit=fit, save=save,
+                            load=lambda path: load_model(path).learner)
 
 
 def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha: str):
@@ -269,25 +292,21 @@ def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha:
     algo_name = D3RLPY_NAMES[name]
     settings = {"algo": algo_name, "steps": lcfg.max_steps, "batch_size": lcfg.batch_size,
                 "learning_rate": lcfg.lr, "gamma": lcfg.gamma, "seed": lcfg.seed}
-    expected = {"version": CACHE_VERSION, "name": name, "config": settings, "data_sha256": data_sha}
-    if _cache_ok(folder, expected):
-        meta = json.loads((folder / "baseline.json").read_text())
-        return load_algo(folder / "model.safetensors")[0], {**_train_info(meta), "cached": True}
-    log(f"training baseline {name} (d3rlpy): {lcfg.max_steps} gradient steps on {len(prep.train)} transitions")
 
-    t = time.perf_counter()
-    with single_thread():
+    def fit_d3rlpy(bar):
         algo = fit(algo_name, prep.train, n_actions, steps=lcfg.max_steps, seed=lcfg.seed,
                    batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma,
-                   steps_per_epoch=lcfg.max_steps)
-    train_s = time.perf_counter() - t
-    folder.mkdir(parents=True, exist_ok=True)
-    save_algo(folder / "model.safetensors", algo, algo_name, n_features=prep.train.n_features,
-              n_actions=n_actions, batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma)
-    meta = {**expected, "kind": "d3rlpy", "steps": lcfg.max_steps, "train_s": round(train_s, 3),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    write_json(folder / "baseline.json", meta)
-    return algo, {**_train_info(meta), "cached": False}
+                   steps_per_epoch=lcfg.max_steps, callback=lambda algo, epoch, step: bar.update(step - bar.n))
+        return algo, lcfg.max_steps
+
+    def save(path, algo):
+        save_algo(path, algo, algo_name, n_features=prep.train.n_features, n_actions=n_actions,
+                  batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma)
+        return algo
+
+    return _cached_baseline(name, folder, settings=settings, data_sha=data_sha, kind="d3rlpy",
+                            steps=lcfg.max_steps, transitions=len(prep.train), fit=fit_d3rlpy, save=save,
+                            load=lambda path: load_algo(path)[0])
 
 
 def _train_info(meta: dict) -> dict:
@@ -422,7 +441,7 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     t = time.perf_counter()
     per: dict[str, dict] = {}
     rollout_s: dict[str, float] = {}
-    for c in contenders:
+    for c in progress(contenders, desc="rollouts", unit="policies"):
         t1 = time.perf_counter()
         r = _rollout(c, eps, seed=sim_seed, noise=0.0, with_oracle=True)
         rollout_s[c.name] = time.perf_counter() - t1
@@ -543,7 +562,7 @@ def noise_block(contenders, eps, per, levels, *, seed: int, gamma: float) -> dic
     out = {"levels": list(levels), "episodes": len(eps), "policies": {}, "tcr_loss": {},
            "note": ("sensor_noise adds relative Gaussian noise to every charted value (SimConfig.sensor_noise); "
                     "the oracle reads the latent state, so noise does not reach it and it is not rerun")}
-    for c in contenders:
+    for c in progress(contenders, desc="noise robustness", unit="policies"):
         if c.name == "oracle":
             continue
         rows = []

@@ -18,6 +18,7 @@ from collections.abc import Callable, Mapping
 import numpy as np
 from sklearn.linear_model import LogisticRegression
 
+from ..progress import progress
 from .fqe import fit_fqe, q_matrix
 
 EPS = 0.01
@@ -218,7 +219,7 @@ def ope_estimates(prep, cohort, policies: Mapping[str, Policy], *, split: str = 
     clinical = prep.featurizer.unscale(obs)
     unscale = prep.featurizer.unscale
     results: dict[str, dict] = {}
-    for name, fn in policies.items():
+    for name, fn in progress(policies.items(), total=len(policies), desc="off-policy estimates", unit="policies"):
         actions = np.asarray(fn(clinical, obs), dtype=np.int64)
         probs = soft_probs(actions, A)
         pi_e = probs[np.arange(len(act)), act]

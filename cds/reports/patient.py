@@ -38,6 +38,7 @@ from ..cohort.store import load_cohort
 from ..errors import CdsInputError
 from ..explain.explanation import Explainer
 from ..io import sha256_file, write_json
+from ..progress import progress
 from ..runs import read_manifest, resolve_run, write_manifest
 from ..threads import single_thread
 from .raster import SERIES, Canvas, bar_panel, fmt, legend, line_panel, step_panel
@@ -502,11 +503,13 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
 
     with single_thread():  # the workers have the other cores
         if workers == 1:
-            paths = [Path(render_patient(j)) for j in jobs()]
+            done = map(render_patient, jobs())
+            paths = [Path(d) for d in progress(done, total=len(ids), desc="patient reports", unit="PDFs")]
         else:
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                      initializer=worker_init) as pool:
-                paths = [Path(d) for d in pool.map(render_patient, jobs(), chunksize=2)]
+                done = pool.map(render_patient, jobs(), chunksize=2)
+                paths = [Path(d) for d in progress(done, total=len(ids), desc="patient reports", unit="PDFs")]
     seconds = time.perf_counter() - t0
     index_path = write_json(out_dir / INDEX, {"schema": "cds.patient_reports/1", "run_id": manifest.get("run_id"),
                                               "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "seconds": seconds,

@@ -32,6 +32,7 @@ from scipy import stats
 from statsmodels.stats.proportion import proportion_confint
 
 from ..errors import CdsInputError
+from ..progress import progress as progress_bar
 from ..threads import single_thread
 from .config import VehicleConfig, vehicle_preset
 from .env import SafetyThresholds, add_sensor_noise, make_env, safety_measures
@@ -201,7 +202,7 @@ def _make_policy(spec: tuple):
 _WORKER_CACHE: dict = {}
 
 
-def _episodes_job(job: tuple) -> list[dict]:
+def _episodes_job(job: tuple, on_episode=None) -> list[dict]:
     spec, config_dict, ks, noise = job
     if spec not in _WORKER_CACHE:  # one policy per process at a time
         _WORKER_CACHE.clear()
@@ -209,33 +210,48 @@ def _episodes_job(job: tuple) -> list[dict]:
     policy, explainer = _WORKER_CACHE[spec]
     config = VehicleConfig.from_dict(config_dict)
     env = make_env(config)
+    out = []
     try:
-        return [rollout(policy, config, k, noise=noise, env=env, explainer=explainer).to_dict() for k in ks]
+        for k in ks:
+            out.append(rollout(policy, config, k, noise=noise, env=env, explainer=explainer).to_dict())
+            if on_episode is not None:
+                on_episode()
     finally:
         env.close()
+    return out
 
 
 def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: float = 0.0, workers: int = 1,
-                 start: int = 0) -> list[EpisodeRecord]:
+                 start: int = 0, desc: str | None = None) -> list[EpisodeRecord]:
     """Episodes ``start .. start + episodes - 1`` of the policy ``spec`` (``("random",)``,
     ``("idm",)``, ``("run", path, explain)`` or ``("run", path, explain, False)``: without the
-    run's safety shield), in ``workers`` processes."""
+    run's safety shield), in ``workers`` processes. ``desc``: show a progress bar so named.
+    Episode k is seeded by k alone, so the records do not depend on ``workers``."""
     ks = list(range(start, start + episodes))
     cdict = config.to_dict()
-    with single_thread():
-        if workers <= 1:
-            out = _episodes_job((spec, cdict, ks, noise))
-        else:
-            chunks = [ks[i::workers] for i in range(workers) if ks[i::workers]]
-            with mp.get_context("spawn").Pool(len(chunks)) as pool:
-                parts = pool.map(_episodes_job, [(spec, cdict, c, noise) for c in chunks])
-            out = sorted((d for p in parts for d in p), key=lambda d: d["episode"])
+    bar = progress_bar(total=episodes, desc=desc or "episodes", unit="episodes", enabled=desc is not None)
+    try:
+        with single_thread():
+            if workers <= 1:
+                out = _episodes_job((spec, cdict, ks, noise), on_episode=lambda: bar.update(1))
+            else:  # small chunks, so that the bar moves; each worker keeps its policy between chunks
+                size = max(1, min(25, len(ks) // (4 * workers)))
+                chunks = [ks[i:i + size] for i in range(0, len(ks), size)]
+                parts = []
+                with mp.get_context("spawn").Pool(min(workers, len(chunks))) as pool:
+                    for part in pool.imap_unordered(_episodes_job, [(spec, cdict, c, noise) for c in chunks]):
+                        parts.append(part)
+                        bar.update(len(part))
+                out = sorted((d for p in parts for d in p), key=lambda d: d["episode"])
+    finally:
+        bar.close()
     return [EpisodeRecord(**d) for d in out]
 
 
 def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0.2), noise_episodes: int | None = None,
             baselines: tuple[str, ...] = ("random", "idm"), workers: int = 1,
-            thresholds: SafetyThresholds = SafetyThresholds(), shield_ablation: bool = True, progress=None) -> dict:
+            thresholds: SafetyThresholds = SafetyThresholds(), shield_ablation: bool = True, progress=None,
+            bars: bool = True) -> dict:
     """Evaluate the runs (their greedy policies, recommendation + explanation timed) and the
     baselines on the same episodes; noise levels > 0 for the observation-based policies.
     ``shield_ablation``: a run with a safety shield is also evaluated without it, as
@@ -263,7 +279,7 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
                  "thresholds": asdict(thresholds), "peer": PEER, "seeds": f"{EVAL_SEED_BASE} + episode"}
     for name, spec in specs.items():
         t = time.perf_counter()
-        recs = run_episodes(spec, config, episodes, workers=workers)
+        recs = run_episodes(spec, config, episodes, workers=workers, desc=name if bars else None)
         out["policies"][name] = metrics(recs, thresholds)
         out["policies"][name]["wall_s"] = time.perf_counter() - t
         if progress:
@@ -283,7 +299,8 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
         for name, spec in specs.items():
             if spec[0] != "run" or len(spec) > 3:
                 continue  # random ignores the observation; the IDM ego reads the true state
-            recs = run_episodes(("run", spec[1], False), config, n_noise, noise=level, workers=workers)
+            recs = run_episodes(("run", spec[1], False), config, n_noise, noise=level, workers=workers,
+                                desc=f"{name} at noise {level:g}" if bars else None)
             table[name] = _brief(metrics(recs, thresholds))
             if progress:
                 progress(f"{name} at noise {level:g}: TCR {table[name]['tcr']:.3f}")

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,8 @@ from ..rl.loop import train_offline
 from ..rl.model_io import save_model
 from ..rl.replay import PrioritizedReplay, UniformReplay
 from ..rl.transitions import Transitions
+from ..progress import StepProgress, log
+from ..progress import progress as progress_bar
 from ..runs import code_version, unique_run_dir, write_manifest
 from ..threads import single_thread
 from . import safety
@@ -58,10 +59,6 @@ ERR_DATA = "{path}: not a cds vehicle transitions file ({reason})"
 ERR_DATA_ENV = "{path}: the transitions were logged with observation {got}, this config observes {want}"
 ERR_BEHAVIOUR = "--behaviour {value!r}: expected `idm`, `random` or a vehicle run directory"
 RULE_STATES = 5_000  # states (the latest in the replay) the rule tree is distilled on
-
-
-def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 @dataclass
@@ -105,9 +102,11 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     rules = config.shield_rules
     obs_config = config.env_config["observation"]
     masked_steps = 0
+    bar = progress_bar(total=config.steps, desc=f"training {lc.algo} online", unit="steps", enabled=progress)
     with single_thread():
         try:
             for t in range(config.steps):
+                bar.update(1)
                 eps = config.epsilon(t)
                 allowed = None
                 if rules is not None:  # shielded exploration and control: unsafe actions are never taken
@@ -155,11 +154,11 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
                     }
                     history.append(rec)
                     losses, t_win, ep_win = [], now, len(episodes)
-                    if progress:
-                        log(f"step {t + 1}/{config.steps}  episodes {len(episodes)}  "
-                            f"return {_fmt(rec['mean_return'])}  crashes {_fmt(rec['crash_share'])}  "
-                            f"eps {eps:.3f}  loss {_fmt(rec['loss'])}  {_fmt(rec['steps_per_s'])} steps/s")
+                    bar.set_postfix({"episodes": len(episodes), "return": _fmt(rec["mean_return"]),
+                                     "crashes": _fmt(rec["crash_share"]), "eps": f"{eps:.3f}",
+                                     "loss": _fmt(rec["loss"])}, refresh=False)
         finally:
+            bar.close()
             env.close()
     filled = replay.size
     info = {
@@ -229,9 +228,11 @@ def collect(config: VehicleConfig, *, steps: int, behaviour: str = "idm", epsilo
     obs, _ = env.reset(seed=seed)
     obs = obs.reshape(-1)
     ep, k = 0, 0
-    t0 = time.perf_counter()
+    bar = progress_bar(total=steps, desc=f"collecting ({behaviour if greedy is None else 'run'} behaviour)",
+                       unit="steps", enabled=progress)
     try:
         for t in range(steps):
+            bar.update(1)
             if behaviour == "random":
                 base = int(rng.integers(n_actions))
                 eps = 1.0
@@ -258,10 +259,10 @@ def collect(config: VehicleConfig, *, steps: int, behaviour: str = "idm", epsilo
                 ep, k = ep + 1, 0
             else:
                 obs = nxt
-            if progress and (t + 1) % 1000 == 0:
-                log(f"collected {t + 1}/{steps} transitions ({ep} episodes, "
-                    f"{(t + 1) / (time.perf_counter() - t0):.1f} steps/s)")
+            if (t + 1) % 1000 == 0:
+                bar.set_postfix({"episodes": ep}, refresh=False)
     finally:
+        bar.close()
         env.close()
     return Transitions(
         obs=np.asarray(obs_l, dtype=np.float32).reshape(-1, F),
@@ -354,7 +355,11 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
     else:
         log(f"training {algo} offline on {len(tr)} logged transitions ({config.learner.max_steps} gradient steps)")
         with single_thread():
-            learner, history = train_offline(tr, config.learner, n_actions=len(ACTION_LABELS))
+            bar = StepProgress(desc=f"training {algo} offline", enabled=progress)
+            try:
+                learner, history = train_offline(tr, config.learner, n_actions=len(ACTION_LABELS), progress=bar)
+            finally:
+                bar.close()
         states = tr.obs
         train_metrics = {"transitions": len(tr), "gradient_steps": int(history[-1]["step"]) if history else 0,
                          "data": str(offline), "data_meta": data_meta}

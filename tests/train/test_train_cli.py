@@ -76,10 +76,18 @@ def test_recommendations_table(trained):
 
 def test_same_seed_same_weights(trained, tmp_path):
     run, env = trained
-    r = CliRunner(env=env).invoke(cli, ["train", *ARGS, "--out", str(tmp_path)])
+    # (a progress line at every update: CDS_PROGRESS_EVERY=0; the weights do not depend on it)
+    r = CliRunner(env={**env, "CDS_PROGRESS_EVERY": "0"}).invoke(cli, ["train", *ARGS, "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     a, b = load_file(run / "model.safetensors"), load_file(_run_dir(r) / "model.safetensors")
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    # stdout: the run line last, and no progress; stderr (not a terminal here): plain progress lines
+    assert r.stdout.strip().splitlines()[-1] == f"run: {_run_dir(r)}"
+    assert "training hybrid" not in r.stdout
+    assert "\r" not in r.stderr and "\x1b" not in r.stderr
+    steps = [int(line.split(": ", 1)[1].split("/", 1)[0]) for line in r.stderr.splitlines()
+             if line.startswith("training hybrid: ")]
+    assert len(steps) >= 3 and steps == sorted(steps) and steps[-1] == 300
 
 
 def test_latest_and_bad_flags(trained, tmp_path):

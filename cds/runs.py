@@ -71,6 +71,21 @@ def write_manifest(run_dir: Path, manifest: dict) -> Path:
     return write_json(Path(run_dir) / "manifest.json", manifest)
 
 
+def finish_run(run_dir: Path, *, seed: int, config: dict, timings: dict[str, float], artifacts: dict[str, str],
+               **fields) -> Path:
+    """Write the manifest of a finished run (last: it marks the run complete) and return its path.
+
+    The one manifest writer of both domains: ``run_id`` (the folder name), the domain's own
+    ``fields`` (``cohort``; or ``domain``, ``env``, ``trainer``), ``seed``, ``config``,
+    ``code_version``, ``timings`` in seconds (rounded to ms), ``artifacts`` (paths relative to the
+    run directory) and ``created``."""
+    run_dir = Path(run_dir)
+    manifest = {"run_id": run_dir.name, **fields, "seed": seed, "config": config, "code_version": code_version(),
+                "timings": {k: round(v, 3) for k, v in timings.items()}, "artifacts": artifacts,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    return write_manifest(run_dir, manifest)
+
+
 def load_policy(run_dir: Path, *, shield: bool | None = None) -> tuple[ModelPolicy, dict]:
     """The trained policy of a run, from its safetensors model and featurizer JSON."""
     manifest = read_manifest(run_dir)

@@ -31,7 +31,7 @@ from .reports.patient import write_patient_reports
 from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
 from .rl.loop import train_offline
 from .rl.model_io import save_model
-from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
+from .runs import finish_run, new_run_id, read_manifest, unique_run_dir, write_manifest
 from .threads import single_thread
 
 TRAIN_CONFIG_VERSION = 1
@@ -188,26 +188,18 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
     t = time.perf_counter()
 
     log("explanations: rules, attention and LRP; fidelity, faithfulness and latency")
-    artifacts.update(explain_run(run_dir, cohort, prep, policy, opts))
-    metrics["explanation"] = json.loads((run_dir / artifacts["explanation_metrics"]).read_text())["explanation"]
-    metrics["explanation"]["rules_during_training"] = refit.records
+    explained = explain_run(run_dir, cohort, prep, policy, opts)
+    artifacts.update(explained.artifacts)
+    metrics["explanation"] = {**explained.metrics, "rules_during_training": refit.records}
     timings["explain_s"] = time.perf_counter() - t
     write_json(run_dir / "metrics.json", metrics)
 
     timings["total_s"] = time.perf_counter() - t0
     cmeta = read_meta(cohort.path)[1]
-    manifest = {
-        "run_id": run_dir.name,
-        "cohort": {"name": cohort.name, "path": str(cohort.path), "kind": cohort.kind, "sha256": cohort.sha256,
-                   "files": cmeta["files"]},
-        "seed": opts.seed,
-        "config": {"train": opts.to_dict(), "learner": lcfg.to_dict()},
-        "code_version": code_version(),
-        "timings": {k: round(v, 3) for k, v in timings.items()},
-        "artifacts": artifacts,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }
-    write_manifest(run_dir, manifest)
+    finish_run(run_dir, cohort={"name": cohort.name, "path": str(cohort.path), "kind": cohort.kind,
+                                "sha256": cohort.sha256, "files": cmeta["files"]},
+               seed=opts.seed, config={"train": opts.to_dict(), "learner": lcfg.to_dict()}, timings=timings,
+               artifacts=artifacts)
     # steps that read the finished run and add their artifacts to its manifest
     t = time.perf_counter()
 

@@ -7,7 +7,7 @@ from .explanation import RECORD_KEYS, Explainer, Explanation
 from .faithfulness import EFFECT_DRIVERS, alignment, deletion_curves, drivers_of_action
 from .lrp import EPSILON, LRPNet, LRPResult, lrp_epsilon, zero_biases
 from .ood import OODModel
-from .pipeline import ExplainOptions, explain_run
+from .pipeline import ExplainOptions, ExplainResult, explain_run
 from .rules import Rule, RuleSet, fidelity, fidelity_by_depth, fit_rules, load_rules
 
 __all__ = [
@@ -25,6 +25,7 @@ __all__ = [
     "zero_biases",
     "OODModel",
     "ExplainOptions",
+    "ExplainResult",
     "explain_run",
     "Rule",
     "RuleSet",

@@ -130,8 +130,17 @@ def latency(
     }
 
 
-def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOptions | None = None) -> dict:
-    """The pipeline step that ``cds.train.train`` runs after evaluation; returns artifact paths."""
+@dataclass(frozen=True)
+class ExplainResult:
+    """What ``explain_run`` wrote: artifact name -> path relative to the run directory, and the
+    metrics that explanation_metrics.json holds under "explanation"."""
+
+    artifacts: dict[str, str]
+    metrics: dict
+
+
+def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOptions | None = None) -> ExplainResult:
+    """The pipeline step that ``cds.train.train`` runs after evaluation."""
     options = options or ExplainOptions()
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
@@ -206,7 +215,7 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
         metrics["latency_ms"] = lat
     metrics["total_s"] = round(time.perf_counter() - t0, 3)
     write_json(run_dir / ARTIFACTS["explanation_metrics"], {"explanation": metrics})
-    return dict(ARTIFACTS)
+    return ExplainResult(dict(ARTIFACTS), metrics)
 
 
 class RuleRefitter:

@@ -31,7 +31,7 @@ from ..io import write_json
 from ..rl.config import LearnerConfig, NetworkConfig
 from ..rl.learner import Learner
 from ..rl.model_io import load_model, save_model
-from ..runs import code_version, read_manifest, resolve_run, unique_run_dir, write_manifest
+from ..runs import finish_run, read_manifest, resolve_run, unique_run_dir
 from ..threads import single_thread
 from . import safety
 from .config import VehicleConfig, vehicle_preset
@@ -194,13 +194,9 @@ def train_sb3_run(*, steps: int | None = None, seed: int = 42, env_id: str = "hi
     write_json(run_dir / "history.json", [])
     write_json(run_dir / "metrics.json", {"train": {"env_steps": n, "wall_s": wall}})
     (run_dir / "reports").mkdir(exist_ok=True)
-    write_manifest(run_dir, {
-        "run_id": run_dir.name, "domain": "vehicle", "trainer": "stable-baselines3",
-        "env": {"id": env_id, "config": full_env_config}, "seed": seed,
-        "config": {"vehicle": cfg["vehicle"], "sb3": cfg["sb3"], "preset": "sb3", "mode": "online"},
-        "code_version": code_version(), "timings": {"train_s": round(wall, 3), "total_s": round(wall, 3)},
-        "artifacts": {"config": "config.json", "model": "model.safetensors", "history": "history.json",
-                      "metrics": "metrics.json", "reports_dir": "reports"},
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    })
+    finish_run(run_dir, domain="vehicle", trainer="stable-baselines3", env={"id": env_id, "config": full_env_config},
+               seed=seed, config={"vehicle": cfg["vehicle"], "sb3": cfg["sb3"], "preset": "sb3", "mode": "online"},
+               timings={"train_s": wall, "total_s": wall},
+               artifacts={"config": "config.json", "model": "model.safetensors", "history": "history.json",
+                          "metrics": "metrics.json", "reports_dir": "reports"})
     return run_dir

@@ -39,7 +39,7 @@ from ..rl.replay import PrioritizedReplay, UniformReplay
 from ..rl.transitions import Transitions
 from ..progress import StepProgress, log
 from ..progress import progress as progress_bar
-from ..runs import code_version, unique_run_dir, write_manifest
+from ..runs import code_version, finish_run, unique_run_dir
 from ..threads import single_thread
 from . import safety
 from .config import VehicleConfig, vehicle_preset
@@ -378,20 +378,11 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
     write_json(run_dir / "metrics.json", metrics)
     (run_dir / "reports").mkdir(exist_ok=True)
     timings["total_s"] = time.perf_counter() - t0
-    manifest = {
-        "run_id": run_dir.name,
-        "domain": "vehicle",
-        "env": {"id": config.env_id, "config": full_env_config},
-        "seed": seed,
-        "config": {"vehicle": config.to_dict(), "preset": preset, "mode": cfg_doc["mode"]},
-        "code_version": code_version(),
-        "timings": {k: round(v, 3) for k, v in timings.items()},
-        "artifacts": {"config": "config.json", "model": "model.safetensors", "history": "history.json",
-                      "metrics": "metrics.json", "rules": "rules.json", "rules_text": "rules.txt",
-                      "reports_dir": "reports"},
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }
-    write_manifest(run_dir, manifest)
+    finish_run(run_dir, domain="vehicle", env={"id": config.env_id, "config": full_env_config}, seed=seed,
+               config={"vehicle": config.to_dict(), "preset": preset, "mode": cfg_doc["mode"]}, timings=timings,
+               artifacts={"config": "config.json", "model": "model.safetensors", "history": "history.json",
+                          "metrics": "metrics.json", "rules": "rules.json", "rules_text": "rules.txt",
+                          "reports_dir": "reports"})
     return run_dir
 
 

@@ -136,10 +136,12 @@ def test_local_sweep_2x1(tmp_path):
 
 
 @pytest.mark.slow
-def test_ray_tune_sweep_on_a_local_cluster(tmp_path):
-    pytest.importorskip("ray.tune")
-    p = _write(tmp_path, BASE + GRID)
-    path, results = sw.run_sweep(sw.load_config(p), out=tmp_path / "out", address="local")
+def test_ray_tune_sweep_on_a_local_cluster(tmp_path, ray_cluster):
+    """Two trials of a few hundred steps each, run by Ray Tune on a head node at 127.0.0.1."""
+    p = _write(tmp_path, BASE.replace("steps = 20", "steps = 300") + GRID)
+    path, results = sw.run_sweep(sw.load_config(p), out=tmp_path / "out", address=ray_cluster)
     _check_results(results, path, [2, 3])
-    assert results["ray"] == {"address": "local"}
+    assert results["ray"] == {"address": ray_cluster}
     assert (path.parent / "ray" / "tune").is_dir()  # Ray Tune's own experiment folder
+    for t in results["trials"]:
+        assert json.loads((Path(t["run"]) / "config.json").read_text())["learner"]["max_steps"] == 300

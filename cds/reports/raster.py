@@ -174,15 +174,42 @@ def _axes(cv: Canvas, box, steps: Sequence[int], title: str, highlight: Sequence
     return ax, sx
 
 
-def axis_range(lo: float, hi: float) -> tuple[float, float]:
-    """A padded y range around [lo, hi] (a flat or empty series gets a unit-sized one)."""
+AXIS_STEPS = (1.0, 2.0, 2.5, 5.0, 10.0)  # nice steps, times a power of ten
+AXIS_DIVISIONS = 10  # the limits are rounded to about a tenth of the range: the axis grows by at most ~20 %
+
+
+def nice_step(span: float) -> float:
+    """The smallest of 1, 2, 2.5, 5 x 10^k that is at least ``span / AXIS_DIVISIONS``."""
+    raw = span / AXIS_DIVISIONS
+    mag = 10.0 ** math.floor(math.log10(raw))
+    return next(m * mag for m in AXIS_STEPS if raw <= m * mag * (1 + 1e-12))
+
+
+def step_decimals(step: float) -> int:
+    """Decimals that write multiples of ``step`` exactly (50 -> 0, 2.5 -> 1, 0.25 -> 2)."""
+    d = 0
+    while d < 6 and abs(step * 10**d - round(step * 10**d)) > 1e-6 * step * 10**d:
+        d += 1
+    return d
+
+
+def axis_range(lo: float, hi: float) -> tuple[float, float, int]:
+    """The y range drawn for data (and normal range) within [lo, hi], and its label decimals.
+
+    [lo, hi] is padded by 8 % on each side (a flat series by 10 % of its value, or 1), then
+    rounded outwards to multiples of a nice step (``nice_step``), the way a chart axis is
+    labelled by hand: 46.4-243.6 bpm becomes 40-260. A range whose data never goes below 0
+    (scores, counts, doses, most vitals) is not drawn below 0."""
     if not (math.isfinite(lo) and math.isfinite(hi)):
-        return 0.0, 1.0
-    if hi - lo < 1e-9:
-        pad = abs(hi) * 0.1 or 1.0
-        return lo - pad, hi + pad
-    pad = (hi - lo) * 0.08
-    return lo - pad, hi + pad
+        return 0.0, 1.0, 0
+    nonneg = lo >= 0
+    pad = (abs(hi) * 0.1 or 1.0) if hi - lo < 1e-9 else (hi - lo) * 0.08
+    a, b = lo - pad, hi + pad
+    step = nice_step(b - a)
+    a, b = math.floor(a / step + 1e-9) * step, math.ceil(b / step - 1e-9) * step
+    if nonneg and a < 0:
+        a = 0.0
+    return a, b, step_decimals(step)
 
 
 def line_panel(cv: Canvas, box, steps: Sequence[int], values: Sequence[float], charted: Sequence[bool], *,
@@ -198,7 +225,7 @@ def line_panel(cv: Canvas, box, steps: Sequence[int], values: Sequence[float], c
     if normal is not None:
         lo = normal[0] if not fin else min(lo, normal[0])
         hi = normal[1] if not fin else max(hi, normal[1])
-    lo, hi = axis_range(lo, hi)
+    lo, hi, decimals = axis_range(lo, hi)
 
     def sy(v):
         return ax[3] - (v - lo) / (hi - lo) * (ax[3] - ax[1])
@@ -214,8 +241,8 @@ def line_panel(cv: Canvas, box, steps: Sequence[int], values: Sequence[float], c
         if ch and math.isfinite(v):
             x, y = cv.px(sx(s)), cv.px(sy(v))
             d.ellipse([x - r, y - r, x + r, y + r], fill=POS)
-    cv.text((ax[0] - 3, ax[1]), fmt(hi), size=8, anchor="ra", fill=MUTED)
-    cv.text((ax[0] - 3, ax[3]), fmt(lo), size=8, anchor="rd", fill=MUTED)
+    cv.text((ax[0] - 3, ax[1]), f"{hi:.{decimals}f}", size=8, anchor="ra", fill=MUTED)
+    cv.text((ax[0] - 3, ax[3]), f"{lo:.{decimals}f}", size=8, anchor="rd", fill=MUTED)
     return lo, hi
 
 

@@ -31,40 +31,29 @@ import numpy as np
 from .. import __version__
 from ..cohort.store import load_cohort
 from ..errors import CdsInputError
-from ..explain.explanation import Explainer
 from ..io import write_json
-from ..policy import ModelPolicy, SimulatorPolicy
 from ..prepare import prepare
 from ..prepare.split import Split
-from ..rl.config import LearnerConfig, preset
-from ..rl.loop import train_offline
-from ..rl.model_io import load_model, save_model
-from ..runs import load_policy, read_manifest, resolve_run, write_manifest
+from ..progress import log, progress
+from ..rl.config import LearnerConfig
+from ..runs import read_manifest, resolve_run, write_manifest
 from ..simulator.admissions import admissions
 from ..simulator.env import SimConfig, rollout
-from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
-from ..progress import log, progress
 from ..threads import single_thread
 from . import stats
-from .d3rlpy_baselines import D3rlpyPolicy, fit, load_algo, save_algo
-from .d3rlpy_baselines import msbe as d3rlpy_msbe
+from .contenders import BASELINES_DIR, D3RLPY_NAMES, OUR_BASELINES, Contender, build_contenders
 from .ope import ope_estimates
 from .report import write_evaluation_pdf
 from .survival import discounted_returns, proportion
 
 POLICY_NAMES = ("hybrid", "ddqn", "dqn", "clinician", "random", "oracle", "d3rlpy_dqn", "d3rlpy_doubledqn",
                 "d3rlpy_cql", "d3rlpy_bcq", "d3rlpy_bc")
-D3RLPY_NAMES = {"d3rlpy_dqn": "dqn", "d3rlpy_doubledqn": "doubledqn", "d3rlpy_cql": "cql",
-                "d3rlpy_bcq": "bcq", "d3rlpy_bc": "bc"}
-OUR_BASELINES = ("ddqn", "dqn")
 TRAINED = OUR_BASELINES + tuple(D3RLPY_NAMES)
 DEFAULT_NOISE = (0.0, 0.05, 0.1, 0.2)
 REFERENCE = "ddqn"
 METRICS = ("tcr", "ss", "da", "er")
-BASELINES_DIR = "baselines"
 DEFAULT_JSON = "evaluation.json"
 DEFAULT_PDF = Path("reports") / "evaluation.pdf"
-CACHE_VERSION = 1
 
 ERR_BASELINE = "--baselines {value!r} is not one of {choices}"
 ERR_BASELINES_EMPTY = "--baselines is empty; valid: {choices}"
@@ -79,8 +68,6 @@ ERR_SPLIT = "run {run}: the cohort's {what} no longer match the run's {file} (wa
 ERR_SWEEP_READ = "--sweep {path}: cannot read it as JSON ({reason})"
 ERR_SWEEP_SHAPE = "--sweep {path}: {reason}"
 
-LATENCY_NOTE = {"hybrid": "recommendation plus its explanation (cds.explain.explanation.Explainer.explain)",
-                "learned": "recommendation only (greedy action; no explanation exists for this policy)"}
 
 
 # ----------------------------------------------------------------------------- options
@@ -210,166 +197,6 @@ def measure_latency(fn: Callable[[int], object], n: int, *, warmup: int = 5) -> 
         fn(i)
         t[i] = (time.perf_counter() - t0) * 1e3
     return {"mean": float(t.mean()), "p95": float(np.percentile(t, 95)), "n": int(n)}
-
-
-# ----------------------------------------------------------------------------- policies
-@dataclass
-class Contender:
-    """One evaluated policy: how it acts in the simulator and, where defined, on logged states."""
-
-    name: str
-    sim: object  # reset(view) / act(view, rng) -> (actions, probs)
-    decide: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None  # (clinical, scaled) -> actions
-    msbe: Callable[[], float] | None = None
-    latency: Callable[[np.ndarray, np.ndarray], object] | None = None  # one state -> recommendation
-    latency_measures: str | None = None
-    info: dict = dataclasses.field(default_factory=dict)
-
-
-def _cache_ok(folder: Path, expected: dict) -> bool:
-    meta_path = folder / "baseline.json"
-    if not (meta_path.is_file() and (folder / "model.safetensors").is_file()):
-        return False
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError):
-        return False
-    return all(meta.get(k) == v for k, v in expected.items())
-
-
-def _cached_baseline(name: str, folder: Path, *, settings: dict, data_sha: str, kind: str, steps: int,
-                     transitions: int, fit: Callable, save: Callable, load: Callable):
-    """A baseline trained once and cached in ``folder`` (baseline.json + model.safetensors),
-    reused while its settings and training data (sha256) are the same; returns (model, info).
-
-    ``fit(bar)`` trains it, advancing the progress bar by gradient steps, and returns
-    (model, steps taken); ``save(path, model)`` writes it and returns the model to evaluate;
-    ``load(path)`` reads a cached one."""
-    expected = {"version": CACHE_VERSION, "name": name, "config": settings, "data_sha256": data_sha}
-    if _cache_ok(folder, expected):
-        meta = json.loads((folder / "baseline.json").read_text())
-        return load(folder / "model.safetensors"), {**_train_info(meta), "cached": True}
-    log(f"training baseline {name}{' (d3rlpy)' if kind == 'd3rlpy' else ''}: {steps} gradient steps on "
-        f"{transitions} transitions")
-    t = time.perf_counter()
-    bar = progress(total=steps, desc=f"baseline {name}", unit="steps")
-    try:
-        with single_thread():
-            model, steps_taken = fit(bar)
-    finally:
-        bar.close()
-    train_s = time.perf_counter() - t
-    folder.mkdir(parents=True, exist_ok=True)
-    model = save(folder / "model.safetensors", model)
-    meta = {**expected, "kind": kind, "steps": int(steps_taken), "train_s": round(train_s, 3),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    write_json(folder / "baseline.json", meta)
-    return model, {**_train_info(meta), "cached": False}
-
-
-def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions: int, data_sha: str):
-    """Our ddqn / dqn with the run's preset, step budget, epoch length and seed; cached."""
-    cfg = preset(train_opts.get("preset", "default"), name, max_steps=lcfg.max_steps,
-                 steps_per_epoch=lcfg.steps_per_epoch, seed=lcfg.seed)
-
-    def fit(bar):
-        learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions,
-                                         progress=lambda step, total, info: bar.update(step - bar.n))
-        return learner, history[-1]["step"] if history else 0
-
-    def save(path, learner):
-        save_model(path, learner, {"baseline": name})
-        # evaluate what was saved (target = online, as for the run's own model), so a cached rerun is identical
-        return load_model(path).learner
-
-    return _cached_baseline(name, folder, settings=cfg.to_dict(), data_sha=data_sha, kind="cds",
-                            steps=cfg.max_steps, transitions=len(prep.train), fit=fit, save=save,
-                            load=lambda path: load_model(path).learner)
-
-
-def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha: str):
-    """d3rlpy's algorithm on the same transitions, batch size, learning rate, gamma and step budget."""
-    algo_name = D3RLPY_NAMES[name]
-    settings = {"algo": algo_name, "steps": lcfg.max_steps, "batch_size": lcfg.batch_size,
-                "learning_rate": lcfg.lr, "gamma": lcfg.gamma, "seed": lcfg.seed}
-
-    def fit_d3rlpy(bar):
-        algo = fit(algo_name, prep.train, n_actions, steps=lcfg.max_steps, seed=lcfg.seed,
-                   batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma,
-                   steps_per_epoch=lcfg.max_steps, callback=lambda algo, epoch, step: bar.update(step - bar.n))
-        return algo, lcfg.max_steps
-
-    def save(path, algo):
-        save_algo(path, algo, algo_name, n_features=prep.train.n_features, n_actions=n_actions,
-                  batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma)
-        return algo
-
-    return _cached_baseline(name, folder, settings=settings, data_sha=data_sha, kind="d3rlpy",
-                            steps=lcfg.max_steps, transitions=len(prep.train), fit=fit_d3rlpy, save=save,
-                            load=lambda path: load_algo(path)[0])
-
-
-def _train_info(meta: dict) -> dict:
-    return {"steps": meta.get("steps"), "train_s": meta.get("train_s"), "created": meta.get("created"),
-            "artifact": f"{BASELINES_DIR}/{meta['name']}/model.safetensors"}
-
-
-def _d3rlpy_decide(algo):
-    def decide(clinical, scaled):
-        return np.asarray(algo.predict(np.asarray(scaled, np.float32)), dtype=np.int64)
-    return decide
-
-
-def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts: EvaluateOptions) -> list[Contender]:
-    train_opts = manifest["config"]["train"]
-    lcfg = LearnerConfig.from_dict(manifest["config"]["learner"])
-    n_actions = cohort.n_actions
-    data_sha = prep.train.sha256()
-    test = prep.test
-    out = []
-
-    hybrid, _ = load_policy(run_dir)
-    explainer = Explainer.from_run(run_dir)
-    out.append(Contender(
-        "hybrid", SimulatorPolicy(hybrid), decide=lambda c, s, p=hybrid: p.decide(c, s).actions,
-        msbe=lambda lr=hybrid.learner: lr.msbe(test),
-        latency=lambda c, s, e=explainer: e.explain(c, scaled=s), latency_measures=LATENCY_NOTE["hybrid"],
-        info={"kind": "the run's model", "algo": lcfg.algo, "shield": bool(hybrid.shield),
-              "artifact": manifest["artifacts"]["model"], "steps": lcfg.max_steps}))
-    for name in opts.policies[1:]:
-        folder = run_dir / BASELINES_DIR / name
-        if name in OUR_BASELINES:
-            learner, info = _train_ours(name, folder, prep, lcfg, train_opts, n_actions, data_sha)
-            pol = ModelPolicy(learner, prep.featurizer, shield=False)
-            out.append(Contender(
-                name, SimulatorPolicy(pol), decide=lambda c, s, p=pol: p.decide(c, s).actions,
-                msbe=lambda lr=learner: lr.msbe(test), latency=lambda c, s, p=pol: p.decide(c, s).actions,
-                latency_measures=LATENCY_NOTE["learned"],
-                info={"kind": "cds baseline (same data and step budget, no shield)", **info}))
-        elif name in D3RLPY_NAMES:
-            algo, info = _train_d3rlpy(name, folder, prep, lcfg, n_actions, data_sha)
-            decide = _d3rlpy_decide(algo)
-            has_q = D3RLPY_NAMES[name] != "bc"
-            out.append(Contender(
-                name, D3rlpyPolicy(algo, prep.featurizer), decide=decide,
-                msbe=(lambda a=algo: d3rlpy_msbe(a, test, gamma=lcfg.gamma)) if has_q else None,
-                latency=decide, latency_measures=LATENCY_NOTE["learned"],
-                info={"kind": "d3rlpy baseline (same data, batch, learning rate and step budget)", **info,
-                      **({} if has_q else {"msbe_note": "behaviour cloning has no Q-function"})}))
-        elif name == "clinician":
-            out.append(Contender(name, ClinicianPolicy(), info={
-                "kind": "the simulator's clinician (the behaviour policy of the cohort)",
-                "latency_note": "a bedside team, not a model: no latency", "msbe_note": "no Q-function"}))
-        elif name == "random":
-            out.append(Contender(name, RandomPolicy(), info={
-                "kind": "uniform over the actions", "latency_note": "not a model",
-                "msbe_note": "no Q-function"}))
-        elif name == "oracle":
-            out.append(Contender(name, OraclePolicy(), info={
-                "kind": "plans on the true latent state and dynamics (an upper reference)",
-                "latency_note": "reads the latent state, which no deployed policy can see",
-                "msbe_note": "no Q-function"}))
-    return out
 
 
 # ----------------------------------------------------------------------------- run

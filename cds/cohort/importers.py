@@ -12,6 +12,9 @@ the cohort directory is then written atomically by :func:`cds.cohort.store.write
 with the canonical timeline ``stay_id, step, <features>, action, reward, terminal,
 timeout, behaviour_prob`` and one ``stays`` row per stay. The format is described in
 ``docs/formats.md``.
+
+Length: two layouts read through one shared path (descriptor, unit checks, stay table,
+atomic write); a module per layout is the split to make when a third layout comes.
 """
 
 from __future__ import annotations

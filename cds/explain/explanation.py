@@ -17,6 +17,9 @@
 - ``latency_ms``: wall time of the explanation (a batch's time divided by its size).
 
 ``to_dict()`` gives exactly those nine keys, JSON-ready.
+
+Length: the ``Explanation`` record, its JSON and text forms and the batched ``Explainer``
+are one contract, read by the CLI, the reports, the evaluation and the vehicle domain.
 """
 
 from __future__ import annotations

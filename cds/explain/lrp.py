@@ -40,6 +40,9 @@ LRP (what zennit's hooks compute). The backward pass is written out layer by lay
 numpy on a snapshot of the weights (``LRPNet``): no autograd graph, a whole batch in one
 pass, and small per-call overhead for one state. The last transformer block is evaluated
 for the [CLS] query only, because only the [CLS] token reaches the Q head.
+
+Length: one relevance rule per layer type (linear, LayerNorm, attention, the attention-free
+MLP), each beside its derivation; the rules are checked against zennit together.
 """
 
 from __future__ import annotations

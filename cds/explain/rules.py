@@ -21,6 +21,9 @@ children, class distribution, support, purity) plus feature names, units and act
 labels. ``load_rules`` rebuilds a predictor from the JSON alone; the walk down the tree
 is vectorised numpy and gives sklearn's predictions exactly (inputs are compared as
 float32 against the float64 thresholds, as sklearn does).
+
+Length: fitting, the path-to-text writer, the fidelity measures and the JSON form of one
+tree, which all read the same fitted sklearn tree.
 """
 
 from __future__ import annotations

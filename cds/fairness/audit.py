@@ -22,6 +22,9 @@ multi-class action as "action == 1"). TPR and FPR are selection rates among the 
 the label marks positive and negative. The rows are first collapsed into unique
 (group, label, actions) combinations with counts as sample weights, which gives
 fairlearn's numbers exactly and much faster.
+
+Length: every metric, interval, test and verdict of one audit rests on one shared stay
+bootstrap; ``audit_frame`` is the part to split, into one function per attribute and class.
 """
 
 from __future__ import annotations

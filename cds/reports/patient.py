@@ -15,6 +15,9 @@ Pipeline, in two halves so that the heavy half runs in parallel:
 What a report holds is listed in docs/reports.md. The file of stay ``ID`` is
 ``stay_<ID>.pdf`` (sanitised); ``index.json`` in the output folder lists every report
 written with its stay, file, step count and flags.
+
+Length: the payload half, the figure half and the job that runs them in parallel share one
+payload format; splitting them would spread that format over three modules.
 """
 
 from __future__ import annotations

@@ -127,6 +127,8 @@ def cohort_validate(file: str, fmt: str, descriptor: str | None) -> None:
 @click.option("--cql-alpha", type=click.FloatRange(min=0), default=None, help="Weight of a CQL-style conservative term.")
 @click.option("--bcq-threshold", type=click.FloatRange(0, 1), default=None,
               help="BCQ-style constraint: allow actions with behaviour prob / max >= threshold.")
+@click.option("--val-patience", type=click.IntRange(min=1), default=None,
+              help="Stop when the validation MSBE has not improved for N epochs; keep the best epoch's weights.")
 @click.option("--eval-repeats", type=click.IntRange(min=1), default=5, show_default=True,
               help="Counterfactual rollouts per test patient.")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=2000, show_default=True,
@@ -137,13 +139,15 @@ def cohort_validate(file: str, fmt: str, descriptor: str | None) -> None:
               help="The sensitive attribute whose groups are re-weighted (default: race, else the first).")
 @handle_errors
 def train_cmd(cohort_name, preset, algo, seed, steps, out, resume, no_reports, with_sensitive, no_shield,
-              cql_alpha, bcq_threshold, eval_repeats, checkpoint_every, fairness_reweight, fairness_attribute) -> None:
+              cql_alpha, bcq_threshold, val_patience, eval_repeats, checkpoint_every, fairness_reweight,
+              fairness_attribute) -> None:
     """Train on a cohort and write an evaluated run directory; the last line is `run: <path>`."""
     from .train import TrainOptions, train
 
     opts = TrainOptions(cohort=cohort_name, preset=preset, algo=algo, seed=seed, steps=steps, out=out,
                         include_sensitive=with_sensitive, shield=not no_shield, cql_alpha=cql_alpha,
-                        bcq_threshold=bcq_threshold, eval_repeats=eval_repeats, reports=not no_reports,
+                        bcq_threshold=bcq_threshold, val_patience=val_patience, eval_repeats=eval_repeats,
+                        reports=not no_reports,
                         checkpoint_every=checkpoint_every, fairness_reweight=fairness_reweight,
                         fairness_attribute=fairness_attribute)
     run_dir = train(opts, resume=resume)

@@ -51,7 +51,7 @@ TRAIN_KEYS = ("cohort", "preset", "algo", "seed", "steps", "include_sensitive", 
               "bcq_threshold", "eval_repeats", "checkpoint_every", "reports")
 #: LearnerConfig fields that TrainOptions does not already own
 LEARNER_KEYS = ("gamma", "lr", "lr_decay", "batch_size", "tau", "replay_capacity", "per_alpha", "per_beta0",
-                "per_eps", "early_stop_delta", "early_stop_patience", "steps_per_epoch", "grad_clip",
+                "per_eps", "early_stop_delta", "early_stop_patience", "val_patience", "steps_per_epoch", "grad_clip",
                 "eval_max_transitions")
 
 

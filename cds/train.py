@@ -53,6 +53,7 @@ class TrainOptions:
     shield: bool = True
     cql_alpha: float | None = None
     bcq_threshold: float | None = None
+    val_patience: int | None = None  # early stopping on the validation MSBE (LearnerConfig.val_patience)
     eval_repeats: int = 5  # counterfactual rollouts per test patient
     checkpoint_every: int = 2000
     reports: bool = True
@@ -79,6 +80,8 @@ class TrainOptions:
             changes["cql_alpha"] = self.cql_alpha
         if self.bcq_threshold is not None:
             changes["bcq_threshold"] = self.bcq_threshold
+        if self.val_patience is not None:
+            changes["val_patience"] = self.val_patience
         try:
             cfg = preset(self.preset, self.algo, **changes)
             top = {k: v for k, v in self.learner_overrides.items() if not k.startswith("network.")}
@@ -167,7 +170,7 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
 
     t = time.perf_counter()
     policy = ModelPolicy(learner, prep.featurizer, shield=opts.shield)
-    metrics = {"train": _train_metrics(history), "shield": {"enabled": policy.shield}}
+    metrics = {"train": _train_metrics(history, lcfg), "shield": {"enabled": policy.shield}}
     if reweight is not None:
         metrics["fairness_reweight"] = summary(history, fair_attr)
     recs = recommendations_table(cohort, prep, policy)
@@ -245,10 +248,16 @@ def _add_timing(run_dir: Path, key: str, seconds: float, t0: float) -> None:
     write_manifest(run_dir, manifest)
 
 
-def _train_metrics(history: list[dict]) -> dict:
+def _train_metrics(history: list[dict], lcfg: LearnerConfig) -> dict:
     if not history:
         return {}
     last = history[-1]
-    return {"epochs": len(history), "steps": last["step"], "loss": last["loss"], "msbe_train": last["msbe_train"],
-            "msbe_val": last["msbe_val"], "steps_per_s_median": float(np.median([h["steps_per_s"] for h in history])),
-            "loss_curve": [h["loss"] for h in history], "msbe_val_curve": [h["msbe_val"] for h in history]}
+    out = {"epochs": len(history), "steps": last["step"], "loss": last["loss"], "msbe_train": last["msbe_train"],
+           "msbe_val": last["msbe_val"], "steps_per_s_median": float(np.median([h["steps_per_s"] for h in history])),
+           "loss_curve": [h["loss"] for h in history], "msbe_val_curve": [h["msbe_val"] for h in history]}
+    if lcfg.val_patience:  # the weights are those of the epoch with the lowest validation MSBE
+        best = min(range(len(history)), key=lambda e: (history[e]["msbe_val"], e))
+        out["val_early_stopping"] = {"patience": lcfg.val_patience, "best_epoch": history[best]["epoch"],
+                                     "best_step": history[best]["step"], "msbe_val_best": history[best]["msbe_val"],
+                                     "stopped_before_budget": last["step"] < lcfg.max_steps}
+    return out

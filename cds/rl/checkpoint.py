@@ -57,7 +57,8 @@ def _load_optim_state(opt: torch.optim.Optimizer, prefix: str, tensors: dict, me
 
 
 def _save_checkpoint(
-    ckpt_dir: Path, learner: Learner, replay, loop, history: list, data_sha: str
+    ckpt_dir: Path, learner: Learner, replay, loop, history: list, data_sha: str,
+    best: dict[str, torch.Tensor] | None = None,
 ) -> Path:
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     step = loop.step
@@ -73,6 +74,8 @@ def _save_checkpoint(
     if "priorities" in rstate:
         tensors["replay.priorities"] = torch.from_numpy(rstate.pop("priorities"))
     tensors["rng.torch"] = torch.get_rng_state()
+    if best is not None:  # val_patience: the weights of the best epoch so far
+        tensors.update({f"best.{k}": v.contiguous() for k, v in best.items()})
     st_path = ckpt_dir / f"{stem}.safetensors"
     with atomic_path(st_path) as tmp:
         save_file(tensors, str(tmp), metadata={"format": CHECKPOINT_FORMAT, "format_version": FORMAT_VERSION})
@@ -131,6 +134,7 @@ def _load_checkpoint(json_path: Path, learner: Learner, replay, config: LearnerC
         raise CdsLoadError(ERR_CKPT_MISMATCH.format(path=json_path, what="data set"))
     tensors = _read_safetensors(st_path)
     weights = {k: v for k, v in tensors.items() if k.split(".", 1)[0] in ("online", "target", "bc")}
+    best = {k[len("best."):]: v for k, v in tensors.items() if k.startswith("best.")} or None
     _assign(st_path, learner.tensors(), weights)
     _load_optim_state(learner.optimizer, "optim", tensors, meta["optimizer"])
     if learner.bc_optimizer is not None:
@@ -141,4 +145,5 @@ def _load_checkpoint(json_path: Path, learner: Learner, replay, config: LearnerC
         rstate["priorities"] = tensors["replay.priorities"].numpy()
     replay.load_state_dict(rstate)
     torch.set_rng_state(tensors["rng.torch"])
-    return meta["loop"], meta["history"]  # (the loop state as a dict: LoopState.from_dict)
+    # (the loop state as a dict for LoopState.from_dict; the best epoch's weights with val_patience, else None)
+    return meta["loop"], meta["history"], best

@@ -181,6 +181,9 @@ class LearnerConfig:
     seed: int = 42
     early_stop_delta: float = 1e-4  # stop when |mean loss change| < delta ...
     early_stop_patience: int = 10  # ... for this many consecutive epochs (0 = never)
+    # stop when the validation MSBE has not improved on its best for this many epochs, and
+    # restore the weights of that best epoch (0 = off; needs validation data; docs/training.md)
+    val_patience: int = 0
     max_steps: int = 20_000  # gradient-step budget (default preset; see the module docstring)
     steps_per_epoch: int = 500
     grad_clip: float = 10.0  # max gradient norm
@@ -222,6 +225,8 @@ class LearnerConfig:
             _is_int(self.early_stop_patience) and self.early_stop_patience >= 0,
             "must be an integer >= 0",
         )
+        _rule(c, "val_patience", self.val_patience, _is_int(self.val_patience) and self.val_patience >= 0,
+              "must be an integer >= 0")
         _rule(
             c,
             "early_stop_delta",

@@ -5,6 +5,11 @@ It runs epochs of ``steps_per_epoch`` sampled steps, logs the mean loss and the 
 Bellman error on train (and val) per epoch, decays the lr per epoch, stops early when
 |delta mean loss| < 1e-4 for 10 epochs, and writes atomic checkpoints (checkpoint.py:
 safetensors + JSON, never pickle) from which ``resume=True`` continues bit-exactly.
+
+With ``val_patience = k`` it also stops once the validation MSBE has not improved on its best
+for k epochs in a row (a tie is no improvement), and returns the weights of that best epoch
+(online, target and behaviour nets). Only the validation split is read for this; the best
+weights travel in the checkpoints, so a resumed run restores the same epoch.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ from .learner import Learner
 from .replay import PrioritizedReplay, UniformReplay
 from .transitions import Transitions
 
+ERR_VAL_PATIENCE = "train_offline: val_patience needs validation transitions (val=...)"
+
 
 @dataclass
 class LoopState:
@@ -37,7 +44,10 @@ class LoopState:
     epoch_steps: int = 0  # steps in the current epoch
     stable_epochs: int = 0  # consecutive epochs whose mean loss moved less than early_stop_delta
     prev_loss: float | None = None  # the previous epoch's mean loss
-    done: bool = False  # finished: the step budget is spent or the loss has settled
+    done: bool = False  # finished: the step budget is spent, the loss has settled or val stopped improving
+    best_epoch: int | None = None  # val_patience: the epoch with the lowest validation MSBE so far
+    best_msbe_val: float | None = None  # ... its validation MSBE
+    bad_epochs: int = 0  # ... epochs since then
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -113,8 +123,11 @@ def train_offline(
     n_actions = int(n_actions if n_actions is not None else transitions.action.max() + 1)
     if transitions.action.max() >= n_actions:
         raise ValueError(f"train_offline: action id {int(transitions.action.max())} >= n_actions {n_actions}")
+    if config.val_patience and val is None:
+        raise ValueError(ERR_VAL_PATIENCE)
     learner = Learner(config, transitions.n_features, n_actions)
     replay = _make_replay(config, n)
+    best: dict[str, torch.Tensor] | None = None  # val_patience: the weights of the best epoch
     loop = LoopState()
     history: list[dict] = []
     ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
@@ -122,12 +135,12 @@ def train_offline(
     if ckpt_dir is not None and resume:
         found = _latest_checkpoint(ckpt_dir)
         if found is not None:
-            state, history = _load_checkpoint(found, learner, replay, config, data_sha)
+            state, history, best = _load_checkpoint(found, learner, replay, config, data_sha)
             loop = LoopState.from_dict(state)
             if reweight is not None:
                 reweight.restore(history)
     if loop.done:
-        return TrainResult(learner, history)
+        return TrainResult(_restore_best(learner, best, loop), history)
 
     # the data as torch tensors (shared memory, no copies); batches are gathered with index_select
     obs_t, next_t = torch.from_numpy(transitions.obs), torch.from_numpy(transitions.next_obs)
@@ -185,6 +198,14 @@ def train_offline(
             if on_epoch is not None:  # e.g. refit the rules (Algorithm 1, step 12); must not draw random numbers
                 on_epoch(learner, record)
             learner.scheduler.step()  # lr decay once per epoch
+            if config.val_patience:
+                if loop.best_msbe_val is None or record["msbe_val"] < loop.best_msbe_val:
+                    loop.best_epoch, loop.best_msbe_val, loop.bad_epochs = loop.epoch, record["msbe_val"], 0
+                    best = {k: v.detach().clone() for k, v in learner.tensors().items()}
+                else:
+                    loop.bad_epochs += 1
+                    if loop.bad_epochs >= config.val_patience:
+                        loop.done = True
             prev = loop.prev_loss
             if prev is not None and abs(mean_loss - prev) < config.early_stop_delta:
                 loop.stable_epochs += 1
@@ -199,7 +220,7 @@ def train_offline(
         if step >= total:
             loop.done = True
         if ckpt_dir is not None and (step % checkpoint_every == 0 or loop.done):
-            _save_checkpoint(ckpt_dir, learner, replay, loop, history, data_sha)
+            _save_checkpoint(ckpt_dir, learner, replay, loop, history, data_sha, best)
         if progress is not None and (end_epoch or (progress_every and step % progress_every == 0)):
             progress(
                 step,
@@ -212,4 +233,13 @@ def train_offline(
                     "lr": learner.optimizer.param_groups[0]["lr"],
                 },
             )
-    return TrainResult(learner, history)
+    return TrainResult(_restore_best(learner, best, loop), history)
+
+
+def _restore_best(learner: Learner, best: dict[str, torch.Tensor] | None, loop: LoopState) -> Learner:
+    """With ``val_patience``: the weights of the epoch with the lowest validation MSBE."""
+    if best is not None:
+        with torch.no_grad():
+            for name, dst in learner.tensors().items():
+                dst.copy_(best[name])
+    return learner

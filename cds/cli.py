@@ -53,12 +53,13 @@ def cohort() -> None:
 @click.option("--patients", type=click.IntRange(min=1), default=None, help="Number of patients (default: from NAME, synth_<N>).")
 @click.option("--seed", type=int, default=None, help="Random seed (default 42).")
 @click.option("--out", "home", type=click.Path(file_okay=False), default=None, help="Cohort home folder (default: cohorts/).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing synthetic cohort NAME (never an imported one).")
 @handle_errors
-def cohort_generate(name: str, patients: int | None, seed: int | None, home: str | None) -> None:
+def cohort_generate(name: str, patients: int | None, seed: int | None, home: str | None, overwrite: bool) -> None:
     """Generate the synthetic MIMIC-style sepsis cohort NAME, such as synth_8000."""
     from .cohort.generate import generate_cohort
 
-    path = generate_cohort(name, patients=patients, seed=seed, home=home)
+    path = generate_cohort(name, patients=patients, seed=seed, home=home, overwrite=overwrite)
     click.echo(f"cohort: {path}")
 
 

@@ -22,10 +22,17 @@ from ..simulator.env import SimConfig, rollout
 from ..simulator.policies import ClinicianConfig, ClinicianPolicy
 from .catalog import ACTION_LABELS, FLUID_ML_4H, N_ACTIONS, SENSITIVE, VARIABLE_NAMES, decode_action
 from .demographics import sample_demographics
-from .store import cohort_home, write_cohort
+from .store import check_name, new_path, read_meta, write_cohort
 
 NAME_RE = re.compile(r"^synth_(\d+)$")
 ERR_NAME = "cohort name {name!r} is not a synthetic cohort: use synth_<N> (e.g. synth_8000), or pass --patients"
+ERR_NOT_A_COHORT = (
+    "{path} exists but is not a cds cohort (no readable cohort.json); --overwrite replaces only a synthetic cohort"
+)
+ERR_OVERWRITE_KIND = (
+    "cohort {name!r} at {path} is an imported ({kind}) cohort, which cannot be regenerated; "
+    "--overwrite replaces only a synthetic cohort"
+)
 DEFAULT_SEED = 42
 SUBJECT0, STAY0 = 10_000_000, 30_000_000
 
@@ -40,6 +47,7 @@ class CohortSpec:
 
 
 def resolve_spec(name: str, patients: int | None = None, seed: int | None = None) -> CohortSpec:
+    check_name(name)
     m = NAME_RE.match(name)
     if patients is None:
         if not m:
@@ -47,8 +55,6 @@ def resolve_spec(name: str, patients: int | None = None, seed: int | None = None
         patients = int(m.group(1))
     if patients < 1:
         raise CdsInputError(f"--patients must be at least 1, got {patients}")
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-        raise CdsInputError(f"cohort name {name!r} may hold only letters, digits, '_', '-' and '.'")
     return CohortSpec(name=name, patients=patients, seed=DEFAULT_SEED if seed is None else seed)
 
 
@@ -127,8 +133,12 @@ def simulate_cohort(spec: CohortSpec) -> dict[str, pd.DataFrame]:
 
 
 def generate_cohort(name: str, *, patients: int | None = None, seed: int | None = None,
-                    home: str | Path | None = None) -> Path:
+                    home: str | Path | None = None, overwrite: bool = False) -> Path:
+    """Simulate and write cohort ``name`` under ``home``. An existing cohort is refused
+    unless ``overwrite``; even then only a synthetic one (it can be regenerated) is replaced."""
     spec = resolve_spec(name, patients, seed)
+    path = new_path(name, home=home)
+    check_replaceable(path, overwrite=overwrite)
     tables = simulate_cohort(spec)
     meta = {
         "kind": "synthetic",
@@ -140,5 +150,22 @@ def generate_cohort(name: str, *, patients: int | None = None, seed: int | None 
                     "terminal": "terminal", "timeout": "timeout", "behaviour_prob": "behaviour_prob"},
         "ground_truth": ["truth_latent.parquet", "truth_params.parquet"],
     }
-    path = Path(home) / name if home is not None else cohort_home() / name
-    return write_cohort(path, tables, meta)
+    return write_cohort(path, tables, meta, overwrite=overwrite)
+
+
+def check_replaceable(path: Path, *, overwrite: bool) -> None:
+    """Refuse to write over ``path`` unless it is absent, or a synthetic cohort and ``overwrite``."""
+    from .store import ERR_EXISTS
+
+    if not path.exists() and not path.is_symlink():
+        return
+    if not overwrite:
+        raise CdsInputError(ERR_EXISTS.format(name=path.name, path=path))
+    if path.is_symlink() or not (path / "cohort.json").is_file():
+        raise CdsInputError(ERR_NOT_A_COHORT.format(path=path))
+    try:
+        kind = read_meta(path.resolve())[1].get("kind")
+    except CdsInputError:
+        raise CdsInputError(ERR_NOT_A_COHORT.format(path=path)) from None
+    if kind != "synthetic":
+        raise CdsInputError(ERR_OVERWRITE_KIND.format(name=path.name, path=path, kind=kind))

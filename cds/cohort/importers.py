@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +30,7 @@ import pandas as pd
 from ..io import sha256_file
 from . import validate as v
 from .catalog import VARIABLES, age_band
-from .store import CANONICAL, cohort_home, write_cohort
+from .store import CANONICAL, ERR_COHORT_NAME, ERR_HOME_NOT_DIR, new_path, write_cohort  # noqa: F401 (re-exported)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -39,14 +38,9 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 FORMATS = ("transitions", "aiclinician")
-NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 CATALOG_LIMITS: dict[str, tuple[tuple[float, float], str]] = {x.name: (x.limits, x.unit) for x in VARIABLES}
 
 ERR_FORMAT = "unknown format {fmt!r}; expected one of 'transitions', 'aiclinician'"
-ERR_COHORT_NAME = (
-    "invalid cohort name {name!r}: use letters, digits, '_', '-' and '.', starting with a letter or digit"
-)
-ERR_HOME_NOT_DIR = "cohort home {path} is a file, not a folder"
 ERR_COHORT_EXISTS = (
     "cohort {name!r} already exists at {path}; choose another --name or delete that folder first"
 )
@@ -79,6 +73,15 @@ ERR_DESCRIPTOR_MISSING_KEY = "{file}: the descriptor lacks the required key {key
 ERR_DESCRIPTOR_TYPE = "{file}: descriptor key {key!r} must be {want}, got {got}"
 ERR_DESCRIPTOR_DUPLICATE = "{file}: descriptor key {key!r} lists {item!r} more than once"
 ERR_DESCRIPTOR_RESERVED = "{file}: descriptor key {key!r} lists {item!r}, a reserved column name ({reserved})"
+ERR_DESCRIPTOR_N_ACTIONS = "{file}: n_actions is {n}; cds models at most {most} actions (MAX_ACTIONS)"
+ERR_DESCRIPTOR_OUTCOME_FEATURE = (
+    "{file}: the outcome column {col!r} is also listed in features, which would leak the outcome into the state"
+)
+ERR_DESCRIPTOR_OUTCOME_SENSITIVE = (
+    "{file}: sensitive lists {col!r}, {why}; rename that attribute's column"
+)
+ERR_DESCRIPTOR_FEATURE_SENSITIVE = "{file}: {col!r} is listed both in features and in sensitive; list it once"
+MAX_ACTIONS = 1024  # the Q head has one output per action; 25 in the sepsis domain
 ERR_DESCRIPTOR_LABELS = "{file}: action_labels has {got} label(s) but n_actions is {n}"
 ERR_DESCRIPTOR_LIMITS = (
     "{file}: limits for {feature!r} must be [low, high] with finite numbers low < high, got {got}"
@@ -221,21 +224,40 @@ def parse_descriptor(raw: Any, *, file: str) -> Descriptor:
     n = raw["n_actions"]
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise v.fail(ERR_DESCRIPTOR_TYPE, file=file, key="n_actions", want="a positive integer", got=repr(n))
+    if n > MAX_ACTIONS:
+        raise v.fail(ERR_DESCRIPTOR_N_ACTIONS, file=file, n=n, most=MAX_ACTIONS)
     if raw.get("action_labels") is None:
         labels = tuple(f"action {a}" for a in range(n))
     else:
         labels = _names(raw["action_labels"], key="action_labels", file=file, reserved=False)
         if len(labels) != n:
             raise v.fail(ERR_DESCRIPTOR_LABELS, file=file, got=len(labels), n=n)
+    sensitive = _names(raw.get("sensitive", []), key="sensitive", file=file)
+    outcome = _column_name(raw.get("outcome"), key="outcome", file=file)
+    _check_leaks(features, sensitive, outcome, file=file)
     return Descriptor(
         features=features,
         n_actions=n,
         action_labels=labels,
-        sensitive=_names(raw.get("sensitive", []), key="sensitive", file=file),
+        sensitive=sensitive,
         behaviour_prob=_column_name(raw.get("behaviour_prob"), key="behaviour_prob", file=file),
-        outcome=_column_name(raw.get("outcome"), key="outcome", file=file),
+        outcome=outcome,
         limits=_limits(raw.get("limits", {}), features=features, file=file),
     )
+
+
+def _check_leaks(features: tuple[str, ...], sensitive: tuple[str, ...], outcome: str | None, *, file: str) -> None:
+    """The outcome never enters the state, and no attribute is stored under the outcome's name."""
+    if outcome is not None and outcome in features:
+        raise v.fail(ERR_DESCRIPTOR_OUTCOME_FEATURE, file=file, col=outcome)
+    for s in sensitive:
+        if s == outcome:
+            raise v.fail(ERR_DESCRIPTOR_OUTCOME_SENSITIVE, file=file, col=s, why="which is also the outcome column")
+        if s == "outcome":
+            raise v.fail(ERR_DESCRIPTOR_OUTCOME_SENSITIVE, file=file, col=s,
+                         why="the name under which cds stores each stay's outcome")
+        if s in features:
+            raise v.fail(ERR_DESCRIPTOR_FEATURE_SENSITIVE, file=file, col=s)
 
 
 def _names(
@@ -368,11 +390,7 @@ def validate_file(
 
 def new_cohort_path(name: str, *, home: str | os.PathLike | None = None) -> Path:
     """The folder for a new cohort ``name``; an invalid or existing name is an error."""
-    if not NAME_RE.fullmatch(name):
-        raise v.fail(ERR_COHORT_NAME, name=name)
-    target = Path(home) / name if home is not None else cohort_home() / name
-    if target.parent.exists() and not target.parent.is_dir():
-        raise v.fail(ERR_HOME_NOT_DIR, path=target.parent)
+    target = new_path(name, home=home)
     if target.exists():
         raise v.fail(ERR_COHORT_EXISTS, name=name, path=target)
     return target

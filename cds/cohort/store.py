@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,33 @@ DEFAULT_HOME = Path("cohorts")
 ERR_NO_COHORT = "cohort {name!r} not found: no {path}/cohort.json (generate it with `cds cohort generate {name}` or import one with `cds cohort import`)"
 ERR_HASH = "cohort {name!r}: {file} does not match the sha256 recorded in cohort.json (the file was changed after it was written)"
 ERR_SCHEMA = "cohort {name!r}: schema version {got} is not supported (this cds reads version {want})"
+ERR_META = "cohort {name!r}: {path} is not a cds cohort.json ({reason})"
+ERR_COHORT_NAME = (
+    "invalid cohort name {name!r}: use letters, digits, '_', '-' and '.', starting with a letter or digit"
+)
+ERR_NAME_LONG = "cohort name of {n} characters is too long: at most {most} characters"
+ERR_EXISTS = "cohort {name!r} already exists at {path}; choose another name, or pass --overwrite to replace it"
+ERR_HOME_NOT_DIR = "cohort home {path} is a file, not a folder"
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+MAX_NAME_CHARS = 128  # a folder name, with room for run ids and temporary names under the 255-byte limit
+
+
+def check_name(name: str) -> str:
+    """A cohort name is one folder name: never '.', '..', a path or longer than MAX_NAME_CHARS."""
+    if len(name) > MAX_NAME_CHARS:
+        raise CdsInputError(ERR_NAME_LONG.format(n=len(name), most=MAX_NAME_CHARS))
+    if not NAME_RE.fullmatch(name):
+        raise CdsInputError(ERR_COHORT_NAME.format(name=name))
+    return name
+
+
+def new_path(name: str, *, home: str | os.PathLike | None = None) -> Path:
+    """The folder of cohort ``name`` under ``home`` (default: ``cohort_home()``), name checked."""
+    check_name(name)
+    target = (Path(home) if home is not None else cohort_home()) / name
+    if target.parent.exists() and not target.parent.is_dir():
+        raise CdsInputError(ERR_HOME_NOT_DIR.format(path=target.parent))
+    return target
 
 
 def cohort_home() -> Path:
@@ -90,18 +118,27 @@ class Cohort:
         return sha256_file(self.path / "cohort.json")
 
 
-def write_cohort(path: str | os.PathLike, tables: dict[str, pd.DataFrame], meta: dict[str, Any]) -> Path:
+def write_cohort(path: str | os.PathLike, tables: dict[str, pd.DataFrame], meta: dict[str, Any], *,
+                 overwrite: bool = False) -> Path:
     """Write ``tables`` as Parquet and ``cohort.json`` into ``path`` atomically.
 
     ``meta`` must hold ``kind``, ``features``, ``actions`` ({"n", "labels"}),
     ``sensitive`` and ``columns`` (the mapping of canonical names onto the
     timeline's own column names, e.g. {"step": "bloc"}). Row counts, the schema
-    version and file hashes are added here.
+    version and file hashes are added here. An existing ``path`` is an error unless
+    ``overwrite`` (checked again at the final rename, so a concurrent writer is never replaced).
     """
     path = Path(path)
     if meta.get("kind") not in COHORT_KINDS:
         raise ValueError(f"kind must be one of {COHORT_KINDS}, got {meta.get('kind')!r}")
-    with atomic_dir(path) as tmp:
+    try:
+        return _write(path, tables, meta, overwrite=overwrite)
+    except FileExistsError:
+        raise CdsInputError(ERR_EXISTS.format(name=path.name, path=path)) from None
+
+
+def _write(path: Path, tables: dict[str, pd.DataFrame], meta: dict[str, Any], *, overwrite: bool) -> Path:
+    with atomic_dir(path, overwrite=overwrite) as tmp:
         files, rows = {}, {}
         for tname, df in tables.items():
             fname = f"{tname}.parquet"
@@ -128,7 +165,12 @@ def read_meta(name_or_path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
     name = path.name
     if not (path / "cohort.json").exists():
         raise CdsInputError(ERR_NO_COHORT.format(name=str(name_or_path), path=path))
-    meta = json.loads((path / "cohort.json").read_text())
+    try:
+        meta = json.loads((path / "cohort.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CdsInputError(ERR_META.format(name=name, path=path / "cohort.json", reason=type(exc).__name__)) from None
+    if not isinstance(meta, dict):
+        raise CdsInputError(ERR_META.format(name=name, path=path / "cohort.json", reason="not a JSON object"))
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise CdsInputError(ERR_SCHEMA.format(name=name, got=meta.get("schema_version"), want=SCHEMA_VERSION))
     return path, meta

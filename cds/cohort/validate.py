@@ -37,6 +37,14 @@ ERR_NOT_NUMERIC = "{file}: column {col!r} must be numeric but holds text at {row
 ERR_NOT_INTEGER = "{file}: column {col!r} must hold whole numbers but has {example} at {rows}"
 ERR_MISSING_VALUES = "{file}: column {col!r} has missing values at {rows}"
 ERR_INFINITE = "{file}: column {col!r} has infinite values at {rows}"
+ERR_INT_RANGE = (
+    "{file}: column {col!r} has {example} at {rows}, outside the 64-bit integer range "
+    "(-9223372036854775808 to 9223372036854775807)"
+)
+ERR_INT_INEXACT = (
+    "{file}: column {col!r} holds {example} at {rows} as a floating-point number, which cannot tell whole numbers "
+    "beyond 2**53 (9007199254740992) apart; store the column as integers"
+)
 ERR_NOT_BOOL = "{file}: column {col!r} must be true/false or 1/0 but has {example} at {rows}"
 ERR_NOT_BINARY = "{file}: column {col!r} must be 0 or 1 but has {example} at {rows}"
 ERR_NEGATIVE = "{file}: column {col!r} must not be negative but has {example} at {rows}"
@@ -87,11 +95,18 @@ def show(value: object) -> str:
     return repr(str(value))
 
 
+MAX_DIGITS = 24  # a whole number with more digits is shown as 1e+308, not all 309 of them
+
+
 def number_text(x: float) -> str:
+    """A number as messages show it: whole numbers exactly (up to MAX_DIGITS digits), else compactly."""
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        x = int(x)
+        return str(x) if len(str(abs(x))) <= MAX_DIGITS else f"{float(x):.6g}"
     x = float(x)
-    if math.isfinite(x) and x.is_integer():
+    if math.isfinite(x) and x.is_integer() and abs(x) < 10**MAX_DIGITS:
         return str(int(x))
-    return repr(x)
+    return f"{x:.6g}" if math.isfinite(x) and abs(x) >= 1e16 else repr(x)
 
 
 def names_text(names: Iterable[str]) -> str:
@@ -222,15 +237,94 @@ def check_no_missing(s: pd.Series, *, col: str, file: str) -> None:
         raise fail(ERR_MISSING_VALUES, file=file, col=col, rows=rows_text(s.index[miss]))
 
 
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+FLOAT_EXACT = 2**53  # every whole number up to this magnitude has its own float64
+
+
 def integer(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:
-    """Column ``col`` as int64: numeric, never missing, whole numbers only."""
-    s = numeric(df, col, file=file, missing_ok=False)
-    frac = s.to_numpy() != np.round(s.to_numpy())
-    if frac.any():
-        raise fail(
-            ERR_NOT_INTEGER, file=file, col=col, rows=rows_text(s.index[frac]), example=show(s[frac].iloc[0])
-        )
-    return s.astype("int64")
+    """Column ``col`` as int64: never missing, whole numbers only, read as integers end to
+    end (an integer column never goes through float64, so large ids stay distinct).
+
+    Integer columns outside int64 (uint64 ids, or text such as ``2**70`` in a CSV) and
+    floating-point columns beyond 2**53, where float64 merges neighbouring ids, are errors.
+    """
+    s = df[col]
+    if pd.api.types.is_bool_dtype(s):
+        s = s.astype("int64")
+    if pd.api.types.is_integer_dtype(s) and isinstance(s.dtype, pd.api.extensions.ExtensionDtype):
+        return _integer_cells(s.astype(object), col=col, file=file)  # nullable Int64/UInt64
+    if pd.api.types.is_integer_dtype(s):
+        if s.dtype.kind == "u":
+            big = s.to_numpy() > np.uint64(INT64_MAX)
+            if big.any():
+                raise fail(ERR_INT_RANGE, file=file, col=col, rows=rows_text(s.index[big]),
+                           example=show(int(s[big].iloc[0])))
+        return s.astype("int64")
+    if pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_object_dtype(s):
+        out = numeric(df, col, file=file, missing_ok=False)
+        x = out.to_numpy()
+        frac = x != np.round(x)
+        if frac.any():
+            raise fail(ERR_NOT_INTEGER, file=file, col=col, rows=rows_text(out.index[frac]),
+                       example=show(out[frac].iloc[0]))
+        inexact = np.abs(x) > FLOAT_EXACT
+        if inexact.any():
+            raise fail(ERR_INT_INEXACT, file=file, col=col, rows=rows_text(out.index[inexact]),
+                       example=show(out[inexact].iloc[0]))
+        return out.astype("int64")
+    return _integer_cells(s, col=col, file=file)
+
+
+def _integer_cells(s: pd.Series, *, col: str, file: str) -> pd.Series:
+    """An object column (text, Python ints of any size) cell by cell, exactly."""
+    check_no_missing(s, col=col, file=file)
+    values, kinds = [], []
+    for v in s.tolist():
+        got = _exact_int(v)
+        values.append(got if isinstance(got, int) else 0)
+        kinds.append(got)
+    bad = [i for i, k in enumerate(kinds) if not isinstance(k, int)]
+    if bad:
+        first = kinds[bad[0]]
+        rows = [i for i in bad if kinds[i] == first]
+        template = {"text": ERR_NOT_NUMERIC, "frac": ERR_NOT_INTEGER, "inf": ERR_INFINITE}[first]
+        return _raise(template, s, rows, col=col, file=file)
+    out_of = [i for i, x in enumerate(values) if not INT64_MIN <= x <= INT64_MAX]
+    if out_of:
+        raise fail(ERR_INT_RANGE, file=file, col=col, rows=rows_text(s.index[out_of]),
+                   example=show(values[out_of[0]]))
+    return pd.Series(np.array(values, dtype="int64"), index=s.index)
+
+
+def _raise(template: str, s: pd.Series, rows: list[int], *, col: str, file: str):
+    raise fail(template, file=file, col=col, rows=rows_text(s.index[rows]), example=show(s.iloc[rows[0]]))
+
+
+def _exact_int(v: object) -> int | str:
+    """A cell as an exact Python int, or why it is not one ('text', 'frac', 'inf')."""
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        if not math.isfinite(v):
+            return "inf"
+        return int(v) if v.is_integer() else "frac"
+    text = str(v).strip()
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        import decimal
+
+        d = decimal.Decimal(text)
+    except (ArithmeticError, ValueError):
+        return "text"
+    if not d.is_finite():
+        return "inf" if d.is_infinite() else "text"
+    return int(d) if d == d.to_integral_value() else "frac"
 
 
 def binary(df: pd.DataFrame, col: str, *, file: str) -> pd.Series:

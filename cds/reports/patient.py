@@ -53,6 +53,12 @@ ERR_SPLIT = "--split {value!r} is not one of {choices}"
 ERR_SELECT = "give one of --stay, --split or --all, not several"
 ERR_EMPTY = "no stays to report on: {why}"
 ERR_JOBS = "--jobs must be at least 1, got {value}"
+ERR_OUT_UNUSABLE = "--out {path}: cannot write reports there ({reason})"
+ERR_OUT_FOREIGN = (
+    "--out {path}: {file} exists and was not written by `cds report`; cds never replaces files it did not write "
+    "(choose an empty folder or one holding cds reports)"
+)
+INDEX_SCHEMA = "cds.patient_reports/1"
 
 
 @dataclass(frozen=True)
@@ -465,6 +471,33 @@ def report_file(out_dir: Path, stay_id: int) -> Path:
     return output_path(out_dir, f"stay_{stay_id}")
 
 
+def check_destination(out_dir: Path, targets: Sequence[Path]) -> list[dict]:
+    """Make ``out_dir`` (or refuse it in one line) before any rendering, and refuse to
+    replace a file that cds did not write: an ``index.json`` that is not a cds report
+    index, or a target PDF that the folder's cds index does not list. Returns the
+    existing index's entries (kept in the new index)."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CdsInputError(ERR_OUT_UNUSABLE.format(path=out_dir, reason=exc.strerror or type(exc).__name__)) from None
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise CdsInputError(ERR_OUT_UNUSABLE.format(path=out_dir, reason="the folder is not writable"))
+    index, entries = out_dir / INDEX, []
+    if index.exists() or index.is_symlink():
+        try:
+            d = json.loads(index.read_text(encoding="utf-8")) if index.is_file() and not index.is_symlink() else None
+        except (OSError, UnicodeDecodeError, ValueError):
+            d = None
+        if not (isinstance(d, dict) and d.get("schema") == INDEX_SCHEMA and isinstance(d.get("reports"), list)):
+            raise CdsInputError(ERR_OUT_FOREIGN.format(path=out_dir, file=INDEX))
+        entries = [e for e in d["reports"] if isinstance(e, dict) and isinstance(e.get("file"), str)]
+    ours = {e["file"] for e in entries}
+    for t in targets:
+        if (t.exists() or t.is_symlink()) and t.name not in ours:
+            raise CdsInputError(ERR_OUT_FOREIGN.format(path=out_dir, file=t.name))
+    return entries
+
+
 # ----------------------------------------------------------------------------- the job
 def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str | None = None,
                           all_stays: bool = False, out: str | os.PathLike | None = None, jobs: int | None = None,
@@ -487,7 +520,7 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
     ids = select_stays(run_dir, cohort, stays=stays, split=split, all_stays=all_stays)
     default_out = out is None
     out_dir = (run_dir / DEFAULT_DIR) if default_out else Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    earlier = check_destination(out_dir, [report_file(out_dir, i) for i in ids])
     explainer = Explainer.from_run(run_dir)
     workers = max(1, min(jobs or os.cpu_count() or 1, len(ids)))
     facts = model_facts(run_dir, manifest)
@@ -518,7 +551,9 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
     finally:
         torch.set_num_threads(threads)
     seconds = time.perf_counter() - t0
-    index_path = write_json(out_dir / INDEX, {"schema": "cds.patient_reports/1", "run_id": manifest.get("run_id"),
+    done = {e["file"] for e in index}
+    index += [e for e in earlier if e.get("file") not in done and (out_dir / str(e.get("file"))).is_file()]
+    index_path = write_json(out_dir / INDEX, {"schema": INDEX_SCHEMA, "run_id": manifest.get("run_id"),
                                               "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "seconds": seconds,
                                               "workers": workers, "reports": index})
     if default_out:

@@ -30,6 +30,18 @@ def handle_errors(fn):
     return wrapper
 
 
+NO_VERIFY_HELP = "Read the run even if its files no longer match the sha256 in its manifest (forensic use)."
+
+
+def _verifying(verify: bool):
+    """Check the run's artifacts against their recorded sha256, or (``--no-verify``) not."""
+    import contextlib
+
+    from .runs import unverified
+
+    return contextlib.nullcontext() if verify else unverified()
+
+
 def echo_json(obj) -> None:
     from .io import _json_default
 
@@ -218,12 +230,14 @@ def evaluate_cmd(run, episodes, noise, baselines, sweep, no_ope, no_pdf, seed, f
 @click.option("--stay", type=int, required=True, help="Stay id in the run's cohort.")
 @click.option("--step", type=int, default=None, help="Only this step (default: every step of the stay).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
+@click.option("--no-verify", is_flag=True, help=NO_VERIFY_HELP)
 @handle_errors
-def explain_cmd(run: str, stay: int, step: int | None, as_json: bool) -> None:
+def explain_cmd(run: str, stay: int, step: int | None, as_json: bool, no_verify: bool) -> None:
     """Explain the recommendations for one patient: rule, attention, relevance, shield, OOD."""
     from .explain.service import explain_stay
 
-    found = explain_stay(run, stay=stay, step=step)
+    with _verifying(not no_verify):
+        found = explain_stay(run, stay=stay, step=step)
     if as_json:
         echo_json(found[0].to_dict() if step is not None else [e.to_dict() for e in found])
     else:
@@ -233,19 +247,20 @@ def explain_cmd(run: str, stay: int, step: int | None, as_json: bool) -> None:
 @cli.command("recommend")
 @click.option("--run", "run", required=True, help="Run directory, or `latest`.")
 @click.option("--input", "input_file", required=True,
-              help="CSV or Parquet: stay_id, step and the feature columns.")
+              help="CSV or Parquet: stay_id, step (or bloc) and the feature columns.")
 @click.option("--out", default=None,
               help="Output file, .parquet/.pq or .jsonl (default: JSON lines on stdout).")
+@click.option("--no-verify", is_flag=True, help=NO_VERIFY_HELP)
 @handle_errors
-def recommend_cmd(run: str, input_file: str, out: str | None) -> None:
+def recommend_cmd(run: str, input_file: str, out: str | None, no_verify: bool) -> None:
     """Recommend, with an explanation, for every row of a table of patient states."""
-    from .explain.service import recommend_file, recommendation_lines
+    from .explain.service import recommend_file, recommend_stdout
 
-    if out is None:
-        for line in recommendation_lines(run, input_file):
-            click.echo(line)
-    else:
-        click.echo(f"recommendations: {recommend_file(run, input_file, out)}")
+    with _verifying(not no_verify):
+        if out is None:
+            recommend_stdout(run, input_file)
+        else:
+            click.echo(f"recommendations: {recommend_file(run, input_file, out)}")
 
 
 # ----------------------------------------------------------------------------- report

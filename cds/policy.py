@@ -12,7 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cohort.catalog import N_ACTIONS, VARIABLE_NAMES
+from .errors import CdsInputError
 from .simulator.safety import RULE_NAMES, unsafe_mask, violations
+
+
+ERR_NONFINITE_Q = (
+    "the model gives non-finite Q-values (NaN or infinity) for {n} state(s), first at row {row} (0-based); "
+    "the weights or the inputs are damaged, so cds recommends nothing"
+)
 
 
 @dataclass
@@ -46,6 +53,9 @@ class ModelPolicy:
             scaled = self.featurizer.scale(clinical)
         q = self.learner.q_values(scaled)
         n = len(q)
+        bad = ~np.isfinite(q).all(axis=1)
+        if bad.any():
+            raise CdsInputError(ERR_NONFINITE_Q.format(n=int(bad.sum()), row=int(np.flatnonzero(bad)[0])))
         allowed = self.learner.allowed_actions(scaled)
         allowed = np.ones_like(q, dtype=bool) if allowed is None else allowed.copy()
         qq = np.where(allowed, q, -np.inf)
@@ -54,7 +64,10 @@ class ModelPolicy:
             vals = self.values(clinical)
             unsafe = unsafe_mask(vals, self.n_actions)
             ok = allowed & ~unsafe
-            ok[~ok.any(axis=1)] = allowed[~ok.any(axis=1)]  # every action unsafe: no shield for that state
+            none = ~ok.any(axis=1)  # every allowed action is unsafe: the shield outranks the behaviour constraint
+            ok[none] = ~unsafe[none]
+            none = ~ok.any(axis=1)  # every action is unsafe: no shield for that state
+            ok[none] = allowed[none]
             actions = np.where(ok, q, -np.inf).argmax(axis=1)
             viol = violations(vals, greedy)
         else:

@@ -24,7 +24,8 @@ from .prepare import Featurizer, Prepared, prepare
 from .prepare.split import Split
 from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
 from .rl.learner import load_model, save_model, train_offline
-from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
+from .runs import (artifact_hashes, code_version, new_run_id, read_manifest, unique_run_dir, verify_artifacts,
+                   write_manifest)
 
 TRAIN_CONFIG_VERSION = 1
 ERR_PRESET = "--preset {value!r} is not one of {choices}"
@@ -224,13 +225,14 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
     cmeta = read_meta(cohort.path)[1]
     manifest = {
         "run_id": run_dir.name,
-        "cohort": {"name": cohort.name, "path": str(cohort.path), "kind": cohort.kind, "sha256": cohort.sha256,
+        "cohort": {"name": cohort.name, "path": str(cohort.path.resolve()), "kind": cohort.kind, "sha256": cohort.sha256,
                    "files": cmeta["files"]},
         "seed": opts.seed,
         "config": {"train": opts.to_dict(), "learner": lcfg.to_dict()},
         "code_version": code_version(),
         "timings": {k: round(v, 3) for k, v in timings.items()},
         "artifacts": artifacts,
+        "sha256": artifact_hashes(run_dir, artifacts),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     write_manifest(run_dir, manifest)
@@ -357,7 +359,8 @@ def simulator_metrics(cohort, split: Split, policy: ModelPolicy, opts: TrainOpti
 def load_policy(run_dir: Path, *, shield: bool | None = None) -> tuple[ModelPolicy, dict]:
     """The trained policy of a run, from its safetensors model and featurizer JSON."""
     manifest = read_manifest(run_dir)
-    model = load_model(run_dir / manifest["artifacts"]["model"])
-    feat = Featurizer.load(run_dir / manifest["artifacts"]["featurizer"])
+    paths = verify_artifacts(run_dir, manifest, ("model", "featurizer"))
+    model = load_model(paths["model"])
+    feat = Featurizer.load(paths["featurizer"]).check_model(model, path=paths["featurizer"])
     use_shield = manifest["config"]["train"]["shield"] if shield is None else shield
     return ModelPolicy(model.learner, feat, shield=use_shield), manifest

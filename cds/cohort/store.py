@@ -30,7 +30,7 @@ COHORT_KINDS = ("synthetic", "transitions", "aiclinician")
 CANONICAL = ("stay_id", "step", "action", "reward", "terminal", "timeout", "behaviour_prob")
 DEFAULT_HOME = Path("cohorts")
 
-ERR_NO_COHORT = "cohort {name!r} not found: no {path}/cohort.json (generate it with `cds cohort generate {name}` or import one with `cds cohort import`)"
+ERR_NO_COHORT = "cohort {name!r} not found: no {path}/cohort.json (make it with `{hint}`)"
 ERR_HASH = "cohort {name!r}: {file} does not match the sha256 recorded in cohort.json (the file was changed after it was written)"
 ERR_SCHEMA = "cohort {name!r}: schema version {got} is not supported (this cds reads version {want})"
 ERR_META = "cohort {name!r}: {path} is not a cds cohort.json ({reason})"
@@ -164,7 +164,7 @@ def read_meta(name_or_path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
     path = cohort_path(name_or_path)
     name = path.name
     if not (path / "cohort.json").exists():
-        raise CdsInputError(ERR_NO_COHORT.format(name=str(name_or_path), path=path))
+        raise CdsInputError(ERR_NO_COHORT.format(name=str(name_or_path), path=path, hint=make_hint(path)))
     try:
         meta = json.loads((path / "cohort.json").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -174,6 +174,14 @@ def read_meta(name_or_path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise CdsInputError(ERR_SCHEMA.format(name=name, got=meta.get("schema_version"), want=SCHEMA_VERSION))
     return path, meta
+
+
+def make_hint(path: Path) -> str:
+    """The command that makes the cohort at ``path``: generate for synth_<N>, else import."""
+    home = "" if path.parent.resolve() == cohort_home().resolve() else f" --out {path.parent}"
+    if re.fullmatch(r"synth_\d+", path.name):
+        return f"cds cohort generate {path.name}{home}"
+    return f"cds cohort import FILE --name {path.name} --format transitions --descriptor DESCRIPTOR{home}"
 
 
 def load_cohort(name_or_path: str | os.PathLike, *, verify: bool = True) -> Cohort:

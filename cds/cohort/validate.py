@@ -12,7 +12,7 @@ import csv
 import difflib
 import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -132,6 +132,63 @@ def read_table(file: str | os.PathLike) -> pd.DataFrame:
     if len(df) == 0:
         raise fail(ERR_EMPTY, file=label)
     return df.reset_index(drop=True)
+
+
+def read_table_chunks(file: str | os.PathLike, *, chunk_rows: int) -> Iterator[pd.DataFrame]:
+    """The table of :func:`read_table` as DataFrames of at most ``chunk_rows`` rows (Parquet
+    record batches, CSV chunks), with the same clear errors, so memory does not grow with
+    the file. Each chunk's index starts at 0."""
+    path, label = Path(file), str(file)
+    if not path.exists():
+        raise fail(ERR_NOT_FOUND, file=label)
+    if path.is_dir():
+        raise fail(ERR_NOT_A_FILE, file=label)
+    suffix = path.suffix.lower()
+    if suffix not in TABLE_SUFFIXES:
+        raise fail(ERR_EXTENSION, file=label, ext=path.suffix or path.name)
+    if path.stat().st_size == 0:
+        raise fail(ERR_EMPTY, file=label)
+    chunks = _csv_chunks(path, label, chunk_rows) if suffix == ".csv" else _parquet_chunks(path, label, chunk_rows)
+    rows = 0
+    for df in chunks:
+        if len(df):
+            rows += len(df)
+            yield df.reset_index(drop=True)
+    if rows == 0:
+        raise fail(ERR_EMPTY, file=label)
+
+
+def _csv_chunks(path: Path, label: str, chunk_rows: int) -> Iterator[pd.DataFrame]:
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            header = next(csv.reader(fh), None)
+        if not header or not any(h.strip() for h in header):
+            raise fail(ERR_EMPTY, file=label)
+        check_unique_columns(header, file=label)
+        with pd.read_csv(path, encoding="utf-8-sig", low_memory=False, chunksize=chunk_rows) as reader:
+            yield from reader
+    except UnicodeDecodeError:
+        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason="not UTF-8 text") from None
+    except PermissionError:
+        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason="permission denied") from None
+    except (csv.Error, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        reason = f"malformed CSV: {_first_line(exc)}"
+        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason=reason) from None
+
+
+def _parquet_chunks(path: Path, label: str, chunk_rows: int) -> Iterator[pd.DataFrame]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        pf = pq.ParquetFile(path)
+        check_unique_columns(pf.schema_arrow.names, file=label)
+        for batch in pf.iter_batches(batch_size=chunk_rows):
+            yield batch.to_pandas()
+    except PermissionError:
+        raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="permission denied") from None
+    except (pa.ArrowException, OSError):
+        raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="not a Parquet file") from None
 
 
 def _read_csv(path: Path, label: str) -> pd.DataFrame:

@@ -359,11 +359,10 @@ class Explainer:
 
         run_dir = Path(run_dir)
         policy, manifest = load_policy(run_dir, shield=shield)
-        arts = manifest.get("artifacts", {})
-        rules_path = run_dir / arts.get("rules", "rules.json")
-        ood_path = run_dir / arts.get("ood", "ood.json")
-        rules = load_rules(rules_path) if rules_path.is_file() else None
-        ood = OODModel.load(ood_path) if ood_path.is_file() else None
+        from ..runs import verify_artifacts
+
+        paths = verify_artifacts(run_dir, manifest, ("rules", "ood"))  # missing or changed: refused
+        rules, ood = load_rules(paths["rules"]), OODModel.load(paths["ood"])
         labels = _model_action_labels(run_dir / manifest["artifacts"]["model"])
         return cls(policy, rules=rules, ood=ood, action_labels=labels, top_k=top_k)
 

@@ -5,17 +5,24 @@ at one step; the state at step t is what was charted up to t (carried forward wi
 stay, then the training medians), as at training time.
 
 ``recommend_file(run, input, out)``: a CSV or Parquet table of states (columns stay_id,
-step and the model's feature columns; NaN = not charted in that block), validated like
-``cds cohort import``; each stay's rows are carried forward in step order. Every row gets
-its recommendation and explanation, in the input's row order: Parquet (.parquet, .pq) or
-JSON lines (.jsonl) by the extension of ``out``; without ``out``, JSON lines on stdout.
-Bad input raises ``CdsInputError`` before anything is written.
+step, or ``bloc`` as in a cohort's own timeline, and the model's feature columns; NaN = not
+charted in that block), validated like ``cds cohort import``; each stay's rows are carried
+forward in step order (a stay's rows in rising step order, stays may interleave). Every
+row gets its recommendation and explanation, in the input's row order: Parquet (.parquet,
+.pq) or JSON lines (.jsonl) by the extension of ``out``; without ``out``, JSON lines on
+stdout. The input is read and explained ``CHUNK_ROWS`` rows at a time (Parquet record
+batches, CSV chunks): memory stays flat in the number of rows, since only each stay's last
+carried-forward state is kept between chunks. The output is built under a temporary name
+and renamed into place (stdout receives it only once all rows passed): bad input raises
+``CdsInputError`` and leaves nothing written.
 """
 
 from __future__ import annotations
 
-import json
 import os
+import shutil
+import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -32,6 +39,14 @@ from .explanation import Explainer, Explanation
 OUT_SUFFIXES = (".parquet", ".pq", ".jsonl")
 EXTRA_OK = ("action", "reward", "terminal", "timeout", "behaviour_prob")  # ignored if present
 ERR_NO_STAY = "stay {stay} is not in the run's cohort {cohort!r}"
+ERR_STEP_ALIAS = "{file}: columns 'step' and 'bloc' are aliases of one another; keep only one"
+ERR_NOTHING_CHARTED = (
+    "{file}: stay {stay} has no feature charted at or before step {step} ({rows}); cds does not recommend "
+    "for a state it knows nothing of"
+)
+ERR_OUT_PARENT = "{file}: the folder {parent} does not exist"
+ERR_OUT_WRITE = "{file}: cannot be written ({reason})"
+CHUNK_ROWS = 20_000  # rows read, explained and written at a time
 ERR_NO_STEP = "stay {stay} has no step {step}; its steps are {steps}"
 ERR_OUT_EXT = "{file}: unsupported output type {ext!r}; expected .parquet, .pq or .jsonl"
 ERR_OUT_DIR = "{file}: is a directory; give a file name ending in .parquet, .pq or .jsonl"
@@ -58,7 +73,8 @@ def _run_and_explainer(run) -> tuple[Path, dict, Explainer]:
     from ..runs import read_manifest, resolve_run
 
     run_dir = resolve_run(run)
-    return run_dir, read_manifest(run_dir), Explainer.from_run(run_dir)
+    manifest = read_manifest(run_dir)
+    return run_dir, manifest, Explainer.from_run(run_dir)
 
 
 def explain_stay(run, *, stay: int, step: int | None = None) -> list[StepExplanation]:
@@ -94,21 +110,57 @@ def _steps_text(steps: np.ndarray) -> str:
 
 # ----------------------------------------------------------------------------- batch mode
 def read_states(file: str | os.PathLike, featurizer) -> pd.DataFrame:
-    """The input table, validated: stay_id, step (whole numbers, no gaps in the columns),
-    the features (numeric, within physiological limits, NaN = not charted), the
-    sensitive attributes if the model reads them; steps rising within each stay."""
+    """The whole input table, validated (see :func:`iter_states` for the checks)."""
+    chunks = [c.states for c in iter_states(file, featurizer)]
+    return pd.concat(chunks, ignore_index=True) if len(chunks) > 1 else chunks[0]
+
+
+@dataclass
+class StateChunk:
+    states: pd.DataFrame  # stay_id, step, the features (as charted), the sensitive attributes; input row order
+    clinical: np.ndarray  # (N, F) carried forward within each stay across chunks, then training medians
+    observed: np.ndarray  # (N,) some feature was charted at or before this step
+
+
+def iter_states(file: str | os.PathLike, featurizer, *, chunk_rows: int = CHUNK_ROWS) -> Iterator[StateChunk]:
+    """The input table ``chunk_rows`` rows at a time, validated: stay_id, step (or ``bloc``)
+    whole numbers; the features numeric, within physiological limits, NaN = not charted;
+    the sensitive attributes if the model reads them; steps rising within each stay, also
+    across chunks. Row numbers in errors count from the top of the file."""
     label = str(file)
-    df = v.read_table(file)
+    carry = _Carry(len(featurizer.features))
+    offset = 0
+    for raw in v.read_table_chunks(file, chunk_rows=chunk_rows):
+        raw.index = pd.RangeIndex(offset, offset + len(raw))
+        offset += len(raw)
+        states = _check_chunk(raw, featurizer, label=label, first=offset == len(raw))
+        carry.check_steps(states, label=label)
+        clinical, observed = carry.clinical(states, featurizer)
+        if not observed.all():
+            i = int(np.flatnonzero(~observed)[0])
+            raise CdsInputError(ERR_NOTHING_CHARTED.format(
+                file=label, stay=states["stay_id"].iat[i], step=states["step"].iat[i],
+                rows=v.rows_text(states.index[~observed])))
+        yield StateChunk(states, clinical, observed)
+
+
+def _check_chunk(df: pd.DataFrame, featurizer, *, label: str, first: bool) -> pd.DataFrame:
     cols = [str(c) for c in df.columns]
     df.columns = cols
+    if "bloc" in cols:
+        if "step" in cols:
+            raise CdsInputError(ERR_STEP_ALIAS.format(file=label))
+        df = df.rename(columns={"bloc": "step"})
+        cols = list(df.columns)
     required = ["stay_id", "step", *featurizer.features, *featurizer.sensitive]
-    absent = [c for c in required if c not in cols]
-    v.check_misspelt(cols, file=label, known={*required, *EXTRA_OK}, absent=absent)
-    n = len(featurizer.features)
-    expected = f"stay_id, step and the model's {n} features ({', '.join(featurizer.features)})"
-    if featurizer.sensitive:
-        expected += f" and {', '.join(featurizer.sensitive)}"
-    v.check_required(cols, file=label, required=required, expected=expected)
+    if first:
+        absent = [c for c in required if c not in cols]
+        v.check_misspelt(cols, file=label, known={*required, *EXTRA_OK}, absent=absent)
+        n = len(featurizer.features)
+        expected = f"stay_id, step and the model's {n} features ({', '.join(featurizer.features)})"
+        if featurizer.sensitive:
+            expected += f" and {', '.join(featurizer.sensitive)}"
+        v.check_required(cols, file=label, required=required, expected=expected)
     out = {"stay_id": v.integer(df, "stay_id", file=label), "step": v.integer(df, "step", file=label)}
     for f in featurizer.features:
         s = v.numeric(df, f, file=label)
@@ -131,7 +183,67 @@ def read_states(file: str | os.PathLike, featurizer) -> pd.DataFrame:
             )
         out[a] = s
     v.check_steps(out["stay_id"], out["step"], file=label, stay_col="stay_id", step_col="step")
-    return pd.DataFrame(out)
+    return pd.DataFrame(out, index=df.index)
+
+
+class _Carry:
+    """What one chunk hands the next: each stay's last step and its carried-forward values."""
+
+    def __init__(self, n_features: int):
+        self.n = n_features
+        self.last_step: dict[int, int] = {}
+        self.values: dict[int, np.ndarray] = {}
+
+    def check_steps(self, states: pd.DataFrame, *, label: str) -> None:
+        if not self.last_step:
+            return
+        stay, step = states["stay_id"].to_numpy(), states["step"].to_numpy()
+        first = ~pd.Series(stay).duplicated().to_numpy()
+        for i in np.flatnonzero(first):
+            prev = self.last_step.get(int(stay[i]))
+            if prev is None or step[i] > prev:
+                continue
+            row = v.rows_text([states.index[i]])
+            if step[i] == prev:
+                raise v.fail(v.ERR_DUPLICATE_STEPS, file=label, stay_col="stay_id", step_col="step", rows=row,
+                             stay=v.show(stay[i]), step=v.show(step[i]))
+            raise v.fail(v.ERR_NON_MONOTONIC, file=label, col="step", rows=row, stay=v.show(stay[i]),
+                         step=v.show(step[i]), prev=v.show(prev))
+
+    def clinical(self, states: pd.DataFrame, featurizer) -> tuple[np.ndarray, np.ndarray]:
+        """(clinical values in input row order, rows with something charted so far)."""
+        from ..prepare.featurizer import carry_forward
+
+        feats = list(featurizer.features)
+        stay = states["stay_id"].to_numpy(np.int64)
+        order = np.argsort(stay, kind="stable")  # steps already rise within a stay
+        s_stay = stay[order]
+        vals = states[feats].to_numpy(np.float64)[order]
+        starts = np.r_[0, np.flatnonzero(s_stay[1:] != s_stay[:-1]) + 1]
+        seeded = [i for i in starts if int(s_stay[i]) in self.values]
+        if seeded:  # a stay seen in an earlier chunk starts from its carried state
+            pos = np.asarray(seeded)
+            seeds = np.stack([self.values[int(s_stay[i])] for i in seeded])
+            vals = np.insert(vals, pos, seeds, axis=0)
+            s_stay = np.insert(s_stay, pos, s_stay[pos])
+            keep = np.ones(len(vals), bool)
+            keep[pos + np.arange(len(pos))] = False  # where the seeds landed
+        else:
+            keep = np.ones(len(vals), bool)
+        filled = carry_forward(pd.DataFrame(vals, columns=feats).assign(stay_id=s_stay), feats)
+        filled = filled[keep]
+        s_stay = s_stay[keep]
+        ends = np.r_[np.flatnonzero(s_stay[1:] != s_stay[:-1]), len(s_stay) - 1]
+        for i in ends:
+            self.values[int(s_stay[i])] = filled[i].copy()
+        steps = states["step"].to_numpy(np.int64)[order]
+        for i in ends:
+            self.last_step[int(s_stay[i])] = int(steps[i])
+        observed = np.empty(len(states), bool)
+        observed[order] = ~np.isnan(filled).all(axis=1)
+        clinical = np.empty_like(filled)
+        clinical[order] = np.where(np.isnan(filled), np.asarray(featurizer.medians), filled)
+        return clinical, observed
 
 
 def _check_out(out: str | os.PathLike | None) -> None:
@@ -142,20 +254,31 @@ def _check_out(out: str | os.PathLike | None) -> None:
         raise CdsInputError(ERR_OUT_DIR.format(file=out))
     if path.suffix.lower() not in OUT_SUFFIXES:
         raise CdsInputError(ERR_OUT_EXT.format(file=out, ext=path.suffix or path.name))
+    parent = path.parent
+    if not parent.is_dir():
+        raise CdsInputError(ERR_OUT_PARENT.format(file=out, parent=parent))
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CdsInputError(ERR_OUT_WRITE.format(file=out, reason=f"the folder {parent} is not writable"))
+
+
+def iter_explained(run, file: str | os.PathLike, *, chunk_rows: int = CHUNK_ROWS
+                   ) -> Iterator[tuple[pd.DataFrame, list[Explanation]]]:
+    """(validated states of one chunk, one explanation per row in input order), chunk by chunk."""
+    _, _, explainer = _run_and_explainer(run)
+    feat = explainer.featurizer
+    for chunk in iter_states(file, feat, chunk_rows=chunk_rows):
+        attrs = chunk.states[list(feat.sensitive)] if feat.sensitive else None
+        scaled = feat.scale(chunk.clinical, attrs)
+        yield chunk.states, explainer.explain(chunk.clinical, scaled=scaled)
 
 
 def recommend_table(run, file: str | os.PathLike) -> tuple[pd.DataFrame, list[Explanation]]:
-    """(validated input states, one explanation per row in input order)."""
-    _, _, explainer = _run_and_explainer(run)
-    feat = explainer.featurizer
-    states = read_states(file, feat)
-    order = np.argsort(states["stay_id"].to_numpy(), kind="stable")  # steps already rise within a stay
-    tl = states.iloc[order].reset_index(drop=True)
-    clinical = np.empty((len(states), len(feat.features)))
-    clinical[order] = feat.clinical(tl)
-    attrs = states[list(feat.sensitive)] if feat.sensitive else None
-    scaled = feat.scale(clinical, attrs)
-    return states, explainer.explain(clinical, scaled=scaled)
+    """(validated input states, one explanation per row in input order), all in memory."""
+    states, exps = [], []
+    for s, e in iter_explained(run, file):
+        states.append(s)
+        exps.extend(e)
+    return pd.concat(states, ignore_index=True), exps
 
 
 def _records(states: pd.DataFrame, exps: list[Explanation]) -> Iterator[dict]:
@@ -169,25 +292,78 @@ def _records(states: pd.DataFrame, exps: list[Explanation]) -> Iterator[dict]:
         }
 
 
+def _write_jsonl(chunks, fh) -> None:
+    for states, exps in chunks:
+        fh.write("".join(_dumps(rec) + "\n" for rec in _records(states, exps)))
+
+
 def recommendation_lines(run, file: str | os.PathLike) -> list[str]:
     """JSON lines, one per input row (everything validated and computed first)."""
     states, exps = recommend_table(run, file)
-    return [json.dumps(rec, default=_json_default) for rec in _records(states, exps)]
+    return [_dumps(rec) for rec in _records(states, exps)]
+
+
+def recommend_stdout(run, file: str | os.PathLike, stream=None) -> int:
+    """JSON lines on ``stream`` (default stdout), spooled to a temporary file until every row
+    passed, so a bad row prints nothing; returns the number of rows."""
+    stream = stream or sys.stdout
+    rows = 0
+    with tempfile.TemporaryFile("w+", encoding="utf-8") as fh:
+        def counted():
+            nonlocal rows
+            for states, exps in iter_explained(run, file):
+                rows += len(exps)
+                yield states, exps
+        _write_jsonl(counted(), fh)
+        fh.seek(0)
+        shutil.copyfileobj(fh, stream)
+    stream.flush()
+    return rows
 
 
 def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike) -> Path:
     """Write the recommendations with their explanations to ``out`` (atomic); returns its path."""
     _check_out(out)
-    states, exps = recommend_table(run, file)
     out = Path(out)
-    with atomic_path(out) as tmp:
-        if out.suffix.lower() == ".jsonl":
-            with open(tmp, "w", encoding="utf-8") as fh:
-                for rec in _records(states, exps):
-                    fh.write(json.dumps(rec, default=_json_default) + "\n")
-        else:
-            flat_table(states, exps).to_parquet(tmp, index=False)
+    chunks = iter_explained(run, file)
+    try:
+        with atomic_path(out) as tmp:
+            if out.suffix.lower() == ".jsonl":
+                with open(tmp, "w", encoding="utf-8") as fh:
+                    _write_jsonl(chunks, fh)
+            else:
+                import pyarrow as pa
+                import pyarrow.parquet as pq
+
+                writer = None
+                try:
+                    for states, exps in chunks:
+                        table = pa.Table.from_pandas(flat_table(states, exps), preserve_index=False)
+                        if writer is None:
+                            schema = flat_schema(len(exps[0].q_values) if exps else 0)
+                            writer = pq.ParquetWriter(tmp, schema)
+                        writer.write_table(table.cast(schema))
+                finally:
+                    if writer is not None:
+                        writer.close()
+    except PermissionError as exc:
+        raise CdsInputError(ERR_OUT_WRITE.format(file=out, reason=exc.strerror or "permission denied")) from None
     return out
+
+
+def flat_schema(n_actions: int):
+    """The Arrow schema of :func:`flat_table` (fixed, so every chunk writes the same columns)."""
+    import pyarrow as pa
+
+    return pa.schema(
+        [("stay_id", pa.int64()), ("step", pa.int64()), ("recommended_action", pa.int64()),
+         ("action_label", pa.string()), ("greedy_action", pa.int64()), ("shield_overridden", pa.bool_()),
+         ("ood", pa.bool_())]
+        + [(f"q_{j}", pa.float32()) for j in range(n_actions)]
+        + [("rule", pa.string()), ("rule_agrees", pa.bool_()), ("top_relevance", pa.string()),
+           ("top_attention", pa.string()), ("bias_share", pa.float64()), ("latency_ms", pa.float64()),
+           ("explanation", pa.string())]
+    )
 
 
 def flat_table(states: pd.DataFrame, exps: list[Explanation]) -> pd.DataFrame:
@@ -216,5 +392,12 @@ def flat_table(states: pd.DataFrame, exps: list[Explanation]) -> pd.DataFrame:
         [np.nan if e.relevance.bias_share is None else e.relevance.bias_share for e in exps]
     )
     out["latency_ms"] = np.array([e.latency_ms for e in exps])
-    out["explanation"] = [json.dumps(e.to_dict(), default=_json_default) for e in exps]
+    out["explanation"] = [_dumps(e.to_dict()) for e in exps]
     return pd.DataFrame(out)
+
+
+def _dumps(obj) -> str:
+    """One compact JSON text (orjson: far faster than json.dumps on an explanation record)."""
+    import orjson
+
+    return orjson.dumps(obj, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY).decode()

@@ -19,6 +19,8 @@ from ..errors import CdsInputError, CdsLoadError
 from ..io import write_json
 
 FEATURIZER_VERSION = 1
+ERR_FEAT_FILE = "{path}: not a cds featurizer JSON ({reason})"
+ERR_FEAT_MODEL = "{path}: the featurizer {what} but the model {model}; the run's files do not belong together"
 # right-skewed positive variables of the catalog, z-scored on log(x)
 LOG_FEATURES = frozenset({"Arterial_lactate", "Creatinine", "BUN", "Total_bili", "INR", "WBC_count",
                           "Glucose", "Urine_output", "Platelets_count"})
@@ -109,14 +111,47 @@ class Featurizer:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Featurizer":
+        """The featurizer of a saved JSON object; every field checked (``CdsLoadError`` names the problem)."""
+        if not isinstance(d, dict):
+            raise CdsLoadError(f"a JSON {type(d).__name__}, not an object")
         if d.get("version") != FEATURIZER_VERSION:
             raise CdsLoadError(f"featurizer version {d.get('version')!r} is not supported (expected {FEATURIZER_VERSION})")
-        n = len(d["features"])
+        missing = [k for k in ("features", "medians", "means", "stds", "log") if k not in d]
+        if missing:
+            raise CdsLoadError(f"no {', '.join(missing)}")
+        feats = _names(d["features"], "features")
+        if not feats:
+            raise CdsLoadError("features is empty")
+        n = len(feats)
         for k in ("medians", "means", "stds", "log"):
-            if len(d[k]) != n:
-                raise CdsLoadError(f"featurizer: {k} has {len(d[k])} entries for {n} features")
-        return cls(tuple(d["features"]), tuple(d["medians"]), tuple(d["means"]), tuple(d["stds"]), tuple(d["log"]),
-                   tuple(d.get("sensitive", ())), {k: tuple(v) for k, v in d.get("categories", {}).items()})
+            if not isinstance(d[k], list) or len(d[k]) != n:
+                got = len(d[k]) if isinstance(d[k], list) else type(d[k]).__name__
+                raise CdsLoadError(f"featurizer: {k} has {got} entries for {n} features")
+        nums = {k: _finite(d[k], k) for k in ("medians", "means", "stds")}
+        bad = [f for f, sd in zip(feats, nums["stds"]) if not sd > 0]
+        if bad:
+            raise CdsLoadError(f"stds must be positive, got {nums['stds'][feats.index(bad[0])]!r} for {bad[0]!r}")
+        if not all(isinstance(x, bool) for x in d["log"]):
+            raise CdsLoadError("log must hold true/false for every feature")
+        sens = _names(d.get("sensitive", []), "sensitive")
+        cats = d.get("categories", {})
+        if not isinstance(cats, dict) or set(cats) != set(sens):
+            raise CdsLoadError("categories must give the categories of exactly the sensitive attributes")
+        cats = {k: _names(v, f"categories[{k!r}]") for k, v in cats.items()}
+        return cls(feats, nums["medians"], nums["means"], nums["stds"], tuple(d["log"]), sens, cats)
+
+    def check_model(self, model, *, path: str | Path) -> "Featurizer":
+        """Refuse a featurizer whose state is not the one the loaded model reads; returns self."""
+        names = model.meta.get("features") if isinstance(getattr(model, "meta", None), dict) else None
+        n = model.learner.n_features
+        if self.n_features != n:
+            raise CdsLoadError(ERR_FEAT_MODEL.format(path=path, what=f"makes {self.n_features} state columns",
+                                                     model=f"reads {n}"))
+        if names is not None and list(names) != self.names:
+            diff = next((a, b) for a, b in zip(self.names, names) if a != b)
+            raise CdsLoadError(ERR_FEAT_MODEL.format(path=path, what=f"has column {diff[0]!r}",
+                                                     model=f"has {diff[1]!r} in its place"))
+        return self
 
     def save(self, path: str | Path) -> Path:
         return write_json(path, self.to_dict())
@@ -124,9 +159,25 @@ class Featurizer:
     @classmethod
     def load(cls, path: str | Path) -> "Featurizer":
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError) as exc:
-            raise CdsLoadError(f"{path}: not a cds featurizer JSON ({exc.__class__.__name__})") from None
+            return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CdsLoadError(ERR_FEAT_FILE.format(path=path, reason=exc.__class__.__name__)) from None
+        except CdsLoadError as exc:
+            raise CdsLoadError(ERR_FEAT_FILE.format(path=path, reason=str(exc))) from None
+
+
+def _names(value, key: str) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(x, str) and x for x in value) or len(set(value)) != len(value):
+        raise CdsLoadError(f"{key} must be a list of distinct names")
+    return tuple(value)
+
+
+def _finite(values: list, key: str) -> tuple[float, ...]:
+    ok = all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in values)
+    if not ok:
+        bad = next(x for x in values if not (isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)))
+        raise CdsLoadError(f"{key} must be finite numbers, got {bad!r}")
+    return tuple(float(x) for x in values)
 
 
 def _log(x: np.ndarray, mask: np.ndarray) -> np.ndarray:

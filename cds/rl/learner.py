@@ -67,6 +67,7 @@ ERR_LOAD_UNKNOWN_TENSOR = "{path}: unknown tensor name(s): {names}"
 ERR_LOAD_MISSING_TENSOR = "{path}: missing tensor(s): {names}"
 ERR_LOAD_SHAPE = "{path}: tensor {name!r} has shape {got} but the model expects {expected}"
 ERR_LOAD_DTYPE = "{path}: tensor {name!r} has dtype {got} but the model expects {expected}"
+ERR_LOAD_NONFINITE = "{path}: tensor {name!r} holds non-finite values (NaN or infinity); the weights are damaged"
 ERR_CKPT_HASH = "{path}: checkpoint tensors do not match the sha256 recorded in {json}"
 ERR_CKPT_MISMATCH = "{path}: checkpoint was written for a different {what}; refusing to resume"
 ERR_NOT_TRAINABLE = "this learner was built without an optimizer (for_training=False); it cannot be updated"
@@ -815,6 +816,9 @@ def load_model(path: str | os.PathLike) -> LoadedModel:
     if path.is_dir():
         path = path / MODEL_FILE
     tensors, md = _read_safetensors(path, with_metadata=True)
+    bad = next((k for k, t in tensors.items() if t.is_floating_point() and not torch.isfinite(t).all()), None)
+    if bad is not None:
+        raise CdsLoadError(ERR_LOAD_NONFINITE.format(path=path, name=bad))
     if md.get("format") != MODEL_FORMAT:
         raise CdsLoadError(
             ERR_LOAD_NOT_MODEL.format(path=path, format=md.get("format"), expected=MODEL_FORMAT)

@@ -33,7 +33,7 @@ from ..io import atomic_path, write_json
 from ..rl.learner import Learner, save_model, train_offline
 from ..rl.replay import PrioritizedReplay, UniformReplay
 from ..rl.transitions import Transitions
-from ..runs import code_version, unique_run_dir, write_manifest
+from ..runs import artifact_hashes, code_version, unique_run_dir, write_manifest
 from . import safety
 from .config import KINEMATIC_FEATURES, VehicleConfig, vehicle_preset
 from .env import (
@@ -396,6 +396,7 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
                       "reports_dir": "reports"},
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
+    manifest["sha256"] = artifact_hashes(run_dir, manifest["artifacts"])
     write_manifest(run_dir, manifest)
     return run_dir
 

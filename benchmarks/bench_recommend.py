@@ -1,0 +1,150 @@
+"""Batch recommendation: peak memory against the number of input rows, and throughput
+through the CLI on the cohort's own timeline.
+
+    nice -n 10 python benchmarks/bench_recommend.py --run RUN --timeline COHORT/timeline.parquet
+
+* **Throughput**: ``cds recommend --run RUN --input T --out o.parquet`` on the first 20,000
+  rows of the run's cohort timeline, as written by ``cds cohort generate`` (column ``bloc``),
+  run ``--repeats`` times as a fresh process; states/s = rows / wall time of the whole
+  command (interpreter start, imports, loading and verifying the run, reading, explaining,
+  writing). Beside it, the same work in this process once the run is loaded (the steady
+  rate a long input approaches).
+* **Memory**: the same command on 10,000, 100,000 and 1,000,000 rows (the timeline tiled
+  with fresh stay ids), peak RSS of the command's process (``ru_maxrss`` from ``wait4``).
+
+Writes the "Batch recommendation" section of benchmarks/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks._results import CpuMeter, update_section  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+CLI = [sys.executable, "-c", "from cds.cli import main; main()"]
+
+
+def tiled_input(timeline: Path, rows: int, out: Path) -> Path:
+    """The first ``rows`` rows of the timeline tiled as often as needed, each copy with its
+    own stay ids (offset by 10**8 per copy), written batch by batch."""
+    table = pq.read_table(timeline)
+    written, copy = 0, 0
+    with pq.ParquetWriter(out, table.schema) as w:
+        while written < rows:
+            t = table.slice(0, min(len(table), rows - written))
+            ids = pa.compute.add(t.column("stay_id"), pa.scalar(copy * 10**8, pa.int64()))
+            w.write_table(t.set_column(t.schema.get_field_index("stay_id"), "stay_id", ids))
+            written += len(t)
+            copy += 1
+    return out
+
+
+def run_cli(args: list[str]) -> tuple[float, float, str]:
+    """(wall seconds, peak RSS in MB, stderr) of one ``cds`` command in a fresh process."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    t = time.perf_counter()
+    proc = subprocess.Popen([*CLI, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    err = proc.stderr.read().decode()
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise SystemExit(f"cds {' '.join(args)} failed ({proc.returncode}): {err}")
+    return wall, usage.ru_maxrss / 1024, err
+
+
+def in_process(run: str, inp: Path, out: Path) -> dict:
+    """Load the run once, then time reading, explaining and writing ``inp``."""
+    import torch
+
+    from cds.explain import service
+
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    service._run_and_explainer(run)  # imports and the first load
+    load_s = time.perf_counter() - t
+    with CpuMeter() as m:
+        service.recommend_file(run, inp, out)
+    return {"load_s": load_s, "wall": m.wall, "cpu": m.cpu, "steal": m.steal}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--timeline", required=True, help="the run's cohort timeline.parquet")
+    ap.add_argument("--rows", default="10000,100000,1000000")
+    ap.add_argument("--throughput-rows", type=int, default=20_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    sizes = [int(x) for x in args.rows.split(",") if x]
+    with tempfile.TemporaryDirectory(prefix="bench_recommend.") as d:
+        d = Path(d)
+        own = tiled_input(Path(args.timeline), args.throughput_rows, d / "own.parquet")
+        walls = []
+        for _ in range(args.repeats):
+            with CpuMeter() as m:
+                wall, rss, _ = run_cli(["recommend", "--run", args.run, "--input", str(own), "--out",
+                                        str(d / "o.parquet")])
+            walls.append((wall, m.cpu, m.steal, rss))
+            print(f"throughput: {args.throughput_rows} rows in {wall:.2f} s, peak {rss:.0f} MB", flush=True)
+        steady = in_process(args.run, own, d / "o2.parquet")
+        mem = []
+        for n in sizes:
+            inp = tiled_input(Path(args.timeline), n, d / f"in_{n}.parquet")
+            with CpuMeter() as m:
+                wall, rss, _ = run_cli(["recommend", "--run", args.run, "--input", str(inp), "--out",
+                                        str(d / f"out_{n}.parquet")])
+            size = (d / f"out_{n}.parquet").stat().st_size / 1e6
+            mem.append((n, wall, rss, size, m.steal))
+            print(f"memory: {n} rows in {wall:.1f} s, peak RSS {rss:.0f} MB, output {size:.0f} MB", flush=True)
+            for f in (inp, d / f"out_{n}.parquet"):
+                f.unlink()
+    med = statistics.median(w[0] for w in walls)
+    steal = [w[2] for w in walls if w[2] is not None]
+    n = args.throughput_rows
+    lines = [
+        f"`cds recommend --run RUN --input T --out o.parquet`, T = the first {n:,} rows of the run's cohort "
+        "timeline as `cds cohort generate` writes it (column `bloc`), each row explained (rule, attention, LRP, "
+        "shield, OOD) and written with its full explanation JSON; run `--repeats` times, each a fresh process.",
+        "",
+        "| measure | value |",
+        "|---|---|",
+        f"| CLI wall time, median of {len(walls)} (whole command: start, imports, verified load, read, explain, "
+        f"write) | {med:.2f} s |",
+        f"| CLI throughput (rows / median wall) | {n / med:,.0f} states/s |",
+        f"| CPU seconds per command, median | {statistics.median(w[1] for w in walls):.2f} s |",
+        f"| in-process after loading the run (read, explain, write; 1 torch thread) | "
+        f"{n / steady['wall']:,.0f} states/s ({steady['wall']:.2f} s wall, {steady['cpu']:.2f} s CPU) |",
+        f"| imports and first load of the run (in-process) | {steady['load_s']:.2f} s |",
+        f"| hypervisor steal during the CLI runs, median | "
+        f"{statistics.median(steal) * 100:.0f} % |" if steal else "| hypervisor steal | n/a |",
+        "",
+        "Peak memory against input size: the timeline tiled with fresh stay ids, read and explained in chunks of "
+        "20,000 rows; peak RSS of the `cds recommend` process (`ru_maxrss`).",
+        "",
+        "| rows | wall | peak RSS | output (Parquet) | steal |",
+        "|---|---|---|---|---|",
+    ]
+    for rows, wall, rss, size, st in mem:
+        lines.append(f"| {rows:,} | {wall:.1f} s | {rss:,.0f} MB | {size:,.0f} MB | "
+                     f"{'n/a' if st is None else f'{st * 100:.0f} %'} |")
+    lines += ["", f"Reproduce: `nice -n 10 python benchmarks/bench_recommend.py --run RUN --timeline "
+                  f"COHORT/timeline.parquet --rows {args.rows} --repeats {args.repeats}` (RUN: a default "
+                  "`cds train --cohort synth_8000` run)."]
+    update_section("recommend", "Batch recommendation", "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -132,7 +132,7 @@ def main() -> None:
         f"{statistics.median(steal) * 100:.0f} % |" if steal else "| hypervisor steal | n/a |",
         "",
         "Peak memory against input size: the timeline tiled with fresh stay ids, read and explained in chunks of "
-        "20,000 rows; peak RSS of the `cds recommend` process (`ru_maxrss`).",
+        "2,000 rows (`CHUNK_ROWS`); peak RSS of the `cds recommend` process (`ru_maxrss`).",
         "",
         "| rows | wall | peak RSS | output (Parquet) | steal |",
         "|---|---|---|---|---|",

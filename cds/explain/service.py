@@ -46,7 +46,7 @@ ERR_NOTHING_CHARTED = (
 )
 ERR_OUT_PARENT = "{file}: the folder {parent} does not exist"
 ERR_OUT_WRITE = "{file}: cannot be written ({reason})"
-CHUNK_ROWS = 20_000  # rows read, explained and written at a time
+CHUNK_ROWS = 2_000  # rows read, explained and written at a time (peak memory grows with it, speed does not)
 ERR_NO_STEP = "stay {stay} has no step {step}; its steps are {steps}"
 ERR_OUT_EXT = "{file}: unsupported output type {ext!r}; expected .parquet, .pq or .jsonl"
 ERR_OUT_DIR = "{file}: is a directory; give a file name ending in .parquet, .pq or .jsonl"
@@ -122,12 +122,13 @@ class StateChunk:
     observed: np.ndarray  # (N,) some feature was charted at or before this step
 
 
-def iter_states(file: str | os.PathLike, featurizer, *, chunk_rows: int = CHUNK_ROWS) -> Iterator[StateChunk]:
+def iter_states(file: str | os.PathLike, featurizer, *, chunk_rows: int | None = None) -> Iterator[StateChunk]:
     """The input table ``chunk_rows`` rows at a time, validated: stay_id, step (or ``bloc``)
     whole numbers; the features numeric, within physiological limits, NaN = not charted;
     the sensitive attributes if the model reads them; steps rising within each stay, also
     across chunks. Row numbers in errors count from the top of the file."""
     label = str(file)
+    chunk_rows = chunk_rows or CHUNK_ROWS
     carry = _Carry(len(featurizer.features))
     offset = 0
     for raw in v.read_table_chunks(file, chunk_rows=chunk_rows):
@@ -261,15 +262,28 @@ def _check_out(out: str | os.PathLike | None) -> None:
         raise CdsInputError(ERR_OUT_WRITE.format(file=out, reason=f"the folder {parent} is not writable"))
 
 
-def iter_explained(run, file: str | os.PathLike, *, chunk_rows: int = CHUNK_ROWS
+def iter_explained(run, file: str | os.PathLike, *, chunk_rows: int | None = None
                    ) -> Iterator[tuple[pd.DataFrame, list[Explanation]]]:
-    """(validated states of one chunk, one explanation per row in input order), chunk by chunk."""
+    """(validated states of one chunk, one explanation per row in input order), chunk by
+    chunk. Torch runs on one thread meanwhile, as in training: these small networks gain
+    nothing from a second thread, which only competes with the rest of the machine."""
+    import torch
+
     _, _, explainer = _run_and_explainer(run)
     feat = explainer.featurizer
-    for chunk in iter_states(file, feat, chunk_rows=chunk_rows):
-        attrs = chunk.states[list(feat.sensitive)] if feat.sensitive else None
-        scaled = feat.scale(chunk.clinical, attrs)
-        yield chunk.states, explainer.explain(chunk.clinical, scaled=scaled)
+    threads = torch.get_num_threads()
+    try:
+        for chunk in iter_states(file, feat, chunk_rows=chunk_rows):
+            attrs = chunk.states[list(feat.sensitive)] if feat.sensitive else None
+            scaled = feat.scale(chunk.clinical, attrs)
+            torch.set_num_threads(1)
+            try:
+                exps = explainer.explain(chunk.clinical, scaled=scaled)
+            finally:
+                torch.set_num_threads(threads)
+            yield chunk.states, exps
+    finally:
+        torch.set_num_threads(threads)
 
 
 def recommend_table(run, file: str | os.PathLike) -> tuple[pd.DataFrame, list[Explanation]]:
@@ -332,17 +346,15 @@ def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike) -> Path
                 with open(tmp, "w", encoding="utf-8") as fh:
                     _write_jsonl(chunks, fh)
             else:
-                import pyarrow as pa
                 import pyarrow.parquet as pq
 
                 writer = None
                 try:
                     for states, exps in chunks:
-                        table = pa.Table.from_pandas(flat_table(states, exps), preserve_index=False)
+                        table = flat_arrow(states, exps)
                         if writer is None:
-                            schema = flat_schema(len(exps[0].q_values) if exps else 0)
-                            writer = pq.ParquetWriter(tmp, schema)
-                        writer.write_table(table.cast(schema))
+                            writer = pq.ParquetWriter(tmp, table.schema)
+                        writer.write_table(table)
                 finally:
                     if writer is not None:
                         writer.close()
@@ -369,31 +381,36 @@ def flat_schema(n_actions: int):
 def flat_table(states: pd.DataFrame, exps: list[Explanation]) -> pd.DataFrame:
     """One row per state: the recommendation, Q-values, the rule, the top features, the
     shield and OOD flags, and the whole explanation as JSON (column ``explanation``)."""
+    return flat_arrow(states, exps).to_pandas()
+
+
+def flat_arrow(states: pd.DataFrame, exps: list[Explanation]):
+    """:func:`flat_table` as an Arrow table with the fixed :func:`flat_schema` (built
+    without pandas: every chunk of ``cds recommend --out X.parquet`` writes one)."""
+    import pyarrow as pa
+
     n_actions = len(exps[0].q_values) if exps else 0
-    out: dict[str, object] = {
+    q = np.stack([e.q_values for e in exps]) if exps else np.zeros((0, n_actions))
+    cols = {
         "stay_id": states["stay_id"].to_numpy(np.int64),
         "step": states["step"].to_numpy(np.int64),
+        "recommended_action": np.array([e.action for e in exps], np.int64),
+        "action_label": [e.action_label for e in exps],
+        "greedy_action": np.array([e.shield.greedy_action for e in exps], np.int64),
+        "shield_overridden": np.array([e.shield.overridden for e in exps], bool),
+        "ood": np.array([bool(e.ood.is_ood) if e.ood is not None else False for e in exps], bool),
+        **{f"q_{j}": q[:, j].astype(np.float32) for j in range(n_actions)},
+        "rule": [e.rule.rule.text if e.rule is not None else None for e in exps],
+        "rule_agrees": [e.rule.agrees if e.rule is not None else None for e in exps],
+        "top_relevance": [", ".join(t["feature"] for t in e.relevance.top()) for e in exps],
+        "top_attention": [", ".join(t["feature"] for t in e.attention.top()) if e.attention else None for e in exps],
+        "bias_share": np.array([np.nan if e.relevance.bias_share is None else e.relevance.bias_share for e in exps],
+                               np.float64),
+        "latency_ms": np.array([e.latency_ms for e in exps], np.float64),
+        "explanation": [_dumps(e.to_dict()) for e in exps],
     }
-    out["recommended_action"] = np.array([e.action for e in exps], np.int64)
-    out["action_label"] = [e.action_label for e in exps]
-    out["greedy_action"] = np.array([e.shield.greedy_action for e in exps], np.int64)
-    out["shield_overridden"] = np.array([e.shield.overridden for e in exps], bool)
-    out["ood"] = np.array([bool(e.ood.is_ood) if e.ood is not None else False for e in exps], bool)
-    q = np.stack([e.q_values for e in exps]) if exps else np.zeros((0, n_actions))
-    for j in range(n_actions):
-        out[f"q_{j}"] = q[:, j].astype(np.float32)
-    out["rule"] = [e.rule.rule.text if e.rule is not None else None for e in exps]
-    out["rule_agrees"] = [e.rule.agrees if e.rule is not None else None for e in exps]
-    out["top_relevance"] = [", ".join(t["feature"] for t in e.relevance.top()) for e in exps]
-    out["top_attention"] = [
-        ", ".join(t["feature"] for t in e.attention.top()) if e.attention else None for e in exps
-    ]
-    out["bias_share"] = np.array(
-        [np.nan if e.relevance.bias_share is None else e.relevance.bias_share for e in exps]
-    )
-    out["latency_ms"] = np.array([e.latency_ms for e in exps])
-    out["explanation"] = [_dumps(e.to_dict()) for e in exps]
-    return pd.DataFrame(out)
+    schema = flat_schema(n_actions)
+    return pa.Table.from_arrays([pa.array(cols[f.name], type=f.type) for f in schema], schema=schema)
 
 
 def _dumps(obj) -> str:

@@ -6,7 +6,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from sklearn.model_selection import train_test_split
 
 from ..errors import CdsInputError
 
@@ -32,6 +31,8 @@ class Split:
 
 def split_stays(stays: pd.DataFrame, *, seed: int = 42, fractions=(0.70, 0.15, 0.15)) -> Split:
     """Stays are split, never rows: one patient's blocks all land in one split."""
+    from sklearn.model_selection import train_test_split  # here: loading a run needs no sklearn
+
     ids = stays["stay_id"].to_numpy(np.int64)
     y = stays["outcome"].to_numpy()
     if len(ids) < 10:

@@ -13,7 +13,7 @@ import pandas as pd
 from .. import __version__
 from ..errors import CdsInputError
 from ..io import write_json
-from ..runs import read_manifest, resolve_run, write_manifest
+from ..runs import read_manifest, resolve_run, verify_artifacts, write_manifest
 from .audit import audit_frame
 from .classes import classes_for
 from .verdict import Thresholds
@@ -95,6 +95,8 @@ def load_recommendations(run_dir: Path, manifest: dict) -> pd.DataFrame:
     path = run_dir / rel
     if not path.exists():
         raise CdsInputError(ERR_NO_RECS.format(run=manifest.get("run_id", run_dir.name), path=path))
+    if "recommendations" in manifest.get("artifacts", {}):
+        verify_artifacts(run_dir, manifest, ["recommendations"])  # changed since training: refused
     try:
         return pd.read_parquet(path)
     except Exception as exc:  # noqa: BLE001 - a damaged or foreign file is bad input, not a crash

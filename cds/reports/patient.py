@@ -509,13 +509,14 @@ def write_patient_reports(run, *, stays: Sequence[int] | None = None, split: str
     """
     from ..cohort.store import load_cohort
     from ..explain.explanation import Explainer
-    from ..runs import read_manifest, resolve_run, write_manifest
+    from ..runs import read_manifest, resolve_run, verify_artifacts, write_manifest
 
     if jobs is not None and jobs < 1:
         raise CdsInputError(ERR_JOBS.format(value=jobs))
     t0 = time.perf_counter()
     run_dir = resolve_run(run)
     manifest = read_manifest(run_dir)
+    verify_artifacts(run_dir, manifest, [k for k in ("split", "metrics") if k in manifest["artifacts"]])
     cohort = load_cohort(manifest["cohort"]["path"])
     ids = select_stays(run_dir, cohort, stays=stays, split=split, all_stays=all_stays)
     default_out = out is None

@@ -322,3 +322,21 @@ def test_unwritable_destination(run_dir, timeline, tmp_path, monkeypatch):
     msg = refused(["recommend", "--run", str(run_dir), "--input", str(timeline), "--out",
                    str(tmp_path / "nope" / "o.parquet")])
     assert msg == service.ERR_OUT_PARENT.format(file=str(tmp_path / "nope" / "o.parquet"), parent=tmp_path / "nope")
+
+
+def test_audit_and_reports_refuse_changed_tables(run):
+    from cds.fairness.run import audit_run
+
+    recs = run / "recommendations.parquet"
+    df = pd.read_parquet(recs)
+    df.loc[0, "recommended_action"] = (df.loc[0, "recommended_action"] + 1) % 15
+    df.to_parquet(recs, index=False)
+    with pytest.raises(service.CdsInputError) as info:
+        audit_run(run, write_pdf=False, update_manifest=False, n_boot=10)
+    assert str(info.value) == runs.ERR_ARTIFACT_HASH.format(run=rid(run), file=recs)
+    split = run / "split.json"
+    split.write_text(split.read_text() + " ")
+    stay = int(df["stay_id"].iloc[0])
+    msg = refused(["report", "--run", str(run), "--stay", str(stay), "--out", str(run.parent / "pdfs")])
+    assert msg == runs.ERR_ARTIFACT_HASH.format(run=rid(run), file=split)
+    assert not (run.parent / "pdfs").exists()

@@ -110,6 +110,8 @@ def _manifest_problem(m) -> str | None:
         return "artifacts is not a map of names to relative paths"
     if not isinstance(m.get("cohort", {}), dict) or not isinstance(m["config"], dict):
         return "cohort or config is not an object"
+    if "cohort" in m and not all(isinstance(m["cohort"].get(k), str) for k in ("name", "path")):
+        return "cohort has no name and path"
     hashes = m.get("sha256", {})
     if not isinstance(hashes, dict) or not all(isinstance(v, str) for v in hashes.values()):
         return "sha256 is not a map of names to digests"

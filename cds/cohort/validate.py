@@ -187,7 +187,9 @@ def _parquet_chunks(path: Path, label: str, chunk_rows: int) -> Iterator[pd.Data
             yield batch.to_pandas()
     except PermissionError:
         raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="permission denied") from None
-    except (pa.ArrowException, OSError):
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        if isinstance(exc, CdsInputError):
+            raise
         raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="not a Parquet file") from None
 
 
@@ -218,7 +220,9 @@ def _read_parquet(path: Path, label: str) -> pd.DataFrame:
         return pq.read_table(path).to_pandas()
     except PermissionError:
         raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="permission denied") from None
-    except (pa.ArrowException, OSError):
+    except (pa.ArrowException, OSError, ValueError) as exc:  # ValueError: e.g. damaged pandas metadata
+        if isinstance(exc, CdsInputError):
+            raise
         raise fail(ERR_UNREADABLE, file=label, kind="Parquet", reason="not a Parquet file") from None
 
 

@@ -317,3 +317,17 @@ def test_max_actions_is_accepted(tmp_path):
     c = store.load_cohort(import_cohort(f, name="c", fmt="transitions", descriptor=tmp_path / "d.toml",
                                         home=tmp_path / "H"))
     assert c.n_actions == imp.MAX_ACTIONS
+
+
+def test_parquet_with_damaged_pandas_metadata(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = tmp_path / "t.parquet"
+    pq.write_table(pa.table({"stay_id": [1, 2], "step": [0, 0]}).replace_schema_metadata({b"pandas": b"\x96\x00{"}), f)
+    msg = cli_error(["cohort", "validate", str(f), "--format", "transitions", "--descriptor",
+                     str(_descriptor(tmp_path))])
+    assert msg == v.ERR_UNREADABLE.format(file=str(f), kind="Parquet", reason="not a Parquet file")
+    with pytest.raises(store.CdsInputError) as info:
+        list(v.read_table_chunks(f, chunk_rows=1))
+    assert str(info.value) == msg

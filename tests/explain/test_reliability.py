@@ -179,7 +179,9 @@ def test_featurizer_of_other_features_is_refused(run):
 
 
 @pytest.mark.parametrize("text, reason", [("{not json", "JSONDecodeError"), ("[1, 2]", "a JSON list, not an object"),
-                                          ('{"run_id": "x"}', "no config, artifacts"), ("", "JSONDecodeError")])
+                                          ('{"run_id": "x"}', "no config, artifacts"), ("", "JSONDecodeError"),
+                                          ('{"run_id": "x", "config": {}, "artifacts": {}, "cohort": {}}',
+                                           "cohort has no name and path")])
 def test_garbage_manifest(run, text, reason):
     (run / "manifest.json").write_text(text)
     msg = refused(["explain", "--run", str(run), "--stay", "1", "--json"])

@@ -30,6 +30,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    os.chdir(Path(__file__).resolve().parent.parent)  # the machine line names this checkout's commit
     import pandas as pd
     import torch
 

@@ -88,6 +88,7 @@ def main() -> None:
     ap.add_argument("--throughput-rows", type=int, default=20_000)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
+    os.chdir(Path(__file__).resolve().parent.parent)  # the machine line names this checkout's commit
     sizes = [int(x) for x in args.rows.split(",") if x]
     with tempfile.TemporaryDirectory(prefix="bench_recommend.") as d:
         d = Path(d)

@@ -80,6 +80,24 @@ def in_process(run: str, inp: Path, out: Path) -> dict:
     return {"load_s": load_s, "wall": m.wall, "cpu": m.cpu, "steal": m.steal}
 
 
+def previous_memory_rows() -> list[str]:
+    """The memory table rows of this section as RESULTS.md holds them now, marked as kept."""
+    import re
+
+    from benchmarks._results import RESULTS
+
+    text = RESULTS.read_text() if RESULTS.exists() else ""
+    m = re.search(r"<!-- recommend:start -->(.*?)<!-- recommend:end -->", text, flags=re.S)
+    if not m:
+        return []
+    body = m.group(1)
+    head = body.find("| rows | wall |")
+    rows = [ln for ln in body[head:].splitlines()[2:] if ln.startswith("| ")] if head >= 0 else []
+    note = re.search(r"^Memory rows kept from .*$", body, flags=re.M)
+    return rows + ["", note.group(0) if note else "Memory rows kept from the previous full run of this script "
+                   "(this run measured throughput only, `--rows \"\"`)."]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True)
@@ -126,9 +144,12 @@ def main() -> None:
         f"write) | {med:.2f} s |",
         f"| CLI throughput (rows / median wall) | {n / med:,.0f} states/s |",
         f"| CPU seconds per command, median | {statistics.median(w[1] for w in walls):.2f} s |",
+        f"| CLI states per CPU second (rows / median CPU seconds; what the command gets from a free core) | "
+        f"{n / statistics.median(w[1] for w in walls):,.0f} states/s |",
         f"| in-process after loading the run (read, explain, write; 1 torch thread) | "
-        f"{n / steady['wall']:,.0f} states/s ({steady['wall']:.2f} s wall, {steady['cpu']:.2f} s CPU) |",
-        f"| imports and first load of the run (in-process) | {steady['load_s']:.2f} s |",
+        f"{n / steady['wall']:,.0f} states/s ({steady['wall']:.2f} s wall, {steady['cpu']:.2f} s CPU: "
+        f"{n / steady['cpu']:,.0f} states per CPU second) |",
+        f"| loading and verifying the run in-process (modules already imported) | {steady['load_s']:.2f} s |",
         f"| hypervisor steal during the CLI runs, median | "
         f"{statistics.median(steal) * 100:.0f} % |" if steal else "| hypervisor steal | n/a |",
         "",
@@ -141,6 +162,8 @@ def main() -> None:
     for rows, wall, rss, size, st in mem:
         lines.append(f"| {rows:,} | {wall:.1f} s | {rss:,.0f} MB | {size:,.0f} MB | "
                      f"{'n/a' if st is None else f'{st * 100:.0f} %'} |")
+    if not sizes:  # --rows "": throughput only; the memory rows of the previous run stay as they were
+        lines += previous_memory_rows()
     lines += ["", f"Reproduce: `nice -n 10 python benchmarks/bench_recommend.py --run RUN --timeline "
                   f"COHORT/timeline.parquet --rows {args.rows} --repeats {args.repeats}` (RUN: a default "
                   "`cds train --cohort synth_8000` run)."]

@@ -199,7 +199,7 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
 
     timings["total_s"] = time.perf_counter() - t0
     cmeta = read_meta(cohort.path)[1]
-    finish_run(run_dir, cohort={"name": cohort.name, "path": str(cohort.path), "kind": cohort.kind,
+    finish_run(run_dir, cohort={"name": cohort.name, "path": str(cohort.path.resolve()), "kind": cohort.kind,
                                 "sha256": cohort.sha256, "files": cmeta["files"]},
                seed=opts.seed, config={"train": opts.to_dict(), "learner": lcfg.to_dict()}, timings=timings,
                artifacts=artifacts)

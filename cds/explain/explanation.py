@@ -35,7 +35,7 @@ from safetensors import safe_open
 
 from ..cohort.catalog import ACTION_LABELS, BY_NAME, N_ACTIONS
 from ..policy import ModelPolicy
-from ..runs import load_policy
+from ..runs import load_policy, verify_artifacts
 from ..simulator.safety import RULE_NAMES, SAFETY_RULES
 from .lrp import EPSILON, LRPNet
 from .ood import OODModel
@@ -361,11 +361,8 @@ class Explainer:
         """The explainer of a run: its policy, and ``rules.json`` / ``ood.json`` if the run has them."""
         run_dir = Path(run_dir)
         policy, manifest = load_policy(run_dir, shield=shield)
-        arts = manifest.get("artifacts", {})
-        rules_path = run_dir / arts.get("rules", "rules.json")
-        ood_path = run_dir / arts.get("ood", "ood.json")
-        rules = load_rules(rules_path) if rules_path.is_file() else None
-        ood = OODModel.load(ood_path) if ood_path.is_file() else None
+        paths = verify_artifacts(run_dir, manifest, ("rules", "ood"))  # missing or changed: refused
+        rules, ood = load_rules(paths["rules"]), OODModel.load(paths["ood"])
         labels = _model_action_labels(run_dir / manifest["artifacts"]["model"])
         return cls(policy, rules=rules, ood=ood, action_labels=labels, top_k=top_k)
 

@@ -165,7 +165,7 @@ def main() -> None:
     if not sizes:  # --rows "": throughput only; the memory rows of the previous run stay as they were
         lines += previous_memory_rows()
     lines += ["", f"Reproduce: `nice -n 10 python benchmarks/bench_recommend.py --run RUN --timeline "
-                  f"COHORT/timeline.parquet --rows {args.rows} --repeats {args.repeats}` (RUN: a default "
+                  f"COHORT/timeline.parquet --rows '{args.rows}' --repeats {args.repeats}` (RUN: a default "
                   "`cds train --cohort synth_8000` run)."]
     update_section("recommend", "Batch recommendation", "\n".join(lines))
 

@@ -97,7 +97,8 @@ def test_report_cli_selection_and_errors(run, tmp_path):
     r = runner.invoke(cli, ["report", "--run", str(run_dir), "--stay", str(test[0]), "--stay", str(test[1]),
                             "--out", str(tmp_path / "out"), "--jobs", "1", "--json"])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output)
+    out = json.loads(r.stdout)  # (the progress of the reports goes to stderr)
+    assert "patient reports: 2/2 (100%)" in r.stderr
     assert [Path(p).name for p in out["reports"]] == [f"stay_{test[0]}.pdf", f"stay_{test[1]}.pdf"]
     assert all(Path(p).is_file() for p in out["reports"])
     r = runner.invoke(cli, ["report", "--run", str(run_dir), "--stay", "123", "--out", str(tmp_path / "bad")])

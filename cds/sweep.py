@@ -47,11 +47,11 @@ ERR_NO_RAY = "--address runs the sweep with Ray Tune, which is not installed: pi
 
 #: TrainOptions fields a sweep may set (out is the sweep's; learner_overrides is built here)
 TRAIN_KEYS = ("cohort", "preset", "algo", "seed", "steps", "include_sensitive", "shield", "cql_alpha",
-              "bcq_threshold", "eval_repeats", "checkpoint_every", "reports")
+              "bcq_threshold", "constraint", "eval_repeats", "checkpoint_every", "reports")
 #: LearnerConfig fields that TrainOptions does not already own
 LEARNER_KEYS = ("gamma", "lr", "lr_decay", "batch_size", "tau", "replay_capacity", "per_alpha", "per_beta0",
                 "per_eps", "early_stop_delta", "early_stop_patience", "steps_per_epoch", "grad_clip",
-                "eval_max_transitions")
+                "eval_max_transitions", "replay")
 
 
 def _network_keys() -> tuple[str, ...]:

@@ -29,13 +29,14 @@ from .io import atomic_path, write_json
 from .policy import ModelPolicy
 from .prepare import Prepared, prepare
 from .reports.patient import write_patient_reports
-from .rl.config import ALGOS, PRESETS, LearnerConfig, preset
+from .rl.config import ALGOS, CONSTRAINTS, PRESETS, LearnerConfig, preset, with_constraint
 from .rl.learner import save_model, train_offline
 from .runs import code_version, new_run_id, read_manifest, unique_run_dir, write_manifest
 
 TRAIN_CONFIG_VERSION = 1
 ERR_PRESET = "--preset {value!r} is not one of {choices}"
 ERR_ALGO = "--algo {value!r} is not one of {choices}"
+ERR_CONSTRAINT = "--constraint {value!r} is not one of {choices}"
 ERR_RESUME_DONE = "run {run} is complete (it has a manifest.json): nothing to resume"
 ERR_RESUME_EMPTY = "--resume {run}: no config.json there, so it is not a cds run directory"
 
@@ -52,6 +53,9 @@ class TrainOptions:
     shield: bool = True
     cql_alpha: float | None = None
     bcq_threshold: float | None = None
+    # one behaviour constraint for any algo: None = the preset's (BCQ for the hybrid, none for
+    # ddqn/dqn, plus any cql_alpha/bcq_threshold above); "none" | "bcq" | "cql" = exactly that one
+    constraint: str | None = None
     eval_repeats: int = 5  # counterfactual rollouts per test patient
     checkpoint_every: int = 2000
     reports: bool = True
@@ -66,6 +70,8 @@ class TrainOptions:
             raise CdsInputError(ERR_PRESET.format(value=self.preset, choices=", ".join(PRESETS)))
         if self.algo not in ALGOS:
             raise CdsInputError(ERR_ALGO.format(value=self.algo, choices=", ".join(ALGOS)))
+        if self.constraint is not None and self.constraint not in CONSTRAINTS:
+            raise CdsInputError(ERR_CONSTRAINT.format(value=self.constraint, choices=", ".join(CONSTRAINTS)))
         if self.steps is not None and self.steps < 1:
             raise CdsInputError(f"--steps must be at least 1, got {self.steps}")
 
@@ -74,12 +80,16 @@ class TrainOptions:
         if self.steps is not None:
             changes["max_steps"] = self.steps
             changes["steps_per_epoch"] = min(PRESETS[self.preset].steps_per_epoch, max(1, self.steps // 10))
-        if self.cql_alpha is not None:
-            changes["cql_alpha"] = self.cql_alpha
-        if self.bcq_threshold is not None:
-            changes["bcq_threshold"] = self.bcq_threshold
+        if self.constraint is None:
+            if self.cql_alpha is not None:
+                changes["cql_alpha"] = self.cql_alpha
+            if self.bcq_threshold is not None:
+                changes["bcq_threshold"] = self.bcq_threshold
         try:
             cfg = preset(self.preset, self.algo, **changes)
+            if self.constraint is not None:
+                cfg = with_constraint(cfg, self.constraint, bcq_threshold=self.bcq_threshold,
+                                      cql_alpha=self.cql_alpha)
             top = {k: v for k, v in self.learner_overrides.items() if not k.startswith("network.")}
             net = {k[len("network."):]: v for k, v in self.learner_overrides.items() if k.startswith("network.")}
             if net:

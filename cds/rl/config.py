@@ -26,9 +26,16 @@ give the number of transformer blocks, the feed-forward width or a step budget: 
 1 post-LN block, d_ff = 64, FC 128-128, no dropout, lr 3e-4, 500 steps per epoch,
 20 000 steps at most (about a minute at the speed below), and for the hybrid the
 BCQ-style behaviour constraint at threshold 0.3 with a 64-unit behaviour-cloning MLP.
-On synth_8000 (20 000 steps, 1200 test patients x 5 rollouts) the constraint raised the
-hybrid's survival from 0.861 to 0.882 (clinicians 0.822; CQL alpha 0.5/1/2 gave
-0.871/0.871/0.871); benchmarks/RESULTS.md has the current figures.
+The threshold and the CQL alternative's alpha are tuned choices: they are chosen by
+:func:`cds.evaluate.selection.select_on_validation` (simulator rollouts of the
+*validation* admissions, never the test ones; docs/evaluation.md, "Selection"), and
+``benchmarks/bench_train.py --select`` reruns that procedure and records its table in
+benchmarks/RESULTS.md.
+
+Every learner takes every option: ``replay`` ("auto": prioritized for the hybrid,
+uniform for ddqn/dqn; or "uniform" / "per" explicitly), ``network.encoder`` and the
+constraint (``bcq_threshold``, ``cql_alpha``), so an ablation changes one factor at a time
+(benchmarks/bench_train.py, examples/sweep_ablation_grid.toml).
 
 Measured on this project's 2-core CPU machine (shared with other jobs, so every figure
 moved by +-30 % from minute to minute; the ratios were steadier), torch 2.13 CPU,
@@ -70,6 +77,11 @@ ALGOS = ("hybrid", "ddqn", "dqn")
 ENCODERS = ("auto", "attention", "mlp", "conv")
 NORMS = ("pre", "post")
 QUERIES = ("cls", "first")
+REPLAYS = ("auto", "uniform", "per")
+CONSTRAINTS = ("none", "bcq", "cql")
+DEFAULT_BCQ_THRESHOLD = 0.3  # the default preset's; chosen on validation (module docstring)
+DEFAULT_CQL_ALPHA = 1.0
+ERR_CONSTRAINT_CONFLICT = "constraint {constraint!r} does not take {name} (got {value!r})"
 
 ERR_UNKNOWN_KEY = "{cls}: unknown key {key!r}; valid keys: {valid}"
 ERR_BAD_CHOICE = "{cls}.{name}: invalid value {value!r}; valid choices: {choices}"
@@ -187,11 +199,13 @@ class LearnerConfig:
     cql_alpha: float = 0.0  # weight of the CQL(H) penalty; 0 = off
     bcq_threshold: float | None = None  # discrete-BCQ action filter; None = off
     eval_max_transitions: int | None = 20_000  # per-epoch MSBE on at most this many rows
+    replay: str = "auto"  # auto: prioritized (PER) for the hybrid, uniform for ddqn/dqn
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
     def __post_init__(self) -> None:
         c = "LearnerConfig"
         _choice(c, "algo", self.algo, ALGOS)
+        _choice(c, "replay", self.replay, REPLAYS)
         _rule(c, "gamma", self.gamma, _is_num(self.gamma) and 0.0 <= self.gamma <= 1.0, "must be in [0, 1]")
         _rule(c, "lr", self.lr, _is_num(self.lr) and self.lr > 0, "must be > 0")
         _rule(
@@ -258,7 +272,8 @@ class LearnerConfig:
 
     @property
     def prioritized(self) -> bool:
-        return self.algo == "hybrid"
+        """Prioritized replay: ``replay="per"``, or ``"auto"`` for the hybrid."""
+        return self.replay == "per" or (self.replay == "auto" and self.algo == "hybrid")
 
     @property
     def encoder(self) -> str:
@@ -314,7 +329,7 @@ PRESETS: dict[str, LearnerConfig] = {
             dropout=0.3,
         ),
     ),
-    "default": LearnerConfig(bcq_threshold=0.3),
+    "default": LearnerConfig(bcq_threshold=DEFAULT_BCQ_THRESHOLD),
 }
 
 
@@ -322,8 +337,9 @@ def preset(name: str, algo: str = "hybrid", **changes) -> LearnerConfig:
     """The preset ``name`` for ``algo``, with ``changes``.
 
     The default preset's behaviour constraint (BCQ-style, threshold 0.3) belongs to the
-    hybrid; the ``ddqn`` and ``dqn`` baselines are the plain algorithms unless a threshold
-    is asked for explicitly.
+    hybrid; the ``ddqn`` and ``dqn`` baselines are the plain algorithms unless a constraint
+    is asked for in ``changes`` (``bcq_threshold`` or ``cql_alpha``: every learner takes
+    both, so "DDQN + the hybrid's constraint" is ``preset(name, "ddqn", bcq_threshold=0.3)``).
     """
     if name not in PRESETS:
         raise ValueError(ERR_BAD_CHOICE.format(cls="preset", name="name", value=name, choices=", ".join(PRESETS)))
@@ -331,3 +347,31 @@ def preset(name: str, algo: str = "hybrid", **changes) -> LearnerConfig:
     if algo != "hybrid":
         cfg = cfg.replace(bcq_threshold=None)
     return cfg.replace(**changes) if changes else cfg
+
+
+
+def with_constraint(cfg: LearnerConfig, constraint: str, *, bcq_threshold: float | None = None,
+                    cql_alpha: float | None = None) -> LearnerConfig:
+    """``cfg`` with exactly one behaviour constraint (or none), whatever its algo.
+
+    ``"none"``: no BCQ filter and no CQL term; ``"bcq"``: the BCQ-style filter at
+    ``bcq_threshold`` (default :data:`DEFAULT_BCQ_THRESHOLD`), no CQL; ``"cql"``: the CQL(H)
+    term with ``cql_alpha`` (default :data:`DEFAULT_CQL_ALPHA`), no BCQ filter. A strength
+    given for the other constraint is an error, so a grid cell cannot silently mix them.
+    """
+    _choice("with_constraint", "constraint", constraint, CONSTRAINTS)
+    for name, value, owner in (("bcq_threshold", bcq_threshold, "bcq"), ("cql_alpha", cql_alpha, "cql")):
+        if value is not None and constraint != owner:
+            raise ValueError(ERR_CONSTRAINT_CONFLICT.format(constraint=constraint, name=name, value=value))
+    if constraint == "none":
+        return cfg.replace(bcq_threshold=None, cql_alpha=0.0)
+    if constraint == "bcq":
+        return cfg.replace(bcq_threshold=DEFAULT_BCQ_THRESHOLD if bcq_threshold is None else bcq_threshold,
+                           cql_alpha=0.0)
+    return cfg.replace(bcq_threshold=None, cql_alpha=DEFAULT_CQL_ALPHA if cql_alpha is None else cql_alpha)
+
+
+def constraint_of(cfg: LearnerConfig) -> str:
+    """The constraint a config applies: "bcq", "cql", "bcq+cql" or "none"."""
+    parts = [n for n, on in (("bcq", cfg.bcq_threshold is not None), ("cql", cfg.cql_alpha > 0)) if on]
+    return "+".join(parts) or "none"

@@ -1,12 +1,13 @@
 """Evaluation figures: rollout speed of one policy, and the full `cds evaluate` of a synth_8000 run.
 
     python benchmarks/bench_evaluate.py speed --run RUN [--episodes 20000] [--repeats 3]
-    python benchmarks/bench_evaluate.py full --run RUN [--episodes 20000]
+    python benchmarks/bench_evaluate.py full --run RUN [--episodes N]
 
 speed: wall time of 20,000 simulator episodes of the run's hybrid policy (the recommendation of
 every patient at every block in one batched call), without and with the oracle's action recorded
 at every block (what DA needs), and of the clinician for comparison; medians over repeats.
-full: `evaluate_run` with its defaults (all baselines, noise 0/5/10/20 %, OPE) on the run, then
+full: `evaluate_run` with its defaults (all baselines, follow-up to 7 days, regret on a subsample,
+noise 0/5/10/20 % on a subsample, OPE) on the run, then
 the tables of benchmarks/RESULTS.md from its evaluation.json. Trained baselines are cached in the
 run directory, so a second call only rolls out. RUN: a default `cds train --cohort synth_8000`
 run directory (train one with `cds train --cohort synth_8000 --out /tmp/evalruns`).
@@ -80,37 +81,43 @@ def _f(x, d=3):
     return "—" if x is None else f"{x:.{d}f}"
 
 
+TODAY_S = 2184  # the full `cds evaluate` of the default synth_8000 run before this change (issue 15)
+
+
 def full(args) -> None:
     from cds.evaluate.evaluate import EvaluateOptions, evaluate_run
 
     load0 = os.getloadavg()[0]
     t = time.perf_counter()
-    res = evaluate_run(args.run, options=EvaluateOptions(episodes=args.episodes))
+    opts = EvaluateOptions() if args.episodes is None else EvaluateOptions(episodes=args.episodes)
+    res = evaluate_run(args.run, options=opts)
     wall = time.perf_counter() - t
     ev = res.evaluation
     pol, sc = ev["policies"], ev["scope"]
-    lines = ["| policy | TCR | 95% CI | SS | DA | ER | survival | value | latency mean / P95 ms | MSBE (test) | train s |",
-             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| policy | TCR | 95% CI | survival 72 h | SS | ER | value | regret / block | ε-optimal | "
+             "died / discharged / in ICU at cap | latency mean / P95 ms | MSBE (test) | train s |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|"]
     for n, p in pol.items():
         lat = p["latency_ms"]
         lat_txt = "—" if lat is None else f"{lat['mean']:.2f} / {lat['p95']:.2f}"
         train_txt = "—" if p.get("train_s") is None else f"{p['train_s']:.0f}"
-        lines.append(f"| {n} | {p['tcr']:.3f} | {p['ci']['tcr'][0]:.3f}–{p['ci']['tcr'][1]:.3f} | {p['ss']:.3f} | "
-                     f"{_f(p['da'])} | {p['er']:.4f} | {p['survival']:.3f} | {p['value']:.3f} | "
-                     f"{lat_txt} | {_f(p['msbe'], 4)} | {train_txt} |")
+        rg, fu = p.get("regret") or {}, p["follow_up"]
+        lines.append(f"| {n} | {p['tcr']:.3f} | {p['ci']['tcr'][0]:.3f}–{p['ci']['tcr'][1]:.3f} | {p['survival']:.3f} | "
+                     f"{p['ss']:.3f} | {p['er']:.4f} | {p['value']:.3f} | {_f(rg.get('mean'), 4)} | "
+                     f"{_f(rg.get('epsilon_optimal'))} | {fu['died']:.3f} / {fu['discharged_alive']:.3f} / "
+                     f"{fu['in_icu_at_cap']:.3f} | {lat_txt} | {_f(p['msbe'], 4)} | {train_txt} |")
     comp = ev["comparison"]
-    t2 = ["| metric | policy | value | DDQN | Δ | 95% CI | d | p (Holm) |", "|---|---|---:|---:|---:|---|---:|---:|"]
+    t2 = ["| metric | policy | value | DDQN + constraint | Δ | 95% CI (patients) | h | p (Holm) |",
+          "|---|---|---:|---:|---:|---|---:|---:|"]
     for m, block in comp["metrics"].items():
-        for n in ("hybrid", "dqn", "d3rlpy_cql", "clinician"):
+        for n in [k for k in pol if k != "ddqn"]:
             r = block["rows"].get(n)
             if r is None:
                 continue
             p_adj = r["p_adjusted"]
             t2.append(f"| {m.upper()} | {n} | {pol[n][m]:.3f} | {pol['ddqn'][m]:.3f} | {r['delta']:+.3f} | "
-                      f"[{r['ci'][0]:+.3f}, {r['ci'][1]:+.3f}] | {_f(r['d'], 2)} | "
+                      f"[{r['ci'][0]:+.3f}, {r['ci'][1]:+.3f}] | {_f(r.get('h'), 2)} | "
                       f"{'< 0.001' if p_adj is not None and p_adj < 0.001 else _f(p_adj)} |")
-    anova = "; ".join(f"{m.upper()} F({b['anova']['df_num']:.0f}, {b['anova']['df_denom']:.0f}) = {b['anova']['F']:.1f}"
-                      for m, b in comp["metrics"].items() if b.get("anova", {}).get("F") is not None)
     nz = ev["noise"]
     levels = nz["levels"]
     nt = ["| policy | " + " | ".join(f"TCR {100 * lv:g}%" for lv in levels) + " | " +
@@ -134,6 +141,19 @@ def full(args) -> None:
         ("hybrid TCR ≥ every d3rlpy baseline", not lost,
          ", ".join(f"{n} {pol[n]['tcr']:.3f}" for n in d3) + (f"; hybrid below {', '.join(lost)}" if lost else "")),
     ]
+    tcr_rows = comp["metrics"].get("tcr", {}).get("rows", {})
+    ci_d = tcr_rows.get("hybrid", {}).get("ci")
+    if ci_d:
+        goals.append(("hybrid TCR ≥ DDQN + the same constraint (no explainability tax: CI includes or exceeds 0)",
+                      ci_d[1] >= 0, f"Δ {tcr_rows['hybrid']['delta']:+.3f}, 95% CI [{ci_d[0]:+.3f}, {ci_d[1]:+.3f}]"))
+    vs = comp.get("vs_hybrid", {}).get("tcr", {})
+    for n in d3 + ["ddqn"]:
+        r = vs.get(n)
+        if r and r["ci"][1] is not None:
+            goals.append((f"hybrid TCR ≥ {n} by a patient-clustered CI that excludes a loss", r["ci"][1] < 0,
+                          f"{n} − hybrid {r['delta']:+.3f}, 95% CI [{r['ci'][0]:+.3f}, {r['ci'][1]:+.3f}]"))
+    goals.append((f"`cds evaluate` ≤ 300 s on 2 cores with cached baselines (today {TODAY_S} s)", wall <= 300,
+                  f"{wall:.0f} s, {TODAY_S / wall:.1f}x faster than {TODAY_S} s"))
     hl, dl = nz["tcr_loss"].get("hybrid"), nz["tcr_loss"].get("ddqn")
     noise_txt = (f"TCR loss at {100 * hl['level']:g}% noise: hybrid {100 * hl['points']:.1f} points "
                  f"({100 * hl['relative']:.1f}% relative), DDQN {100 * dl['points']:.1f} points "
@@ -142,13 +162,17 @@ def full(args) -> None:
             f"defaults on a default `cds train --cohort synth_8000` run ({sc['steps']:,} gradient steps, shield "
             f"{'on' if sc['shield'] else 'off'}): {sc['episodes']:,} episodes per policy resampled from "
             f"{sc['test_patients']} test patients, the same episodes and seed for every policy; every baseline "
-            f"trained on the same {sc['train_transitions']:,} transitions with the same step budget. 95% Wilson "
-            f"intervals over episodes (optimistic: episodes of one patient are correlated).\n\n"
+            f"trained on the same {sc['train_transitions']:,} transitions with the same step budget; our ddqn/dqn "
+            f"carry the run's behaviour constraint. Patients still in the ICU at 72 h are followed to "
+            f"{sc['follow_up_blocks']} blocks. Every 95% CI resamples the {sc['test_patients']} test patients "
+            f"(n = patients), paired across policies. Regret on {opts.regret_episodes} episodes.\n\n"
             + "\n".join(lines)
             + "\n\nLatency: hybrid = recommendation plus explanation; the other models = recommendation only.\n\n"
-            + "Table 2 (Δ against DDQN; Newcombe CI; Cohen's d; z test, Holm-adjusted over all policies):\n\n"
-            + "\n".join(t2) + f"\n\nOne-way ANOVA across the {len(pol)} policies: {anova}.\n\n"
-            + "Observation noise (relative Gaussian on every charted value):\n\n" + "\n".join(nt)
+            + "Table 2 (Δ against DDQN + the run's constraint; paired patient bootstrap CI and p, Holm-adjusted "
+              "over the policies; Cohen's h):\n\n"
+            + "\n".join(t2) + "\n\n"
+            + f"Observation noise (relative Gaussian on every charted value; {nz['episodes']} episodes):\n\n"
+            + "\n".join(nt)
             + f"\n\n{noise_txt}\n\n" + "Off-policy estimates of the test split vs the simulator's true value "
             + f"(discounted return, γ = {sc['gamma']}):\n\n" + "\n".join(ot) + "\n\n"
             + "\n".join(f"- {g}: **{'met' if ok else 'NOT met'}** ({txt})" for g, ok, txt in goals)
@@ -166,14 +190,18 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("what", choices=["speed", "full"])
     ap.add_argument("--run", required=True)
-    ap.add_argument("--episodes", type=int, default=20_000)
+    ap.add_argument("--episodes", type=int, default=None, help="default: speed 20000, full evaluate's default")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--save", default=None, help="also write the section's text to this JSON file")
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(1)  # as evaluate_run does: one thread is the fastest on the shared 2-core machine
-    speed(args) if args.what == "speed" else full(args)
+    if args.what == "speed":
+        args.episodes = args.episodes or 20_000
+        speed(args)
+    else:
+        full(args)
 
 
 if __name__ == "__main__":

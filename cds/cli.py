@@ -127,6 +127,8 @@ def cohort_validate(file: str, fmt: str, descriptor: str | None) -> None:
 @click.option("--cql-alpha", type=click.FloatRange(min=0), default=None, help="Weight of a CQL-style conservative term.")
 @click.option("--bcq-threshold", type=click.FloatRange(0, 1), default=None,
               help="BCQ-style constraint: allow actions with behaviour prob / max >= threshold.")
+@click.option("--constraint", type=click.Choice(["none", "bcq", "cql"]), default=None,
+              help="Exactly this behaviour constraint for any --algo (default: the preset's).")
 @click.option("--eval-repeats", type=click.IntRange(min=1), default=5, show_default=True,
               help="Counterfactual rollouts per test patient.")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), default=2000, show_default=True,
@@ -137,13 +139,14 @@ def cohort_validate(file: str, fmt: str, descriptor: str | None) -> None:
               help="The sensitive attribute whose groups are re-weighted (default: race, else the first).")
 @handle_errors
 def train_cmd(cohort_name, preset, algo, seed, steps, out, resume, no_reports, with_sensitive, no_shield,
-              cql_alpha, bcq_threshold, eval_repeats, checkpoint_every, fairness_reweight, fairness_attribute) -> None:
+              cql_alpha, bcq_threshold, constraint, eval_repeats, checkpoint_every, fairness_reweight,
+              fairness_attribute) -> None:
     """Train on a cohort and write an evaluated run directory; the last line is `run: <path>`."""
     from .train import TrainOptions, train
 
     opts = TrainOptions(cohort=cohort_name, preset=preset, algo=algo, seed=seed, steps=steps, out=out,
                         include_sensitive=with_sensitive, shield=not no_shield, cql_alpha=cql_alpha,
-                        bcq_threshold=bcq_threshold, eval_repeats=eval_repeats, reports=not no_reports,
+                        bcq_threshold=bcq_threshold, constraint=constraint, eval_repeats=eval_repeats, reports=not no_reports,
                         checkpoint_every=checkpoint_every, fairness_reweight=fairness_reweight,
                         fairness_attribute=fairness_attribute)
     run_dir = train(opts, resume=resume)
@@ -179,8 +182,14 @@ def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: 
 # ----------------------------------------------------------------------------- evaluate
 @cli.command("evaluate")
 @click.option("--run", "run", required=True, help="Run directory, or `latest`.")
-@click.option("--episodes", type=click.IntRange(min=1), default=20_000, show_default=True,
+@click.option("--episodes", type=click.IntRange(min=1), default=6_000, show_default=True,
               help="Simulator episodes per policy, resampled from the test-split patients.")
+@click.option("--noise-episodes", type=click.IntRange(min=1), default=3_000, show_default=True,
+              help="Episodes (a random subsample of --episodes) rerun at each noise level.")
+@click.option("--regret-episodes", type=click.IntRange(min=0), default=1_000, show_default=True,
+              help="Episodes (a random subsample of --episodes) on which the planner regret is recorded.")
+@click.option("--follow-up-blocks", type=click.IntRange(min=18), default=42, show_default=True,
+              help="Follow patients still in the ICU at 72 h to this many 4-hour blocks.")
 @click.option("--noise", default="0,0.05,0.1,0.2", show_default=True,
               help="Comma-separated observation-noise levels in [0, 1] (0 is always included).")
 @click.option("--baselines", default=None,
@@ -194,19 +203,20 @@ def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: 
 @click.option("--fqe-steps", type=click.IntRange(min=1), default=5000, show_default=True,
               help="Gradient steps of fitted Q evaluation.")
 @click.option("--n-boot", type=click.IntRange(min=1), default=1000, show_default=True,
-              help="Bootstrap resamples for the OPE and value intervals.")
+              help="Bootstrap resamples (patient-clustered intervals and tests, OPE intervals).")
 @click.option("--latency-states", type=click.IntRange(min=1), default=200, show_default=True,
               help="Test states timed one at a time per policy.")
 @click.option("--json", "as_json", is_flag=True, help="Print the evaluation JSON on stdout.")
 @handle_errors
-def evaluate_cmd(run, episodes, noise, baselines, sweep, no_ope, no_pdf, seed, fqe_steps, n_boot, latency_states,
-                 as_json) -> None:
+def evaluate_cmd(run, episodes, noise_episodes, regret_episodes, follow_up_blocks, noise, baselines, sweep, no_ope,
+                 no_pdf, seed, fqe_steps, n_boot, latency_states, as_json) -> None:
     """Evaluate a run against its baselines: simulator rollouts, Table 2 statistics, noise, OPE, PDF."""
     from .evaluate.evaluate import EvaluateOptions, evaluate_run, parse_baselines, parse_noise
 
     opts = EvaluateOptions(episodes=episodes, noise=parse_noise(noise), baselines=parse_baselines(baselines),
                            ope=not no_ope, sweep=sweep, seed=seed, fqe_steps=fqe_steps, n_boot=n_boot,
-                           latency_states=latency_states, pdf=not no_pdf)
+                           latency_states=latency_states, pdf=not no_pdf, noise_episodes=noise_episodes,
+                           regret_episodes=regret_episodes, follow_up_blocks=follow_up_blocks)
     result = evaluate_run(run, options=opts)
     if as_json:
         echo_json(result.evaluation)

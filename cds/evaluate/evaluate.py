@@ -8,12 +8,20 @@ One plain function, :func:`evaluate_run`, strings the steps together:
    budget (cached in ``<run>/baselines/<name>/`` as safetensors), the simulator's clinician,
    a uniform random policy and the oracle;
 3. ``episodes`` rollouts of every policy from the same resampled test admissions and the same
-   seed: TCR, SS, DA, ER, survival and the true discounted value (docs/metrics.md §6);
-4. the statistics of paper Table 2 against DDQN (cds.evaluate.stats);
-5. the same rollouts under 5 / 10 / 20 % observation noise;
-6. latency of a recommendation (plus its explanation, for the hybrid), MSBE on the test split;
-7. off-policy estimates (cds.evaluate.ope) beside the simulator's true values;
-8. ``<run>/evaluation.json``, ``<run>/reports/evaluation.pdf`` and the manifest's artifacts.
+   seed, each patient followed past 72 h to ``follow_up_blocks``: TCR, SS, ER, survival and the
+   true discounted value over 72 h, and died / discharged alive / still in the ICU at the cap
+   (docs/metrics.md §6);
+4. planner regret per block on ``regret_episodes`` of those episodes;
+5. the statistics of paper Table 2 against DDQN + the run's constraint: a paired bootstrap over
+   the test patients (cds.evaluate.stats);
+6. the rollouts of ``noise_episodes`` episodes under 5 / 10 / 20 % observation noise;
+7. latency of a recommendation (plus its explanation, for the hybrid), MSBE on the test split;
+8. off-policy estimates (cds.evaluate.ope) beside the simulator's true values;
+9. ``<run>/evaluation.json``, ``<run>/reports/evaluation.pdf`` and the manifest's artifacts.
+
+Length: the steps share the options, the contenders and one set of rollouts, so they stay
+together; the pieces with a job of their own live beside it (stats, regret, survival,
+d3rlpy_baselines, ope, report).
 """
 
 from __future__ import annotations
@@ -39,7 +47,7 @@ from ..io import write_json
 from ..policy import ModelPolicy, SimulatorPolicy
 from ..prepare import prepare
 from ..prepare.split import Split
-from ..rl.config import LearnerConfig, preset
+from ..rl.config import LearnerConfig, constraint_of, preset
 from ..rl.learner import load_model, save_model, train_offline
 from ..runs import load_policy, read_manifest, resolve_run, write_manifest
 from ..simulator.admissions import admissions
@@ -49,6 +57,7 @@ from . import stats
 from .d3rlpy_baselines import D3rlpyPolicy, fit, load_algo, save_algo
 from .d3rlpy_baselines import msbe as d3rlpy_msbe
 from .ope import ope_estimates
+from .regret import regret_block
 from .report import write_evaluation_pdf
 from .survival import discounted_returns, proportion
 
@@ -60,11 +69,14 @@ OUR_BASELINES = ("ddqn", "dqn")
 TRAINED = OUR_BASELINES + tuple(D3RLPY_NAMES)
 DEFAULT_NOISE = (0.0, 0.05, 0.1, 0.2)
 REFERENCE = "ddqn"
-METRICS = ("tcr", "ss", "da", "er")
+METRICS = ("tcr", "survival", "ss", "er", "value")  # compared against the reference (Table 2)
+PROPORTIONS = ("tcr", "survival", "ss", "er")  # Cohen's h is reported for these
+HORIZON_BLOCKS = SimConfig().max_steps  # 18 blocks of 4 h: the 72-h episode of the cohort and of TCR/SS/ER/value
+FOLLOW_UP_BLOCKS = 42  # 7 days: still-in-ICU patients are followed to here under the same policy
 BASELINES_DIR = "baselines"
 DEFAULT_JSON = "evaluation.json"
 DEFAULT_PDF = Path("reports") / "evaluation.pdf"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: our baselines take the run's behaviour constraint
 
 ERR_BASELINE = "--baselines {value!r} is not one of {choices}"
 ERR_BASELINES_EMPTY = "--baselines is empty; valid: {choices}"
@@ -121,14 +133,17 @@ def parse_noise(value: str | Sequence[float] | None) -> tuple[float, ...]:
 
 @dataclass(frozen=True)
 class EvaluateOptions:
-    episodes: int = 20_000  # rollouts per policy, resampled from the test admissions
+    episodes: int = 6_000  # rollouts per policy, resampled from the test admissions (5 per patient on synth_8000)
     noise: tuple[float, ...] = DEFAULT_NOISE  # relative Gaussian observation noise levels
     baselines: tuple[str, ...] = POLICY_NAMES[1:]  # the hybrid is always evaluated
     ope: bool = True
     sweep: str | None = None  # a `cds sweep` results.json for the sensitivity section
     seed: int = 0
     latency_states: int = 200  # test states timed one at a time per policy
-    n_boot: int = 1000  # bootstrap resamples (OPE intervals, value intervals)
+    n_boot: int = 1000  # bootstrap resamples (patient-clustered intervals and tests, OPE intervals)
+    noise_episodes: int = 3000  # noise robustness on this many of the episodes (a random subsample)
+    regret_episodes: int = 1000  # planner regret recorded on this many of the episodes
+    follow_up_blocks: int = FOLLOW_UP_BLOCKS  # patients still in the ICU at 72 h are followed to this cap
     fqe_steps: int = 5000
     pdf: bool = True
 
@@ -137,7 +152,8 @@ class EvaluateOptions:
             raise CdsInputError(ERR_EPISODES.format(value=self.episodes))
         object.__setattr__(self, "noise", parse_noise(self.noise))
         object.__setattr__(self, "baselines", parse_baselines(self.baselines))
-        for name, lo in (("latency_states", 1), ("n_boot", 1), ("fqe_steps", 1), ("seed", 0)):
+        for name, lo in (("latency_states", 1), ("n_boot", 1), ("fqe_steps", 1), ("seed", 0), ("noise_episodes", 1),
+                         ("regret_episodes", 0), ("follow_up_blocks", HORIZON_BLOCKS)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise CdsInputError(ERR_OPTION.format(name=name, rule=f"must be an integer >= {lo}", value=v))
@@ -172,19 +188,35 @@ def log(msg: str) -> None:
 
 
 # ----------------------------------------------------------------------------- metrics of a rollout
-def rollout_metrics(r, *, gamma: float) -> dict:
-    """TCR, SS, DA, ER and survival with Wilson intervals, counts, and the discounted value of a
-    :class:`cds.simulator.env.Rollout` (definitions: docs/metrics.md §6)."""
+def rollout_metrics(r, *, gamma: float, horizon: int = HORIZON_BLOCKS) -> dict:
+    """TCR, SS, ER, survival and the discounted value over the 72-h horizon (the first ``horizon``
+    blocks), the outcomes at the follow-up cap, and the per-episode (numerator, denominator)
+    pairs behind every metric for the patient-clustered statistics (docs/metrics.md §6)."""
     n = int(len(r.died))
-    m = int(r.in_icu.sum())
-    counts = {"tcr": (int(r.discharged.sum()), n), "survival": (int(r.survived.sum()), n),
-              "ss": (m - int(r.unsafe.sum()), m), "er": (int(r.critical.sum()), m)}
-    if r.oracle_actions is not None:
-        counts["da"] = (int(((r.actions == r.oracle_actions) & r.in_icu).sum()), m)
+    exit_block = r.length - 1  # the block in which the patient left (or the cap's last block)
+    left = r.length <= horizon
+    died_h, dis_h = r.died & left, r.discharged & left
+    in_icu = r.in_icu[:, :horizon]
+    steps = in_icu.sum(axis=1).astype(float)
+    ones = np.ones(n)
+    g = discounted_returns(dataclasses.replace(r, rewards=r.rewards[:, :horizon]), gamma)
+    episode = {"tcr": (dis_h.astype(float), ones), "survival": ((~died_h).astype(float), ones),
+               "ss": (steps - (r.unsafe[:, :horizon] & in_icu).sum(axis=1), steps),
+               "er": ((r.critical[:, :horizon] & in_icu).sum(axis=1).astype(float), steps),
+               "value": (g, ones)}
+    m = int(steps.sum())
+    counts = {k: (int(round(episode[k][0].sum())), n if k in ("tcr", "survival") else m)
+              for k in ("tcr", "survival", "ss", "er")}
     props = {k: proportion(*c) for k, c in counts.items()}
-    g = discounted_returns(r, gamma)
+    cap = r.in_icu.shape[1]
+    follow = {"cap_blocks": int(cap), "cap_hours": int(4 * cap),
+              "died": float(r.died.mean()), "discharged_alive": float(r.discharged.mean()),
+              "in_icu_at_cap": float(r.timeout.mean()), "survival": float(1.0 - r.died.mean()),
+              "died_after_72h": float((r.died & ~left).mean()),
+              "median_exit_block": float(np.median(exit_block)) if n else None}
     return {"values": {k: p["value"] for k, p in props.items()}, "ci": {k: _clamp(p) for k, p in props.items()},
-            "counts": counts, "returns": g, "episodes": n, "actions": m}
+            "counts": counts, "returns": g, "episodes": n, "actions": m, "episode": episode,
+            "follow_up": follow}
 
 
 def _clamp(p: dict) -> list[float]:
@@ -192,16 +224,6 @@ def _clamp(p: dict) -> list[float]:
     lo, hi = p["ci"]
     v = p["value"]
     return [max(0.0, min(lo, v)), min(1.0, max(hi, v))]
-
-
-def value_ci(returns: np.ndarray, *, n_boot: int, seed: int) -> list[float]:
-    """95% bootstrap percentile interval of the mean over episodes."""
-    rng = np.random.default_rng(seed)
-    n = len(returns)
-    means = np.empty(n_boot)
-    for b in range(n_boot):  # row by row: n_boot x n indices at once would not fit for 20k episodes
-        means[b] = returns[rng.integers(0, n, n)].mean()
-    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
 def measure_latency(fn: Callable[[int], object], n: int, *, warmup: int = 5) -> dict:
@@ -249,9 +271,12 @@ def _cache_ok(folder: Path, expected: dict) -> bool:
 
 
 def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions: int, data_sha: str):
-    """Our ddqn / dqn with the run's preset, step budget, epoch length and seed; cached."""
+    """Our ddqn / dqn with the run's preset, step budget, epoch length, seed and behaviour
+    constraint (BCQ threshold and CQL alpha as the run used them), so that the comparison with
+    the hybrid isolates the encoder, the replay and the shield; cached."""
     cfg = preset(train_opts.get("preset", "default"), name, max_steps=lcfg.max_steps,
-                 steps_per_epoch=lcfg.steps_per_epoch, seed=lcfg.seed)
+                 steps_per_epoch=lcfg.steps_per_epoch, seed=lcfg.seed, bcq_threshold=lcfg.bcq_threshold,
+                 cql_alpha=lcfg.cql_alpha)
     expected = {"version": CACHE_VERSION, "name": name, "config": cfg.to_dict(), "data_sha256": data_sha}
     if _cache_ok(folder, expected):
         meta = json.loads((folder / "baseline.json").read_text())
@@ -341,7 +366,8 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts: Evaluate
                 name, SimulatorPolicy(pol), decide=lambda c, s, p=pol: p.decide(c, s).actions,
                 msbe=lambda lr=learner: lr.msbe(test), latency=lambda c, s, p=pol: p.decide(c, s).actions,
                 latency_measures=LATENCY_NOTE["learned"],
-                info={"kind": "cds baseline (same data and step budget, no shield)", **info}))
+                info={"kind": "cds baseline (same data, step budget and behaviour constraint; MLP, uniform "
+                              "replay, no shield)", "constraint": constraint_of(learner.config), **info}))
         elif name in D3RLPY_NAMES:
             algo, info = _train_d3rlpy(name, folder, prep, lcfg, n_actions, data_sha)
             decide = _d3rlpy_decide(algo)
@@ -388,13 +414,10 @@ def _load_run_data(run_dir: Path, manifest: dict):
     return cohort, prep
 
 
-def _rollout(contender: Contender, eps, *, seed: int, noise: float, with_oracle: bool):
-    is_oracle = contender.name == "oracle"
-    r = rollout(contender.sim, eps.params, eps.state, eps.demographics, np.random.default_rng(seed),
-                SimConfig(sensor_noise=noise), with_oracle=with_oracle and not is_oracle)
-    if with_oracle and is_oracle:  # the oracle's action is the oracle's action: DA = 1 by definition
-        r = dataclasses.replace(r, oracle_actions=np.where(r.in_icu, r.actions, -1))
-    return r
+def _rollout(contender: Contender, eps, *, seed: int, noise: float, max_steps: int = HORIZON_BLOCKS,
+             record: bool = False):
+    return rollout(contender.sim, eps.params, eps.state, eps.demographics, np.random.default_rng(seed),
+                   SimConfig(sensor_noise=noise, max_steps=max_steps), record=record)
 
 
 def evaluate_run(run: str | os.PathLike, *, options: EvaluateOptions = EvaluateOptions(),
@@ -432,23 +455,30 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     timings["baselines_s"] = time.perf_counter() - t
 
     adm = admissions(cohort, prep.split.test)
-    eps = adm.resample(options.episodes, np.random.default_rng(options.seed))
+    patients = np.random.default_rng(options.seed).integers(0, len(adm), options.episodes)  # = adm.resample
+    eps = adm.take(patients)
     sim_seed = options.seed + 1
     log(f"rollouts: {options.episodes} episodes per policy from {len(adm)} test patients, "
-        f"{len(contenders)} policies, noise levels {list(options.noise)}")
+        f"{len(contenders)} policies, followed to {options.follow_up_blocks} blocks; "
+        f"noise levels {list(options.noise)} on {min(options.noise_episodes, options.episodes)} episodes")
 
-    # ---- simulator metrics at noise 0
+    # ---- simulator metrics at noise 0, every patient followed to the cap
     t = time.perf_counter()
     per: dict[str, dict] = {}
     rollout_s: dict[str, float] = {}
     for c in contenders:
         t1 = time.perf_counter()
-        r = _rollout(c, eps, seed=sim_seed, noise=0.0, with_oracle=True)
+        r = _rollout(c, eps, seed=sim_seed, noise=0.0, max_steps=options.follow_up_blocks)
         rollout_s[c.name] = time.perf_counter() - t1
         per[c.name] = rollout_metrics(r, gamma=gamma)
         log(f"  {c.name}: TCR {per[c.name]['values']['tcr']:.3f}  SS {per[c.name]['values']['ss']:.3f}  "
             f"({rollout_s[c.name]:.1f} s)")
     timings["rollouts_s"] = time.perf_counter() - t
+
+    # ---- planner regret on a subsample of the episodes (the first k: a random subsample)
+    t = time.perf_counter()
+    regret = regret_block(contenders, eps, k=options.regret_episodes, seed=sim_seed, gamma=gamma, log=log)
+    timings["regret_s"] = time.perf_counter() - t
 
     # ---- latency and MSBE
     t = time.perf_counter()
@@ -467,9 +497,9 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
         msbe[c.name] = float(c.msbe()) if c.msbe is not None else None
     timings["latency_msbe_s"] = time.perf_counter() - t
 
-    # ---- noise robustness
+    # ---- noise robustness, on a subsample of the episodes
     t = time.perf_counter()
-    noise = noise_block(contenders, eps, per, options.noise, seed=sim_seed, gamma=gamma)
+    noise = noise_block(contenders, eps, patients, len(adm), options, seed=sim_seed, gamma=gamma)
     timings["noise_s"] = time.perf_counter() - t
 
     # ---- off-policy estimates
@@ -477,23 +507,28 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     ope = ope_block(prep, cohort, contenders, per, options, gamma) if options.ope else {}
     timings["ope_s"] = time.perf_counter() - t
 
+    t = time.perf_counter()
+    comparison = comparison_block(per, msbe, patients=patients, n_patients=len(adm), n_boot=options.n_boot,
+                                  seed=options.seed)
+    timings["statistics_s"] = time.perf_counter() - t
     policies = {}
     for c in contenders:
         m = per[c.name]
         v = m["values"]
+        ci = {k: comparison["policy_ci"][k][c.name] for k in comparison["policy_ci"]}
         policies[c.name] = {
-            "tcr": v["tcr"], "ss": v["ss"], "da": v.get("da"), "er": v["er"], "survival": v["survival"],
+            "tcr": v["tcr"], "ss": v["ss"], "er": v["er"], "survival": v["survival"],
+            "regret": regret.get(c.name), "follow_up": m["follow_up"],
             "latency_ms": latency[c.name], "msbe": msbe[c.name],
-            "value": float(m["returns"].mean()),
-            "ci": {**m["ci"], "value": value_ci(m["returns"], n_boot=options.n_boot, seed=options.seed)},
+            "value": float(m["returns"].mean()), "ci": ci,
             "counts": {k2: list(x) for k2, x in m["counts"].items()},
-            "episodes": m["episodes"], "actions": m["actions"], "rollout_s": round(rollout_s[c.name], 3),
-            **c.info,
+            "episodes": m["episodes"], "patients": int(len(adm)), "actions": m["actions"],
+            "rollout_s": round(rollout_s[c.name], 3), **c.info,
         }
     evaluation = {
         "scope": _scope(run_dir, manifest, cohort, prep, adm, options, gamma),
         "policies": policies,
-        "comparison": comparison_block(per, msbe),
+        "comparison": {k: v for k, v in comparison.items() if k != "policy_ci"},
         "ope": ope,
         "noise": noise,
         "sensitivity": sweep,
@@ -527,57 +562,81 @@ def _scope(run_dir, manifest, cohort, prep, adm, options, gamma) -> dict:
         "train_transitions": int(len(prep.train)), "episodes": options.episodes,
         "simulator_seed": options.seed + 1, "admission_seed": options.seed,
         "reference": REFERENCE, "options": options.to_dict(),
+        "horizon_blocks": HORIZON_BLOCKS, "follow_up_blocks": options.follow_up_blocks,
         "note": ("every policy is rolled out from the same resampled test admissions with a generator started "
-                 "from the same seed; episodes of one patient are correlated, so intervals over episodes are "
-                 "optimistic about the patient population"),
+                 "from the same seed; every interval and test resamples patients with all their episodes and "
+                 "all policies together (paired), so n is the number of test patients"),
     }
 
 
-def comparison_block(per: Mapping[str, dict], msbe: Mapping[str, float | None], *,
-                     reference: str = REFERENCE) -> dict:
-    """Paper Table 2: every policy against the reference (DDQN) on TCR, SS, DA and ER, with the
-    difference, its 95% CI, Cohen's d, the z test's p and the Holm-corrected p; an ANOVA across
-    all policies per metric; MSBE differences (no test: one number per model)."""
-    if reference not in per:
-        return {"reference": None, "reason": f"{reference} was not evaluated (see --baselines)"}
-    out = {"reference": reference, "correction": "holm", "alpha": 0.05, "metrics": {}}
+def comparison_block(per: Mapping[str, dict], msbe: Mapping[str, float | None], *, patients: np.ndarray,
+                     n_patients: int, n_boot: int = 1000, seed: int = 0, reference: str = REFERENCE) -> dict:
+    """Paper Table 2: every policy against the reference (DDQN + the run's constraint) on TCR,
+    survival, SS, ER and value: the difference, its 95% CI, the bootstrap p (Holm-adjusted over
+    the policies of each metric) and Cohen's h, all from one paired bootstrap over the test
+    patients (cds.evaluate.stats.paired_cluster_bootstrap, one draw shared by every metric and
+    policy). ``policy_ci`` holds every policy's own clustered interval; ``vs_hybrid`` every policy
+    minus the hybrid on TCR and survival (a CI below 0 everywhere: the hybrid wins that pair). MSBE differences carry
+    no test (one number per model). No omnibus test: see cds.evaluate.stats."""
+    w = stats.cluster_bootstrap_weights(n_patients, n_boot=n_boot, seed=seed)
+    ref = reference if reference in per else None
+    out = {"reference": ref, "correction": "holm", "alpha": 0.05, "n_patients": int(n_patients),
+           "n_boot": int(n_boot), "method": ("paired bootstrap over test patients (all their episodes, all policies "
+                                             "together); percentile 95% CI; two-sided bootstrap p"),
+           "metrics": {}, "policy_ci": {}}
+    if ref is None:
+        out["reason"] = f"{reference} was not evaluated (see --baselines)"
     for metric in METRICS:
-        counts = {n: tuple(m["counts"][metric]) for n, m in per.items() if metric in m["counts"]}
-        if reference not in counts:
+        totals = {n: stats.cluster_totals(*m["episode"][metric], patients, n_patients) for n, m in per.items()
+                  if metric in m.get("episode", {})}
+        if not totals:
             continue
-        block = {"rows": stats.compare_to_reference(counts, reference)}
-        try:
-            block["anova"] = stats.anova(stats.binary_groups(counts))
-        except ValueError as exc:
-            block["anova"] = {"reason": str(exc)}
-        out["metrics"][metric] = block
-    ref = msbe.get(reference)
-    out["msbe_delta"] = {n: (v - ref if v is not None and ref is not None else None)
-                         for n, v in msbe.items() if n != reference}
+        res = stats.paired_cluster_bootstrap(totals, reference=ref, weights=w, proportion=metric in PROPORTIONS)
+        out["policy_ci"][metric] = {n: res["policies"][n]["ci"] for n in totals}
+        if ref is not None:
+            out["metrics"][metric] = {"rows": res["rows"]}
+        if metric in ("tcr", "survival") and "hybrid" in totals and len(totals) > 1:
+            vs = stats.paired_cluster_bootstrap(totals, reference="hybrid", weights=w, proportion=True)
+            out.setdefault("vs_hybrid", {})[metric] = vs["rows"]  # policy - hybrid, same draws
+    if ref is not None:
+        r = msbe.get(ref)
+        out["msbe_delta"] = {n: (v - r if v is not None and r is not None else None)
+                             for n, v in msbe.items() if n != ref}
     return out
 
 
-def noise_block(contenders, eps, per, levels, *, seed: int, gamma: float) -> dict:
-    """TCR and SS of every policy at each observation-noise level (same admissions and seed)."""
-    out = {"levels": list(levels), "episodes": len(eps), "policies": {}, "tcr_loss": {},
+def noise_block(contenders, eps, patients, n_patients: int, options: EvaluateOptions, *, seed: int,
+                gamma: float) -> dict:
+    """TCR and SS of every policy at each observation-noise level on the first ``noise_episodes``
+    episodes (same admissions and seed at every level), with patient-clustered CIs; the loss of
+    TCR from level 0 to the highest level by a paired patient bootstrap."""
+    k = min(options.noise_episodes, len(eps))
+    sub, pid = eps.take(np.arange(k)), patients[:k]
+    levels = options.noise
+    out = {"levels": list(levels), "episodes": k, "patients": int(len(np.unique(pid))), "policies": {},
+           "tcr_loss": {},
            "note": ("sensor_noise adds relative Gaussian noise to every charted value (SimConfig.sensor_noise); "
-                    "the oracle reads the latent state, so noise does not reach it and it is not rerun")}
+                    "the oracle reads the latent state, so noise does not reach it and it is not rerun; "
+                    "intervals resample patients")}
+    w = stats.cluster_bootstrap_weights(n_patients, n_boot=options.n_boot, seed=options.seed)
     for c in contenders:
         if c.name == "oracle":
             continue
-        rows = []
-        for lv in levels:
-            m = per[c.name] if lv == 0.0 else rollout_metrics(_rollout(c, eps, seed=seed, noise=lv, with_oracle=False),
-                                                                gamma=gamma)
-            rows.append({"level": lv, "tcr": m["values"]["tcr"], "tcr_ci": m["ci"]["tcr"], "ss": m["values"]["ss"],
-                         "ss_ci": m["ci"]["ss"], "er": m["values"]["er"], "tcr_counts": list(m["counts"]["tcr"])})
+        ms = [rollout_metrics(_rollout(c, sub, seed=seed, noise=lv), gamma=gamma) for lv in levels]
+        res = {metric: stats.paired_cluster_bootstrap(
+            {lv: stats.cluster_totals(*m["episode"][metric], pid, n_patients) for lv, m in zip(levels, ms)},
+            reference=levels[0], weights=w) for metric in ("tcr", "ss")}
+        rows = [{"level": lv, "tcr": m["values"]["tcr"], "tcr_ci": res["tcr"]["policies"][lv]["ci"],
+                 "ss": m["values"]["ss"], "ss_ci": res["ss"]["policies"][lv]["ci"], "er": m["values"]["er"],
+                 "tcr_counts": list(m["counts"]["tcr"])} for lv, m in zip(levels, ms)]
         log(f"  noise {c.name}: TCR " + " ".join(f"{r['tcr']:.3f}" for r in rows))
         out["policies"][c.name] = rows
         t0, t1 = rows[0]["tcr"], rows[-1]["tcr"]
-        diff = stats.proportion_difference(*rows[-1]["tcr_counts"], *rows[0]["tcr_counts"])
-        out["tcr_loss"][c.name] = {"level": rows[-1]["level"], "points": t0 - t1,
-                                   "relative": (t0 - t1) / t0 if t0 > 0 else None,
-                                   "delta_ci": diff["ci"], "p": diff["p"]}
+        if len(levels) > 1:
+            d = res["tcr"]["rows"][levels[-1]]
+            out["tcr_loss"][c.name] = {"level": rows[-1]["level"], "points": t0 - t1,
+                                       "relative": (t0 - t1) / t0 if t0 > 0 else None,
+                                       "delta_ci": d["ci"], "p": d["p"]}
     return out
 
 

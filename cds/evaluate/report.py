@@ -10,7 +10,7 @@ from typing import Any
 from ..reports import figure_data_uri, new_figure, render_pdf
 
 TEMPLATE = "evaluation.html"
-METRIC_LABELS = {"tcr": "TCR", "ss": "SS", "da": "DA", "er": "ER"}
+METRIC_LABELS = {"tcr": "TCR", "survival": "Survival", "ss": "SS", "er": "ER", "value": "Value"}
 COLORS = {"hybrid": "#1f5fa8", "ddqn": "#c2571a", "dqn": "#d69a2d", "clinician": "#555555", "random": "#aaaaaa",
           "oracle": "#1b6e20"}
 
@@ -145,7 +145,9 @@ def policy_rows(ev: dict) -> list[dict]:
     for n, p in ev["policies"].items():
         lat = p.get("latency_ms")
         rows.append({"name": n, "kind": p.get("kind", ""), "tcr": _num(p["tcr"]), "tcr_ci": _ci(p["ci"]["tcr"]),
-                     "ss": _num(p["ss"]), "da": _num(p["da"]), "er": _num(p["er"], 4),
+                     "ss": _num(p["ss"]), "regret": _num((p.get("regret") or {}).get("mean"), 4),
+                     "eps_opt": _num((p.get("regret") or {}).get("epsilon_optimal")), "er": _num(p["er"], 4),
+                     "in_icu_cap": _num((p.get("follow_up") or {}).get("in_icu_at_cap")),
                      "survival": _num(p["survival"]), "value": _num(p["value"]),
                      "lat_mean": _num(lat["mean"], 2) if lat else "—", "lat_p95": _num(lat["p95"], 2) if lat else "—",
                      "msbe": _num(p["msbe"], 4), "train": p.get("train_s"), "cached": p.get("cached")})
@@ -164,21 +166,8 @@ def table2_rows(ev: dict) -> list[dict]:
                         "value": _num(ev["policies"][n].get(metric), 4 if metric == "er" else 3),
                         "reference": _num(ev["policies"][ref].get(metric), 4 if metric == "er" else 3),
                         "delta": _num(r["delta"], 4 if metric == "er" else 3),
-                        "ci": _ci(r["ci"], 4 if metric == "er" else 3), "d": _num(r["d"], 2), "p": _p(r["p"]),
+                        "ci": _ci(r["ci"], 4 if metric == "er" else 3), "h": _num(r.get("h"), 2), "p": _p(r["p"]),
                         "p_adj": _p(r["p_adjusted"]), "significant": "yes" if r["significant"] else "no"})
-    return out
-
-
-def anova_rows(ev: dict) -> list[dict]:
-    comp = ev.get("comparison") or {}
-    out = []
-    for metric, block in comp.get("metrics", {}).items():
-        a = block.get("anova", {})
-        if a.get("F") is None:
-            out.append({"metric": METRIC_LABELS.get(metric, metric), "text": a.get("reason", "—")})
-        else:
-            out.append({"metric": METRIC_LABELS.get(metric, metric),
-                        "text": f"F({a['df_num']:.0f}, {a['df_denom']:.0f}) = {a['F']:.2f}, p {_p(a['p'])}"})
     return out
 
 
@@ -229,8 +218,9 @@ def evaluation_context(ev: dict) -> dict:
         "title": f"Policy evaluation — run {scope['run_id']}",
         "report_id": f"cds evaluation · run {scope['run_id']} · cohort {scope['cohort']['name']}",
         "scope": scope, "headline": headline,
-        "policies": policy_rows(ev), "table2": table2_rows(ev), "anova": anova_rows(ev),
+        "policies": policy_rows(ev), "table2": table2_rows(ev),
         "reference": (ev.get("comparison") or {}).get("reference"),
+        "n_patients": (ev.get("comparison") or {}).get("n_patients"),
         "comparison_reason": (ev.get("comparison") or {}).get("reason"),
         "noise_levels": levels, "noise_rows": nrows, "noise_note": ev["noise"].get("note", ""),
         "ope": ope_rows(ev), "ope_given": bool(ev.get("ope")),

@@ -128,10 +128,14 @@ def heuristic_action(s: phys.LatentState, p: phys.PatientParams) -> np.ndarray:
     return encode_action(ab, fl)
 
 
-def plan_values(s: phys.LatentState, p: phys.PatientParams, cfg: OracleConfig) -> np.ndarray:
+def plan_values(s: phys.LatentState, p: phys.PatientParams, cfg: OracleConfig, *,
+                tail_hazard: bool = True) -> np.ndarray:
     """(N, n_actions) expected return of each first action, then the heuristic, on mean dynamics.
 
     Survival and discharge are tracked as probabilities, so the lookahead is deterministic.
+    ``tail_hazard`` adds the oracle policy's heuristic terminal value (the death reward times
+    the chance of dying later, from the hazard at the horizon): it is *not* part of the reward,
+    so the regret planner (:func:`planner_values`) plans without it.
     """
     n = len(s.I)
     k = N_ACTIONS
@@ -153,9 +157,20 @@ def plan_values(s: phys.LatentState, p: phys.PatientParams, cfg: OracleConfig) -
         in_icu = in_icu * (1 - hz) * (1 - dc)
         disc *= cfg.gamma
         st = nxt
-    # what remains: the chance of dying later, from the hazard at the horizon over the blocks left
-    value += disc * in_icu * cfg.reward.death * np.minimum(1.0, phys.death_hazard(st, pp) * 6.0)
+    if tail_hazard:  # what remains: the chance of dying later, from the hazard at the horizon
+        value += disc * in_icu * cfg.reward.death * np.minimum(1.0, phys.death_hazard(st, pp) * 6.0)
     return value.reshape(n, k)
+
+
+def planner_values(s: phys.LatentState, p: phys.PatientParams, *, blocks_left: int, gamma: float = 0.99,
+                   reward: RewardConfig = RewardConfig()) -> np.ndarray:
+    """The fixed planner behind regret: (N, n_actions) Q(s, a) = the expected discounted *true*
+    reward of taking ``a`` now and then the heuristic (:func:`heuristic_action`) for the
+    ``blocks_left`` blocks to the end of the 72-h episode, on the mean (noise-free) dynamics,
+    with death and discharge as probabilities. No terminal term: the episode ends at 72 h, as
+    the reward does."""
+    return plan_values(s, p, OracleConfig(horizon=max(1, int(blocks_left)), reward=reward, gamma=gamma),
+                       tail_hazard=False)
 
 
 class OraclePolicy:

@@ -12,7 +12,8 @@ from cds.evaluate.evaluate import ERR_BASELINE, ERR_NOISE, POLICY_NAMES
 
 POLICIES = ["hybrid", "ddqn", "clinician", "oracle", "d3rlpy_cql"]
 EVAL = ["--episodes", "120", "--baselines", "ddqn,clinician,oracle,d3rlpy_cql", "--noise", "0,0.2",
-        "--latency-states", "5", "--n-boot", "20", "--fqe-steps", "30"]
+        "--latency-states", "5", "--n-boot", "20", "--fqe-steps", "30", "--noise-episodes", "60",
+        "--regret-episodes", "30", "--follow-up-blocks", "30"]
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +45,16 @@ def test_json_shape_and_rates(evaluated):
             assert 0 <= p[k] <= 1, (name, k)
             lo, hi = p["ci"][k]
             assert 0 <= lo <= p[k] <= hi <= 1
-        assert 0 <= p["da"] <= 1
-        assert p["episodes"] == 120
-    assert out["policies"]["oracle"]["da"] == 1.0 and out["policies"]["oracle"]["ss"] == 1.0
+        assert p["regret"]["mean"] >= 0 and 0 <= p["regret"]["epsilon_optimal"] <= 1
+        assert p["regret"]["episodes"] == 30
+        f = p["follow_up"]
+        assert f["cap_blocks"] == 30
+        assert f["died"] + f["discharged_alive"] + f["in_icu_at_cap"] == pytest.approx(1.0)
+        assert f["survival"] <= p["survival"] + 1e-12  # deaths after 72 h only lower it
+        assert p["episodes"] == 120 and p["patients"] == out["scope"]["test_patients"]
+    assert out["policies"]["oracle"]["ss"] == 1.0
+    # the ddqn baseline carries the run's behaviour constraint (BCQ, default preset)
+    assert out["policies"]["ddqn"]["constraint"] == "bcq"
     assert out["policies"]["clinician"]["msbe"] is None and out["policies"]["clinician"]["latency_ms"] is None
     for name in ("hybrid", "ddqn", "d3rlpy_cql"):
         assert out["policies"][name]["msbe"] >= 0
@@ -54,14 +62,15 @@ def test_json_shape_and_rates(evaluated):
         assert 0 < lat["mean"] and lat["n"] == 5
     assert "explanation" in out["policies"]["hybrid"]["latency_ms"]["measures"]
     assert "recommendation only" in out["policies"]["ddqn"]["latency_ms"]["measures"]
-    # Table 2 against DDQN, with the ANOVA across the five policies
+    # Table 2 against DDQN: paired over the test patients, no omnibus test
     comp = out["comparison"]
     assert comp["reference"] == "ddqn" and set(comp["metrics"]["tcr"]["rows"]) == set(POLICIES) - {"ddqn"}
-    assert comp["metrics"]["tcr"]["anova"]["df_num"] == 4
+    assert comp["n_patients"] == out["scope"]["test_patients"]
+    assert "anova" not in comp["metrics"]["tcr"] and "h" in comp["metrics"]["tcr"]["rows"]["hybrid"]
     # noise: every policy but the oracle at each level; level 0 is the main rollout
     noise = out["noise"]
     assert noise["levels"] == [0.0, 0.2] and set(noise["policies"]) == set(POLICIES) - {"oracle"}
-    assert noise["policies"]["hybrid"][0]["tcr"] == out["policies"]["hybrid"]["tcr"]
+    assert noise["episodes"] == 60 and noise["tcr_loss"]["hybrid"]["delta_ci"][0] is not None
     # OPE of the deterministic policies, with the simulator's truth beside each estimate
     assert set(out["ope"]) == {"hybrid", "ddqn", "d3rlpy_cql"}
     for e in out["ope"].values():

@@ -26,27 +26,38 @@ def _tiny_rollout(with_oracle=True) -> Rollout:
 
 
 def test_metrics_of_a_hand_computed_rollout():
-    m = ev.rollout_metrics(_tiny_rollout(), gamma=0.9)
+    m = ev.rollout_metrics(_tiny_rollout(), gamma=0.9, horizon=3)
     v = m["values"]
     assert m["episodes"] == 2 and m["actions"] == 5  # five blocks in the ICU
     assert v["tcr"] == 0.5  # one of two discharged alive
     assert v["survival"] == 0.5
     assert v["ss"] == pytest.approx(4 / 5)  # one unsafe action of five
     assert v["er"] == pytest.approx(1 / 5)  # one critical error of five
-    assert v["da"] == pytest.approx(3 / 5)  # (0=0), (1≠0), (2=2), (2≠1), (2=2)
-    assert m["counts"]["da"] == (3, 5) and m["counts"]["tcr"] == (1, 2)
+    assert "da" not in v  # replaced by the planner regret (planner_regret)
+    assert m["counts"]["tcr"] == (1, 2) and m["counts"]["ss"] == (4, 5)
     # discounted returns: -0.1 + 0.9 * 1.0 and -0.1 + 0.9 * -0.5 + 0.81 * -1.0
     assert m["returns"] == pytest.approx([0.8, -0.1 - 0.45 - 0.81])
-    for k in ("tcr", "ss", "er", "da"):
+    # per-episode numerators and denominators behind the clustered statistics
+    assert m["episode"]["ss"][0].tolist() == [1, 3] and m["episode"]["ss"][1].tolist() == [2, 3]
+    assert m["episode"]["er"][0].tolist() == [0, 1]
+    for k in ("tcr", "ss", "er"):
         lo, hi = m["ci"][k]
         assert 0 <= lo <= v[k] <= hi <= 1
-    assert "da" not in ev.rollout_metrics(_tiny_rollout(with_oracle=False), gamma=0.9)["values"]
+    f = m["follow_up"]
+    assert (f["died"], f["discharged_alive"], f["in_icu_at_cap"]) == (0.5, 0.5, 0.0) and f["cap_blocks"] == 3
 
 
-def test_value_ci_covers_the_mean_and_latency_counts_calls():
-    x = np.random.default_rng(0).normal(2.0, 1.0, 500)
-    lo, hi = ev.value_ci(x, n_boot=200, seed=0)
-    assert lo < x.mean() < hi and hi - lo < 0.3
+def test_outcomes_after_the_horizon_are_not_counted_as_72h_outcomes():
+    # a 3-block cap with a 2-block horizon: episode 1 dies in block 2, after the horizon
+    m = ev.rollout_metrics(_tiny_rollout(), gamma=0.9, horizon=2)
+    assert m["values"]["survival"] == 1.0 and m["values"]["tcr"] == 0.5  # nobody died within the horizon
+    assert m["actions"] == 4 and m["values"]["er"] == 0.0  # the critical error was in block 2
+    assert m["returns"] == pytest.approx([0.8, -0.1 - 0.45])
+    f = m["follow_up"]
+    assert f["survival"] == 0.5 and f["died_after_72h"] == 0.5  # followed to the cap, the death counts
+
+
+def test_latency_counts_calls():
     calls = []
     lat = ev.measure_latency(lambda i: calls.append(i), 7, warmup=2)
     assert lat["n"] == 7 and len(calls) == 9 and 0 <= lat["mean"] and lat["p95"] >= 0
@@ -76,18 +87,32 @@ def test_parse_options():
     assert ev.EvaluateOptions.from_dict(o.to_dict()) == o
 
 
-def test_comparison_block_against_ddqn():
-    per = {"hybrid": {"counts": {"tcr": (60, 100), "ss": (99, 100)}},
-           "ddqn": {"counts": {"tcr": (40, 100), "ss": (90, 100)}},
-           "clinician": {"counts": {"tcr": (45, 100), "ss": (93, 100)}}}
-    comp = ev.comparison_block(per, {"hybrid": 0.1, "ddqn": 0.3, "clinician": None})
-    assert comp["reference"] == "ddqn"
+def _per(tcr_by_episode):
+    x = np.asarray(tcr_by_episode, float)
+    one = np.ones_like(x)
+    return {"episode": {"tcr": (x, one), "value": (2 * x, one)}, "counts": {}}
+
+
+def test_comparison_block_is_paired_over_patients():
+    # 4 patients with 2 episodes each (patients = [0, 0, 1, 1, ...]); hybrid discharges where ddqn does and more
+    patients = np.repeat(np.arange(4), 2)
+    per = {"hybrid": _per([1, 1, 1, 0, 1, 0, 0, 1]), "ddqn": _per([1, 0, 1, 0, 0, 0, 0, 1]),
+           "clinician": _per([0, 0, 0, 0, 0, 0, 0, 0])}
+    comp = ev.comparison_block(per, {"hybrid": 0.1, "ddqn": 0.3, "clinician": None}, patients=patients,
+                               n_patients=4, n_boot=400, seed=0)
+    assert comp["reference"] == "ddqn" and comp["n_patients"] == 4
     row = comp["metrics"]["tcr"]["rows"]["hybrid"]
-    assert row["delta"] == pytest.approx(0.2) and row["ci"][0] < 0.2 < row["ci"][1]
-    assert comp["metrics"]["tcr"]["anova"]["df_num"] == 2 and comp["metrics"]["tcr"]["anova"]["df_denom"] == 297
+    assert row["delta"] == pytest.approx(5 / 8 - 3 / 8)
+    # paired: hybrid >= ddqn in every patient, so no resample of patients can show a loss
+    assert row["ci"][0] >= 0 and row["h"] == pytest.approx(ev.stats.cohens_h(5 / 8, 3 / 8))
+    assert "h" not in comp["metrics"]["value"]["rows"]["hybrid"]  # not a proportion
+    assert comp["metrics"]["value"]["rows"]["hybrid"]["delta"] == pytest.approx(0.5)
+    assert "anova" not in comp["metrics"]["tcr"]
     assert comp["msbe_delta"] == {"hybrid": pytest.approx(-0.2), "clinician": None}
-    assert "da" not in comp["metrics"]
-    assert ev.comparison_block({"hybrid": per["hybrid"]}, {})["reference"] is None
+    lo, hi = comp["policy_ci"]["tcr"]["clinician"]
+    assert lo == hi == 0.0
+    alone = ev.comparison_block({"hybrid": per["hybrid"]}, {}, patients=patients, n_patients=4, n_boot=10)
+    assert alone["reference"] is None and "ddqn" in alone["reason"]
 
 
 def test_read_sweep(tmp_path):

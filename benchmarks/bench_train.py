@@ -188,8 +188,9 @@ def cell_config(cell: tuple, *, steps: int, seed: int):
     from cds.rl.config import NetworkConfig, preset, with_constraint
 
     encoder, constraint, replay, _ = cell
+    # the per-epoch MSBE (early stopping) on 2000 validation rows instead of 20 000: the same for every cell
     cfg = preset("default", "ddqn", max_steps=steps, steps_per_epoch=min(500, max(1, steps // 10)), seed=seed,
-                 replay=replay, network=NetworkConfig(encoder=encoder))
+                 replay=replay, network=NetworkConfig(encoder=encoder), eval_max_transitions=2000)
     return with_constraint(cfg, constraint)
 
 
@@ -299,7 +300,8 @@ def ablation(args) -> None:
             f"--repeats {args.repeats}` — {len(cells)} cells of the grid encoder × constraint × replay × shield "
             f"({'all 24' if args.cells == 'full' else 'the hybrid and every cell one factor away from it'}), "
             f"seeds {seeds}, **{args.steps:,} gradient steps per model** (the default preset has 20,000), double-DQN "
-            f"target, BCQ threshold 0.3 / CQL alpha 1.0, the same {len(prep.train):,} training transitions; "
+            f"target, BCQ threshold 0.3 / CQL alpha 1.0, per-epoch validation MSBE on 2,000 rows, the same "
+            f"{len(prep.train):,} training transitions; "
             f"each model rolled out from the {len(adm)} test patients × {args.repeats} (same admissions and "
             f"simulator seed for every cell), 72-h outcomes. Effects: cell − hybrid averaged over seeds, 95% CI "
             f"from a paired bootstrap over test patients ({args.n_boot} resamples) and, in parentheses, a t "
@@ -318,7 +320,8 @@ def select(args) -> None:
 
     torch.set_num_threads(1)
     cohort, prep = _cohort_prep(args.cohort)
-    base = preset("default", "hybrid", max_steps=args.steps, steps_per_epoch=min(500, max(1, args.steps // 10)))
+    base = preset("default", "hybrid", max_steps=args.steps, steps_per_epoch=min(500, max(1, args.steps // 10)),
+                  eval_max_transitions=2000)
     cands = {**{f"BCQ threshold {t}": {"bcq_threshold": t, "cql_alpha": 0.0} for t in (0.1, 0.3, 0.5)},
              **{f"CQL alpha {a}": {"bcq_threshold": None, "cql_alpha": a} for a in (0.5, 1.0, 2.0)}}
     t = time.perf_counter()

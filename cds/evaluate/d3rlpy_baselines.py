@@ -2,7 +2,12 @@
 
 They see the same featurized states, the same batch size and the same step budget as
 our learner. Their other settings are d3rlpy's defaults (encoder 256-256, hard target
-update every 8000 steps), except the learning rate, which matches our preset.
+update every 8000 steps), except the learning rate, which matches our preset, and any of
+the key settings in :data:`TUNABLE` given as ``settings`` (the target-update interval, the
+learning rate, CQL's alpha, BCQ's action flexibility and imitator penalty beta): those are
+what a validation search over a peer may change, and they travel with the saved weights.
+:func:`final_config` is the complete d3rlpy configuration an algorithm ended with, for the
+results.
 """
 
 from __future__ import annotations
@@ -24,6 +29,13 @@ from ..io import atomic_path
 from ..rl.transitions import Transitions
 
 D3RLPY_ALGOS = ("dqn", "doubledqn", "cql", "bcq", "bc")
+#: the settings a validation search may change, per algorithm (d3rlpy config field names)
+TUNABLE = {"dqn": ("learning_rate", "target_update_interval"),
+           "doubledqn": ("learning_rate", "target_update_interval"),
+           "cql": ("learning_rate", "target_update_interval", "alpha"),
+           "bcq": ("learning_rate", "target_update_interval", "action_flexibility", "beta"),
+           "bc": ("learning_rate",)}
+ERR_SETTING = "d3rlpy {algo}: setting {key!r} is not tunable here; valid: {valid}"
 
 
 def _quiet_import():
@@ -53,10 +65,15 @@ def mdp_dataset(tr: Transitions, n_actions: int):
         action_space=d3rlpy.ActionSpace.DISCRETE, action_size=n_actions)
 
 
-def make_algo(name: str, *, batch_size: int = 64, learning_rate: float = 3e-4, gamma: float = 0.99):
+def make_algo(name: str, *, batch_size: int = 64, learning_rate: float = 3e-4, gamma: float = 0.99,
+              settings: dict | None = None):
     d3rlpy = _quiet_import()
     if name not in D3RLPY_ALGOS:
         raise ValueError(f"d3rlpy algorithm {name!r} is not one of {D3RLPY_ALGOS}")
+    settings = dict(settings or {})
+    for key in settings:
+        if key not in TUNABLE[name]:
+            raise ValueError(ERR_SETTING.format(algo=name, key=key, valid=", ".join(TUNABLE[name])))
     cfg = {
         "dqn": d3rlpy.algos.DQNConfig, "doubledqn": d3rlpy.algos.DoubleDQNConfig,
         "cql": d3rlpy.algos.DiscreteCQLConfig, "bcq": d3rlpy.algos.DiscreteBCQConfig,
@@ -65,14 +82,20 @@ def make_algo(name: str, *, batch_size: int = 64, learning_rate: float = 3e-4, g
     kwargs = {"batch_size": batch_size, "learning_rate": learning_rate}
     if name != "bc":
         kwargs["gamma"] = gamma
-    return cfg(**kwargs).create(device="cpu:0")
+    return cfg(**{**kwargs, **settings}).create(device="cpu:0")
+
+
+def final_config(algo) -> dict:
+    """The complete configuration of a d3rlpy algorithm (its config's own serialisation)."""
+    return json.loads(algo.config.serialize())
 
 
 def fit(name: str, tr: Transitions, n_actions: int, *, steps: int, seed: int = 42, batch_size: int = 64,
-        learning_rate: float = 3e-4, steps_per_epoch: int | None = None, callback=None, gamma: float = 0.99):
+        learning_rate: float = 3e-4, steps_per_epoch: int | None = None, callback=None, gamma: float = 0.99,
+        settings: dict | None = None):
     d3rlpy = _quiet_import()
     d3rlpy.seed(seed)
-    algo = make_algo(name, batch_size=batch_size, learning_rate=learning_rate, gamma=gamma)
+    algo = make_algo(name, batch_size=batch_size, learning_rate=learning_rate, gamma=gamma, settings=settings)
     algo.fit(mdp_dataset(tr, n_actions), n_steps=steps, n_steps_per_epoch=steps_per_epoch or steps,
              show_progress=False, logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
              save_interval=10**9, callback=callback)
@@ -103,13 +126,14 @@ ERR_D3RLPY_FILE = "{path}: not a cds d3rlpy weights file ({reason})"
 
 
 def save_algo(path, algo, name: str, *, n_features: int, n_actions: int, batch_size: int = 64,
-              learning_rate: float = 3e-4, gamma: float = 0.99, meta: dict | None = None):
+              learning_rate: float = 3e-4, gamma: float = 0.99, meta: dict | None = None,
+              settings: dict | None = None):
     """Write a fitted algorithm's torch modules (state_dicts) to one safetensors file. Atomic."""
     tensors = {f"{mod}.{k}": v.detach().clone().contiguous()
                for mod, m in algo.impl.modules.get_torch_modules().items() for k, v in m.state_dict().items()}
     md = {"format": D3RLPY_FORMAT, "algo": name, "n_features": str(n_features), "n_actions": str(n_actions),
           "batch_size": str(batch_size), "learning_rate": repr(float(learning_rate)), "gamma": repr(float(gamma)),
-          "meta": json.dumps(meta or {})}
+          "meta": json.dumps(meta or {}), "settings": json.dumps(settings or {})}
     path = Path(path)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=md)
@@ -131,7 +155,7 @@ def load_algo(path):
         raise CdsLoadError(ERR_D3RLPY_FILE.format(path=path, reason=f"format {md.get('format')!r}"))
     name = md["algo"]
     algo = make_algo(name, batch_size=int(md["batch_size"]), learning_rate=float(md["learning_rate"]),
-                     gamma=float(md["gamma"]))
+                     gamma=float(md["gamma"]), settings=json.loads(md.get("settings", "{}")))
     algo.create_impl((int(md["n_features"]),), int(md["n_actions"]))
     for mod, m in algo.impl.modules.get_torch_modules().items():
         own = {k[len(mod) + 1:]: v for k, v in tensors.items() if k.startswith(mod + ".")}

@@ -54,7 +54,7 @@ from ..simulator.admissions import admissions
 from ..simulator.env import SimConfig, rollout
 from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
 from . import stats
-from .d3rlpy_baselines import D3rlpyPolicy, fit, load_algo, save_algo
+from .d3rlpy_baselines import D3rlpyPolicy, final_config, fit, load_algo, save_algo
 from .d3rlpy_baselines import msbe as d3rlpy_msbe
 from .ope import ope_estimates
 from .regret import regret_block
@@ -308,7 +308,8 @@ def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha:
     expected = {"version": CACHE_VERSION, "name": name, "config": settings, "data_sha256": data_sha}
     if _cache_ok(folder, expected):
         meta = json.loads((folder / "baseline.json").read_text())
-        return load_algo(folder / "model.safetensors")[0], {**_train_info(meta), "cached": True}
+        algo = load_algo(folder / "model.safetensors")[0]
+        return algo, {**_train_info(meta), "cached": True, "final_config": final_config(algo)}
     log(f"training baseline {name} (d3rlpy): {lcfg.max_steps} gradient steps on {len(prep.train)} transitions")
 
     threads = torch.get_num_threads()
@@ -327,7 +328,7 @@ def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha:
     meta = {**expected, "kind": "d3rlpy", "steps": lcfg.max_steps, "train_s": round(train_s, 3),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json(folder / "baseline.json", meta)
-    return algo, {**_train_info(meta), "cached": False}
+    return algo, {**_train_info(meta), "cached": False, "final_config": final_config(algo)}
 
 
 def _train_info(meta: dict) -> dict:

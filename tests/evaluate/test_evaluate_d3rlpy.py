@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cds.errors import CdsLoadError
-from cds.evaluate.d3rlpy_baselines import fit, load_algo, msbe, save_algo
+from cds.evaluate.d3rlpy_baselines import final_config, fit, load_algo, msbe, save_algo
 from cds.rl.transitions import Transitions
 
 
@@ -54,3 +54,19 @@ def test_msbe_without_bootstrap_is_the_squared_reward_error(data):
     q_next = np.asarray(algo.predict_value(data.next_obs, algo.predict(data.next_obs)), float)
     y = data.reward + 0.5 * (1 - data.terminal) * q_next
     assert msbe(algo, data, gamma=0.5) == pytest.approx(np.mean((y - q_sa) ** 2), rel=1e-5)
+
+
+def test_tuned_settings_travel_with_the_weights_and_the_final_config_records_them(tmp_path, data):
+    settings = {"target_update_interval": 50, "action_flexibility": 0.1, "beta": 0.1}
+    algo = fit("bcq", data, 4, steps=20, batch_size=32, settings=settings)
+    cfg = final_config(algo)
+    assert (cfg["target_update_interval"], cfg["action_flexibility"], cfg["beta"], cfg["batch_size"]) == (50, 0.1, 0.1, 32)
+    path = save_algo(tmp_path / "model.safetensors", algo, "bcq", n_features=5, n_actions=4, batch_size=32,
+                     settings=settings)
+    back, _ = load_algo(path)
+    assert final_config(back)["action_flexibility"] == 0.1
+    assert (back.predict(data.obs[:50]) == algo.predict(data.obs[:50])).all()
+    assert final_config(fit("dqn", data, 4, steps=5, batch_size=32))["target_update_interval"] == 8000  # d3rlpy's
+    with pytest.raises(ValueError) as e:
+        fit("dqn", data, 4, steps=5, settings={"alpha": 1.0})
+    assert str(e.value) == "d3rlpy dqn: setting 'alpha' is not tunable here; valid: learning_rate, target_update_interval"

@@ -128,14 +128,16 @@ def quality(args) -> None:
         pols[algo] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=algo == "hybrid"))
         if algo == "hybrid":
             pols["hybrid (no shield)"] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=False))
+    # each variant changes one thing: the constraint; it is read with the shield on and, separately, off
     variants = (("hybrid without the BCQ constraint", {"bcq_threshold": None}),
                 ("hybrid without BCQ, with CQL (alpha 1)", {"bcq_threshold": None, "cql_alpha": 1.0}))
     for extra, kw in variants:
         if args.variants:
             t = time.perf_counter()
             learner, _ = train_offline(prep.train, preset("default", "hybrid", max_steps=steps, **kw), n_actions=15)
-            train_s[extra] = time.perf_counter() - t
-            pols[extra] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer))
+            train_s[f"{extra} (shield on)"] = time.perf_counter() - t
+            pols[f"{extra} (shield on)"] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=True))
+            pols[f"{extra} (shield off)"] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=False))
     t = time.perf_counter()
     pols["d3rlpy DiscreteCQL"] = D3rlpyPolicy(fit("cql", prep.train, 15, steps=steps), prep.featurizer)
     train_s["d3rlpy DiscreteCQL"] = time.perf_counter() - t

@@ -128,10 +128,13 @@ def trial_metrics(run_dir: str | Path) -> dict[str, Any]:
     run_dir = Path(run_dir)
     m = json.loads((run_dir / "metrics.json").read_text())
     algo = json.loads((run_dir / "config.json").read_text())["train"]["algo"]
-    out: dict[str, Any] = {"tcr": None, "tcr_ci": None, "ss": None}
+    out: dict[str, Any] = {"tcr": None, "tcr_ci": None, "ss": None, "val_survival": None, "val_tcr": None}
     sim = m.get("simulator", {}).get(algo)
     if sim:  # synthetic cohorts only: the simulator's counterfactual rollouts
         out.update(tcr=sim["tcr"]["value"], tcr_ci=list(sim["tcr"]["ci"]), ss=sim["ss"]["value"])
+    val = m.get("validation", {}).get(algo)
+    if val:  # what to select on: the validation patients' rollouts
+        out.update(val_survival=val["survival"]["value"], val_tcr=val["tcr"]["value"])
     ex = m["explanation"]
     out["fidelity"] = ex["fidelity"]
     out["latency_ms_p95"] = ex["latency_ms"]["p95"]

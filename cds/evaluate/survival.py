@@ -55,11 +55,19 @@ def discounted_returns(r: Rollout, gamma: float) -> np.ndarray:
 
 
 def simulator_metrics(cohort, split: Split, policy: ModelPolicy, opts) -> dict:
+    """The run's policy, the clinician and the oracle replayed from the test admissions (the
+    run's final figures), plus the run's policy from the *validation* admissions
+    (``validation``): the figures a sweep or any other tuning must select on."""
     adm = admissions(cohort, split.test)
     pols = {opts.algo: SimulatorPolicy(policy), "clinician": ClinicianPolicy(), "oracle": OraclePolicy()}
     summaries = {name: rollout_summary(replay(p, adm, repeats=opts.eval_repeats, seed=opts.seed + 1))
                  for name, p in pols.items()}
+    val_adm = admissions(cohort, split.val)
+    val = rollout_summary(replay(SimulatorPolicy(policy), val_adm, repeats=opts.eval_repeats, seed=opts.seed + 1))
     return {
+        "validation": {opts.algo: {m: val[m] for m in ("survival", "tcr", "ss", "er", "mean_return", "episodes")},
+                       "patients": int(len(val_adm)),
+                       "note": "validation patients: select on these, never on the test figures"},
         "survival": {k: s["survival"] for k, s in summaries.items()},
         "simulator": {k: {m: s[m] for m in ("tcr", "ss", "er", "mean_return", "episodes")} for k, s in summaries.items()},
         "evaluation": {"patients": int(len(adm)), "repeats": opts.eval_repeats,

@@ -29,7 +29,7 @@ BCQ-style behaviour constraint at threshold 0.3 with a 64-unit behaviour-cloning
 The threshold and the CQL alternative's alpha are tuned choices: they are chosen by
 :func:`cds.evaluate.selection.select_on_validation` (simulator rollouts of the
 *validation* admissions, never the test ones; docs/evaluation.md, "Selection"), and
-``benchmarks/bench_train.py --select`` reruns that procedure and records its table in
+``python benchmarks/bench_train.py select`` reruns that procedure and records its table in
 benchmarks/RESULTS.md.
 
 Every learner takes every option: ``replay`` ("auto": prioritized for the hybrid,

@@ -108,7 +108,7 @@ def _check_results(results: dict, path: Path, grid_values):
     for t in results["trials"]:
         assert set(t) == {"params", "metrics", "run"}
         m = t["metrics"]
-        assert set(m) == {"tcr", "tcr_ci", "ss", "fidelity", "latency_ms_p95"}
+        assert set(m) == {"tcr", "tcr_ci", "ss", "val_survival", "val_tcr", "fidelity", "latency_ms_p95"}
         assert 0 <= m["tcr_ci"][0] <= m["tcr"] <= m["tcr_ci"][1] <= 1
         assert 0 <= m["ss"] <= 1 and 0 <= m["fidelity"] <= 1 and m["latency_ms_p95"] > 0
         run = Path(t["run"])
@@ -117,6 +117,9 @@ def _check_results(results: dict, path: Path, grid_values):
         assert cfg["train"]["learner_overrides"] == t["params"]
         metrics = json.loads((run / "metrics.json").read_text())
         assert m["tcr"] == metrics["simulator"]["hybrid"]["tcr"]["value"]
+        # the figure to select on comes from the validation patients, a different population
+        assert m["val_tcr"] == metrics["validation"]["hybrid"]["tcr"]["value"]
+        assert metrics["validation"]["hybrid"]["episodes"] == metrics["validation"]["patients"] * cfg["train"]["eval_repeats"]
         assert m["latency_ms_p95"] == metrics["explanation"]["latency_ms"]["p95"]
 
 

@@ -2,10 +2,14 @@
 
     python benchmarks/bench_evaluate.py speed --run RUN [--episodes 20000] [--repeats 3]
     python benchmarks/bench_evaluate.py full --run RUN [--episodes N]
+    python benchmarks/bench_evaluate.py untrained --run RUN
 
 speed: wall time of 20,000 simulator episodes of the run's hybrid policy (the recommendation of
 every patient at every block in one batched call), without and with the oracle's action recorded
 at every block (what DA needs), and of the clinician for comparison; medians over repeats.
+untrained: `evaluate_run` with its defaults but only the policies that need no training
+(hybrid, clinician, random, oracle) and no OPE: the cost of the rollouts, follow-up, regret,
+noise and statistics stages, and the follow-up and regret figures.
 full: `evaluate_run` with its defaults (all baselines, follow-up to 7 days, regret on a subsample,
 noise 0/5/10/20 % on a subsample, OPE) on the run, then
 the tables of benchmarks/RESULTS.md from its evaluation.json. Trained baselines are cached in the
@@ -186,9 +190,37 @@ def full(args) -> None:
     update_section("evaluate-full", "`cds evaluate` of a synth_8000 run", body)
 
 
+def untrained(args) -> None:
+    from cds.evaluate.evaluate import EvaluateOptions, evaluate_run
+
+    load0 = os.getloadavg()[0]
+    opts = EvaluateOptions(baselines=("clinician", "random", "oracle"), ope=False, pdf=False)
+    t = time.perf_counter()
+    ev = evaluate_run(args.run, options=opts, update_manifest=False,
+                      json_path=Path(args.save or "/tmp/cds_bench_untrained.json")).evaluation
+    wall = time.perf_counter() - t
+    sc = ev["scope"]
+    lines = ["| policy | TCR [patient CI] | survival 72 h | survival 7 d | died / discharged / in ICU at 7 d | "
+             "regret / block | ε-optimal | planner agreement (old DA) |", "|---|---|---:|---:|---|---:|---:|---:|"]
+    for n, p in ev["policies"].items():
+        fu, rg = p["follow_up"], p["regret"]
+        lines.append(f"| {n} | {p['tcr']:.3f} [{p['ci']['tcr'][0]:.3f}, {p['ci']['tcr'][1]:.3f}] | {p['survival']:.3f} | "
+                     f"{fu['survival']:.3f} | {fu['died']:.3f} / {fu['discharged_alive']:.3f} / {fu['in_icu_at_cap']:.3f} | "
+                     f"{rg['mean']:.4f} | {rg['epsilon_optimal']:.3f} | {rg['planner_agreement']:.3f} |")
+    body = (f"`python benchmarks/bench_evaluate.py untrained --run RUN` — `evaluate_run` with its defaults "
+            f"({sc['episodes']:,} episodes from {sc['test_patients']} test patients, follow-up to "
+            f"{sc['follow_up_blocks']} blocks, regret on {opts.regret_episodes:,} episodes, noise on "
+            f"{opts.noise_episodes:,}) for the policies that need no training and without OPE, on the default "
+            f"synth_8000 run. 95% CIs resample patients.\n\n" + "\n".join(lines)
+            + f"\n\nWall time {wall:.0f} s (stages: " + ", ".join(f"{k} {v:.0f} s" for k, v in ev["timings"].items())
+            + f"); load average (1 min) at the start {load0:.2f} on this shared 2-core machine.")
+    print(body)
+    update_section("evaluate-untrained", "`cds evaluate` stages without trained baselines", body)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["speed", "full"])
+    ap.add_argument("what", choices=["speed", "full", "untrained"])
     ap.add_argument("--run", required=True)
     ap.add_argument("--episodes", type=int, default=None, help="default: speed 20000, full evaluate's default")
     ap.add_argument("--repeats", type=int, default=3)
@@ -200,6 +232,8 @@ def main() -> None:
     if args.what == "speed":
         args.episodes = args.episodes or 20_000
         speed(args)
+    elif args.what == "untrained":
+        untrained(args)
     else:
         full(args)
 

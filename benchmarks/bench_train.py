@@ -3,7 +3,7 @@
     python benchmarks/bench_train.py throughput [--steps 3000] [--repeats 3]
     python benchmarks/bench_train.py quality [--steps N] [--repeats 5]
     python benchmarks/bench_train.py e2e
-    python benchmarks/bench_train.py ablation [--cells ofat|full] [--seeds 5] [--steps N] [--cohort PATH]
+    python benchmarks/bench_train.py ablation [--cells ofat|full|tax] [--seeds 5] [--steps N] [--cohort PATH]
     python benchmarks/bench_train.py select [--steps N] [--cohort PATH]
 
 throughput: gradient steps/s of the default hybrid (and ddqn, and the paper preset) and
@@ -174,15 +174,20 @@ def quality(args) -> None:
 GRID = {"encoder": ("mlp", "attention"), "constraint": ("none", "bcq", "cql"), "replay": ("uniform", "per"),
         "shield": (True, False)}
 HYBRID_CELL = ("attention", "bcq", "per", True)
+CELL_SETS = {"full": "all 24", "ofat": "the hybrid and every cell one factor away from it",
+             "tax": "the hybrid and its MLP twin"}
 
 
 def grid_cells(which: str) -> list[tuple]:
-    """Every cell of GRID ("full", 24), or the hybrid and each cell one factor away ("ofat", 6)."""
+    """Every cell of GRID ("full", 24), the hybrid and each cell one factor away ("ofat", 6), or the
+    hybrid and its MLP twin ("tax": the explainability-tax comparison alone)."""
     import itertools
 
     cells = list(itertools.product(*GRID.values()))
     if which == "full":
         return cells
+    if which == "tax":
+        return [("mlp",) + HYBRID_CELL[1:], HYBRID_CELL]
     return [c for c in cells if sum(a != b for a, b in zip(c, HYBRID_CELL)) <= 1]
 
 
@@ -300,7 +305,7 @@ def ablation(args) -> None:
                       f"MLP − hybrid {d:+.3f}, patient CI [{lo:+.3f}, {hi:+.3f}]"))
     body = (f"`python benchmarks/bench_train.py ablation --cells {args.cells} --seeds {args.seeds} --steps {args.steps} "
             f"--repeats {args.repeats}` — {len(cells)} cells of the grid encoder × constraint × replay × shield "
-            f"({'all 24' if args.cells == 'full' else 'the hybrid and every cell one factor away from it'}), "
+            f"({CELL_SETS[args.cells]}), "
             f"seeds {seeds}, **{args.steps:,} gradient steps per model** (the default preset has 20,000), double-DQN "
             f"target, BCQ threshold 0.3 / CQL alpha 1.0, per-epoch validation MSBE on 2,000 rows, the same "
             f"{len(prep.train):,} training transitions; "
@@ -311,7 +316,10 @@ def ablation(args) -> None:
             + "\n".join(lines) + "\n\n" + "\n".join(el) + "\n\n"
             + "\n".join(f"- {g}: **{'met' if ok else 'NOT met'}** ({txt})" for g, ok, txt in goals))
     print(body)
-    update_section("train-ablation", "Ablation grid (encoder × constraint × replay × shield)", body)
+    if args.cells == "tax":
+        update_section("train-ablation-tax", "Explainability tax: the hybrid against its MLP twin", body)
+    else:
+        update_section("train-ablation", "Ablation grid (encoder × constraint × replay × shield)", body)
 
 
 def select(args) -> None:
@@ -370,7 +378,7 @@ def e2e(args) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("what", choices=["throughput", "quality", "e2e", "ablation", "select"])
-    ap.add_argument("--cells", choices=["ofat", "full"], default="ofat")
+    ap.add_argument("--cells", choices=["ofat", "full", "tax"], default="ofat")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--n-boot", type=int, default=1000)
     ap.add_argument("--cohort", default=None, help="a synth_8000 cohort folder (default: generate one)")

@@ -48,11 +48,11 @@ ERR_NO_RAY = "--address runs the sweep with Ray Tune, which is not installed: pi
 
 #: TrainOptions fields a sweep may set (out is the sweep's; learner_overrides is built here)
 TRAIN_KEYS = ("cohort", "preset", "algo", "seed", "steps", "include_sensitive", "shield", "cql_alpha",
-              "bcq_threshold", "eval_repeats", "checkpoint_every", "reports")
+              "bcq_threshold", "constraint", "eval_repeats", "checkpoint_every", "reports")
 #: LearnerConfig fields that TrainOptions does not already own
 LEARNER_KEYS = ("gamma", "lr", "lr_decay", "batch_size", "tau", "replay_capacity", "per_alpha", "per_beta0",
                 "per_eps", "early_stop_delta", "early_stop_patience", "val_patience", "steps_per_epoch", "grad_clip",
-                "eval_max_transitions")
+                "eval_max_transitions", "replay")
 
 
 def _network_keys() -> tuple[str, ...]:
@@ -129,10 +129,13 @@ def trial_metrics(run_dir: str | Path) -> dict[str, Any]:
     run_dir = Path(run_dir)
     m = json.loads((run_dir / "metrics.json").read_text())
     algo = json.loads((run_dir / "config.json").read_text())["train"]["algo"]
-    out: dict[str, Any] = {"tcr": None, "tcr_ci": None, "ss": None}
+    out: dict[str, Any] = {"tcr": None, "tcr_ci": None, "ss": None, "val_survival": None, "val_tcr": None}
     sim = m.get("simulator", {}).get(algo)
     if sim:  # synthetic cohorts only: the simulator's counterfactual rollouts
         out.update(tcr=sim["tcr"]["value"], tcr_ci=list(sim["tcr"]["ci"]), ss=sim["ss"]["value"])
+    val = m.get("validation", {}).get(algo)
+    if val:  # what to select on: the validation patients' rollouts
+        out.update(val_survival=val["survival"]["value"], val_tcr=val["tcr"]["value"])
     ex = m["explanation"]
     out["fidelity"] = ex["fidelity"]
     out["latency_ms_p95"] = ex["latency_ms"]["p95"]

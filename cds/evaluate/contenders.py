@@ -19,20 +19,20 @@ from ..explain.explanation import Explainer
 from ..io import write_json
 from ..policy import ModelPolicy, SimulatorPolicy
 from ..progress import log, progress
-from ..rl.config import LearnerConfig, preset
+from ..rl.config import LearnerConfig, constraint_of, preset
 from ..rl.loop import train_offline
 from ..rl.model_io import load_model, save_model
 from ..runs import load_policy
 from ..simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy
 from ..threads import single_thread
-from .d3rlpy_baselines import D3rlpyPolicy, fit, load_algo, save_algo
+from .d3rlpy_baselines import D3rlpyPolicy, final_config, fit, load_algo, save_algo
 from .d3rlpy_baselines import msbe as d3rlpy_msbe
 
 D3RLPY_NAMES = {"d3rlpy_dqn": "dqn", "d3rlpy_doubledqn": "doubledqn", "d3rlpy_cql": "cql",
                 "d3rlpy_bcq": "bcq", "d3rlpy_bc": "bc"}
 OUR_BASELINES = ("ddqn", "dqn")
 BASELINES_DIR = "baselines"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: our baselines take the run's behaviour constraint
 
 LATENCY_NOTE = {"hybrid": "recommendation plus its explanation (cds.explain.explanation.Explainer.explain)",
                 "learned": "recommendation only (greedy action; no explanation exists for this policy)"}
@@ -93,9 +93,12 @@ def _cached_baseline(name: str, folder: Path, *, settings: dict, data_sha: str, 
 
 
 def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions: int, data_sha: str):
-    """Our ddqn / dqn with the run's preset, step budget, epoch length and seed; cached."""
+    """Our ddqn / dqn with the run's preset, step budget, epoch length, seed and behaviour
+    constraint (BCQ threshold and CQL alpha as the run used them), so that the comparison with
+    the hybrid isolates the encoder, the replay and the shield; cached."""
     cfg = preset(train_opts.get("preset", "default"), name, max_steps=lcfg.max_steps,
-                 steps_per_epoch=lcfg.steps_per_epoch, seed=lcfg.seed)
+                 steps_per_epoch=lcfg.steps_per_epoch, seed=lcfg.seed, bcq_threshold=lcfg.bcq_threshold,
+                 cql_alpha=lcfg.cql_alpha)
 
     def fit(bar):
         learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions,
@@ -129,9 +132,10 @@ def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha:
                   batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma)
         return algo
 
-    return _cached_baseline(name, folder, settings=settings, data_sha=data_sha, kind="d3rlpy",
-                            steps=lcfg.max_steps, transitions=len(prep.train), fit=fit_d3rlpy, save=save,
-                            load=lambda path: load_algo(path)[0])
+    algo, info = _cached_baseline(name, folder, settings=settings, data_sha=data_sha, kind="d3rlpy",
+                                  steps=lcfg.max_steps, transitions=len(prep.train), fit=fit_d3rlpy, save=save,
+                                  load=lambda path: load_algo(path)[0])
+    return algo, {**info, "final_config": final_config(algo)}
 
 
 def _train_info(meta: dict) -> dict:
@@ -171,7 +175,8 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts) -> list[
                 name, SimulatorPolicy(pol), decide=lambda c, s, p=pol: p.decide(c, s).actions,
                 msbe=lambda lr=learner: lr.msbe(test), latency=lambda c, s, p=pol: p.decide(c, s).actions,
                 latency_measures=LATENCY_NOTE["learned"],
-                info={"kind": "cds baseline (same data and step budget, no shield)", **info}))
+                info={"kind": "cds baseline (same data, step budget and behaviour constraint; MLP, uniform "
+                              "replay, no shield)", "constraint": constraint_of(learner.config), **info}))
         elif name in D3RLPY_NAMES:
             algo, info = _train_d3rlpy(name, folder, prep, lcfg, n_actions, data_sha)
             decide = _d3rlpy_decide(algo)

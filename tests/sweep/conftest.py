@@ -1,9 +1,14 @@
 """A real Ray cluster on 127.0.0.1 for the Ray Tune sweep test: a head node started with
-``ray start --head`` in its own process group, and stopped by ending that group."""
+``ray start --head`` in its own process group, and stopped by ending that group.
+
+The cluster has its own authentication token (Ray 2.60 enables token auth), passed to the
+head node and to this process through RAY_AUTH_TOKEN: the default token file in ~/.ray is
+shared by every Ray cluster of the user on this machine, and another one may rewrite it."""
 
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -32,6 +37,21 @@ def _listening(port: int) -> bool:
 @pytest.fixture(scope="module")
 def ray_cluster():
     """The address (127.0.0.1:port) of a two-CPU Ray head node, for the tests of this module."""
+    # (before ray is imported: it reads RAY_AUTH_MODE once, at import)
+    auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    saved = {k: os.environ.get(k) for k in auth}
+    os.environ.update(auth)  # the driver (this process) authenticates with the cluster's token
+    try:
+        yield from _head_node()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _head_node():
     pytest.importorskip("ray.tune")
     ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
     if ray_cli is None:

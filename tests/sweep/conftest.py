@@ -77,7 +77,7 @@ def _head_node():
     finally:
         try:
             os.killpg(proc.pid, signal.SIGTERM)  # the head node and every Ray process it started
-            proc.wait(timeout=30)
+            proc.wait(timeout=3)  # the Ray processes end on SIGTERM; `ray start --block` may not
         except ProcessLookupError:
             pass
         except subprocess.TimeoutExpired:

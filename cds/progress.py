@@ -62,6 +62,15 @@ class PlainLines(tqdm):
         super().close()
 
 
+def _size(file) -> tuple[int, int] | None:
+    """None when the terminal reports its size (tqdm then follows it), else (100, 20)."""
+    try:
+        size = os.get_terminal_size(file.fileno())
+    except (AttributeError, OSError, ValueError):
+        return 100, 20
+    return None if size.columns > 0 and size.lines > 0 else (100, 20)
+
+
 def _every_s() -> float:
     try:
         return max(0.0, float(os.environ.get(EVERY_ENV, DEFAULT_EVERY_S)))
@@ -77,8 +86,9 @@ def progress(iterable: Iterable | None = None, *, total: int | None = None, desc
     file = sys.stderr if file is None else file
     tty = bool(getattr(file, "isatty", lambda: False)())
     if tty:
-        return tqdm(iterable, total=total, desc=desc, unit=unit, file=file, disable=not enabled,
-                    dynamic_ncols=True, leave=True)
+        size = _size(file)  # a terminal that reports no size (0 x 0) gets 100 x 20
+        return tqdm(iterable, total=total, desc=desc, unit=unit, file=file, disable=not enabled, leave=True,
+                    dynamic_ncols=size is None, ncols=size and size[0], nrows=size and size[1])
     if total is None and iterable is not None and hasattr(iterable, "__len__"):
         total = len(iterable)
     every = _every_s()

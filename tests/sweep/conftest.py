@@ -3,7 +3,11 @@
 
 The cluster has its own authentication token (Ray 2.60 enables token auth), passed to the
 head node and to this process through RAY_AUTH_TOKEN: the default token file in ~/.ray is
-shared by every Ray cluster of the user on this machine, and another one may rewrite it."""
+shared by every Ray cluster of the user on this machine, and another one may rewrite it.
+
+Everything stays on the loopback interface: Ray rewrites a 127.0.0.1 address to the machine's
+outward-facing IP unless RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER is 0 (its single-machine mode, the one
+Windows and macOS use; only a second node is refused there, and this cluster has one)."""
 
 from __future__ import annotations
 
@@ -38,9 +42,10 @@ def _listening(port: int) -> bool:
 def ray_cluster():
     """The address (127.0.0.1:port) of a two-CPU Ray head node, for the tests of this module."""
     # (before ray is imported: it reads RAY_AUTH_MODE once, at import)
-    auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
-    saved = {k: os.environ.get(k) for k in auth}
-    os.environ.update(auth)  # the driver (this process) authenticates with the cluster's token
+    ray_env = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32),
+            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    saved = {k: os.environ.get(k) for k in ray_env}
+    os.environ.update(ray_env)  # the driver (this process) authenticates with the cluster's token
     try:
         yield from _head_node()
     finally:

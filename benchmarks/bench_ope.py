@@ -1,17 +1,20 @@
-"""Off-policy evaluation against the simulator's truth on synth_8000.
+"""Calibration of off-policy evaluation against the simulator's truth on synth_8000.
 
-    python benchmarks/bench_ope.py --run RUN [--repeats 5] [--fqe-steps 5000] [--n-boot 1000] [--check-steps 20000]
+    python benchmarks/bench_ope.py --run RUN [--repeats 5] [--n-boot 1000] [--fqe-boot 100]
+                                   [--ddqn-steps 3000] [--ddqn-cache DIR]
 
-RUN is a finished `cds train --cohort synth_8000` run (default preset). For each policy
-the script computes, on the run's test split, WIS, FQE and WDR with bootstrap 95% CIs
-(cds.evaluate.ope.ope_estimates), and the truth: the mean discounted return (gamma 0.99)
-of `repeats` counterfactual simulator rollouts per test patient from the same admissions
-(seed 1). Policies: the run's hybrid (with its shield), a deterministic guideline version
-of the simulated clinicians, a fixed random linear policy ("random-ish"), one constant
-action ("standard care": antibiotics level 2, maintenance fluids) and d3rlpy's DoubleDQN
-trained on the same training transitions (5000 steps). The logged clinicians themselves
-(stochastic, history dependent) are the behaviour policy: their truth is compared with the
-mean discounted return of the logged test episodes, which checks the estimand.
+RUN is a finished `cds train --cohort synth_8000` run (default preset, a hybrid). On the run's
+test split, every estimator of cds.evaluate.ope.ope_estimates (WIS, clipped WIS, per-decision
+WIS, FQE, WDR) is computed for 12 policies of graded quality and distance from the logged data,
+and compared with the truth: the mean discounted return (gamma 0.99) of `repeats` simulator
+rollouts per test patient from the same admissions (seed 1). Policies: the clinicians (the
+behaviour policy), mixtures of clinician and hybrid (25/50/75 % hybrid) and of clinician and
+guideline (50 %), the hybrid, behaviour cloning (the greedy action of the logistic-regression
+behaviour model), the hybrid's Q-network without its constraint and shield, our DDQN trained
+on the same transitions (`--ddqn-steps`, cached), the guideline (the clinicians' rules without
+their randomness), a constant "standard care" action and a fixed random linear policy. The
+table gives, per estimator, the error, whether the 95 % CI covers the truth, and the Spearman
+correlation of its ranking with the truth's: the evidence for the default estimator.
 """
 
 from __future__ import annotations
@@ -26,9 +29,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _results import update_section  # noqa: E402
+from _results import CpuMeter, update_section  # noqa: E402
 
 GAMMA = 0.99
+ESTIMATORS = (("wis", "WIS"), ("wis_clipped", "clipped WIS"), ("pdwis", "PDWIS"), ("fqe", "FQE"), ("dr", "WDR"))
 
 
 class FnPolicy:
@@ -48,6 +52,26 @@ class FnPolicy:
     def act(self, view, rng=None):
         clinical = view.obs_matrix()[:, self.cols]
         return np.asarray(self.fn(clinical, self.featurizer.scale(clinical)), dtype=np.int64), None
+
+
+class MixPolicy:
+    """At every step, each patient's action is the clinician's with probability ``beta``, else fn's.
+    The clinician sees every step (its history evolves as when it acts alone)."""
+
+    deterministic = False
+
+    def __init__(self, fn, featurizer, beta: float):
+        from cds.simulator.policies import ClinicianPolicy
+
+        self.clin, self.det, self.beta = ClinicianPolicy(), FnPolicy(fn, featurizer), beta
+
+    def reset(self, view) -> None:
+        self.clin.reset(view)
+
+    def act(self, view, rng):
+        a_c, _ = self.clin.act(view, rng)
+        a_f, _ = self.det.act(view)
+        return np.where(rng.random(view.n) < self.beta, a_c, a_f), None
 
 
 def guideline(features):
@@ -75,121 +99,160 @@ def discounted(rewards: np.ndarray) -> np.ndarray:
     return (rewards * GAMMA ** np.arange(rewards.shape[1])).sum(axis=1)
 
 
-def ranking_line(truth: dict, est: dict) -> str:
-    """Each estimator's ordering of the policies against the truth's, with Spearman's rho."""
-    from scipy.stats import spearmanr
+def ddqn_learner(prep, n_actions: int, steps: int, cache: Path):
+    """Our DDQN (no constraint, no shield) on the training transitions; cached as safetensors."""
+    from cds.rl.config import preset
+    from cds.rl.learner import load_model, save_model, train_offline
 
-    names = list(est)
-    order = lambda vals: " > ".join(sorted(names, key=lambda n: -vals[n]))  # noqa: E731
-    parts = [f"truth: {order({n: truth[n][0] for n in names})}"]
-    for k, label in (("wis", "WIS"), ("fqe", "FQE"), ("dr", "WDR")):
-        rho = spearmanr([truth[n][0] for n in names], [est[n][k] for n in names]).statistic
-        parts.append(f"{label} (Spearman {rho:+.2f}): {order({n: est[n][k] for n in names})}")
-    return "- Rankings, best first. " + "; ".join(parts) + "."
+    if (cache / "model.safetensors").is_file():
+        return load_model(cache / "model.safetensors").learner, 0.0
+    import torch
+
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    learner, _ = train_offline(prep.train, preset("default", "ddqn", max_steps=steps, steps_per_epoch=500, seed=42),
+                               val=prep.val, n_actions=n_actions)
+    cache.mkdir(parents=True, exist_ok=True)
+    save_model(cache, learner, {"baseline": "ddqn"})
+    return load_model(cache / "model.safetensors").learner, time.perf_counter() - t
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--run", required=True)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--fqe-steps", type=int, default=5000)
     ap.add_argument("--n-boot", type=int, default=1000)
-    ap.add_argument("--d3rlpy-steps", type=int, default=5000)
-    ap.add_argument("--check-steps", type=int, default=0, help="also refit FQE with this many steps ...")
-    ap.add_argument("--check-policies", default="hybrid,standard care", help="... for these policies")
+    ap.add_argument("--fqe-boot", type=int, default=100)
+    ap.add_argument("--ddqn-steps", type=int, default=3000)
+    ap.add_argument("--ddqn-cache", default="/tmp/cds_bench_ope_ddqn")
+    ap.add_argument("--cohort", help="the run's cohort folder, when its manifest path is relative to elsewhere")
+    ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
     args = ap.parse_args()
 
+    import torch
+    from scipy.stats import spearmanr
+    from sklearn.linear_model import LogisticRegression
+
     from cds.cohort.store import load_cohort
-    from cds.evaluate import d3rlpy_baselines as d3
-    from cds.evaluate.ope import ope_estimates
+    from cds.evaluate.ope import DEFAULT_ESTIMATOR, Mixture, ope_estimates
     from cds.evaluate.survival import replay
+    from cds.policy import ModelPolicy
     from cds.prepare import prepare
     from cds.runs import read_manifest
     from cds.simulator.admissions import admissions
-    from cds.simulator.policies import ClinicianPolicy, FLUID_LEVELS
-    from cds.train import load_policy
+    from cds.simulator.policies import FLUID_LEVELS, ClinicianPolicy
+    try:
+        from cds.runs import load_policy
+    except ImportError:
+        from cds.train import load_policy
 
+    torch.set_num_threads(1)
     run = Path(args.run)
     manifest = read_manifest(run)
-    cohort = load_cohort(manifest["cohort"]["name"])
-    prep = prepare(cohort, seed=manifest["seed"])
+    cohort = load_cohort(args.cohort or manifest["cohort"].get("path") or manifest["cohort"]["name"])
+    prep = prepare(cohort, seed=int(manifest["seed"]))
     model, _ = load_policy(run)
-    feat = prep.featurizer
-    W = np.random.default_rng(0).normal(size=(feat.n_features, cohort.n_actions))
-    t = time.perf_counter()
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as cds train and FQE do: several threads on a loaded 2-core machine crawl
-    try:
-        ddqn = d3.fit("doubledqn", prep.train, cohort.n_actions, steps=args.d3rlpy_steps, seed=42)
-    finally:
-        torch.set_num_threads(threads)
-    d3_s = time.perf_counter() - t
-    policies = {
-        "hybrid": lambda c, z: model.decide(c, z).actions,
-        "guideline": guideline(feat.features),
-        "random-ish": lambda c, z: np.argmax(z @ W, axis=1),
+    feat, A = prep.featurizer, cohort.n_actions
+    W = np.random.default_rng(0).normal(size=(feat.n_features, A))
+    bc = LogisticRegression(max_iter=300).fit(prep.train.obs, prep.train.action)
+    unconstrained = model.learner
+    ddqn, ddqn_s = ddqn_learner(prep, A, args.ddqn_steps, Path(args.ddqn_cache) / f"steps{args.ddqn_steps}")
+    ddqn_pol = ModelPolicy(ddqn, feat, shield=False)
+    hybrid = lambda c, z: model.decide(c, z).actions  # noqa: E731
+    guide = guideline(feat.features)
+    det = {
+        "hybrid": hybrid,
+        "BC (greedy behaviour model)": lambda c, z: bc.classes_[bc.predict_proba(z).argmax(axis=1)],
+        "hybrid Q, no constraint or shield": lambda c, z: unconstrained.q_values(z).argmax(axis=1),
+        f"DDQN ({args.ddqn_steps} steps)": lambda c, z: ddqn_pol.decide(c, z).actions,
+        "guideline": guide,
         "standard care": lambda c, z: np.full(len(z), 2 * FLUID_LEVELS + 1),
-        "d3rlpy DoubleDQN": lambda c, z: np.asarray(ddqn.predict(np.asarray(z, np.float32)), np.int64),
+        "random-ish": lambda c, z: np.argmax(z @ W, axis=1),
     }
+    policies = {"clinicians": Mixture(None, 1.0)}
+    for share in (0.25, 0.5, 0.75):
+        policies[f"{round(share * 100)} % hybrid, rest clinician"] = Mixture(hybrid, 1.0 - share)
+    policies["50 % guideline, rest clinician"] = Mixture(guide, 0.5)
+    policies.update(det)
+
     adm = admissions(cohort, prep.split.test)
     truth = {}
-    for name, fn in policies.items():
-        g = discounted(replay(FnPolicy(fn, feat), adm, repeats=args.repeats, seed=1).rewards)
-        truth[name] = (float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g))))
-    g = discounted(replay(ClinicianPolicy(), adm, repeats=args.repeats, seed=1).rewards)
-    clin_truth = (float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g))))
-
     t = time.perf_counter()
-    est = ope_estimates(prep, cohort, policies, n_boot=args.n_boot, fqe_steps=args.fqe_steps, seed=0)
-    ope_s = time.perf_counter() - t
-    behaviour_return = next(iter(est.values()))["behaviour_return"]
+    for name, pol in policies.items():
+        if name == "clinicians":
+            sim = ClinicianPolicy()
+        elif isinstance(pol, Mixture):
+            sim = MixPolicy(pol.fn, feat, pol.behaviour_weight)
+        else:
+            sim = FnPolicy(pol, feat)
+        g = discounted(replay(sim, adm, repeats=args.repeats, seed=1).rewards)
+        truth[name] = (float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g))))
+    truth_s = time.perf_counter() - t
 
-    rows = []
-    for name, e in est.items():
-        tv, se = truth[name]
-        rows.append(f"| {name} | {tv:.3f} ± {se:.3f} | " + " | ".join(
-            f"{e[k]:.3f} [{e[k + '_ci'][0]:.3f}, {e[k + '_ci'][1]:.3f}] ({e[k] - tv:+.3f})" for k in ("wis", "fqe", "dr"))
-            + f" | {e['ess']:.1f} | {e['max_weight_share']:.2f} | {e['match_share']:.3f} | {e['step_match_share']:.2f} |")
-    covered = {k: sum(e[k + "_ci"][0] <= truth[n][0] <= e[k + "_ci"][1] for n, e in est.items()) for k in ("wis", "fqe", "dr")}
-    mae = {k: statistics.mean(abs(e[k] - truth[n][0]) for n, e in est.items()) for k in ("wis", "fqe", "dr")}
-    fit_s = [e["fqe_fit_s"] for e in est.values()]
-    check = ""
-    if args.check_steps:
-        names = args.check_policies.split(",")
-        longer = ope_estimates(prep, cohort, {k: policies[k] for k in names}, n_boot=0, fqe_steps=args.check_steps)
-        check = (f"\n- FQE with {args.check_steps} steps instead of {args.fqe_steps} (`--check-steps {args.check_steps}`): "
-                 + "; ".join(f"{k} {e['fqe']:.3f} (error {e['fqe'] - truth[k][0]:+.3f}, was {est[k]['fqe'] - truth[k][0]:+.3f}), "
-                             f"WDR {e['dr']:.3f} ({e['dr'] - truth[k][0]:+.3f})" for k, e in longer.items()) + ".")
-    n_ep = next(iter(est.values()))["n_episodes"]
-    flags = f" --check-steps {args.check_steps}" if args.check_steps else ""
-    body = f"""`python benchmarks/bench_ope.py --run RUN --repeats {args.repeats} --fqe-steps {args.fqe_steps} --n-boot {args.n_boot}{flags}`
-on `{run.name}` (`cds train --cohort synth_8000 --no-reports`, default preset). Estimand: expected discounted return
-(gamma {GAMMA}) from the start of a test episode ({n_ep} test patients). Truth: mean discounted return of {args.repeats}
-simulator rollouts per test patient from the same admissions (± standard error). Estimates with bootstrap 95% CIs
-({args.n_boot} episode resamples, seed 0) and, in parentheses, estimate - truth. WIS/WDR soften each policy eps-greedy
-(eps = 0.01); FQE: d3rlpy DiscreteFQE, {args.fqe_steps} steps, fitted on the training split. ESS, max weight share,
-match share (episodes where the policy took the logged action at every step) and step match share describe the WIS weights.
-With 18-block episodes a deterministic policy rarely follows a whole logged episode, so the trajectory weights collapse
-onto a few episodes (see the ESS): WIS and WDR rest on those few. The FQE interval holds the fitted Q fixed
-(docs/metrics.md, 4.1), so it shows the spread of the test patients, not the error of the fit.
+    with CpuMeter() as meter:
+        est = ope_estimates(prep, cohort, policies, n_boot=args.n_boot, fqe_boot=args.fqe_boot, seed=0)
+    names = list(est)
+    tv = {n: truth[n][0] for n in names}
 
-| policy | truth | WIS (error) | FQE (error) | WDR (error) | ESS | max w share | match share | step match |
-|---|---|---|---|---|---|---|---|---|
+    def cell(e, k, n):
+        v, ci = e["raw"][k], e[k + "_ci_raw"]
+        cov = "✓" if ci and ci[0] <= tv[n] <= ci[1] else "✗"
+        refused = " †" if isinstance(e[k], str) else ""
+        return f"{v:.3f} ({v - tv[n]:+.3f}) [{ci[0]:.2f}, {ci[1]:.2f}] {cov}{refused}"
+
+    rows = [f"| {n} | {truth[n][0]:.3f} ± {truth[n][1]:.3f} | " + " | ".join(cell(e, k, n) for k, _ in ESTIMATORS)
+            + f" | {e['ess']:.1f} | {e['max_weight_share']:.2f} | {e['step_match_share']:.2f} |" for n, e in est.items()]
+    summary = {}
+    for k, label in ESTIMATORS:
+        errs = [est[n]["raw"][k] - tv[n] for n in names]
+        cov = sum(est[n][k + "_ci_raw"][0] <= tv[n] <= est[n][k + "_ci_raw"][1] for n in names)
+        rho = float(spearmanr([tv[n] for n in names], [est[n]["raw"][k] for n in names]).statistic)
+        kept = [n for n in names if not isinstance(est[n][k], str)]
+        summary[k] = {"mae": statistics.mean(abs(x) for x in errs), "coverage": cov, "spearman": rho,
+                      "reported": len(kept),
+                      "mae_reported": statistics.mean(abs(est[n]["raw"][k] - tv[n]) for n in kept) if kept else None,
+                      "coverage_reported": sum(est[n][k + "_ci_raw"][0] <= tv[n] <= est[n][k + "_ci_raw"][1] for n in kept)}
+    lines = [f"| {label} | {summary[k]['mae']:.3f} | {summary[k]['coverage']}/{len(names)} | {summary[k]['spearman']:+.2f} | "
+             f"{summary[k]['reported']}/{len(names)} | "
+             + (f"{summary[k]['mae_reported']:.3f} | {summary[k]['coverage_reported']}/{summary[k]['reported']}" if summary[k]['reported'] else "— | —")
+             + " |" for k, label in ESTIMATORS]
+    lb = [(n, est[n]["default"]["lower_bound"], est[n]["hcope_lower_bound"]) for n in names]
+    lb_ok = sum(b is not None and b <= tv[n] for n, b, _ in lb)
+    hc_ok = sum(h <= tv[n] for n, _, h in lb)
+    n_ep = est[names[0]]["n_episodes"]
+    steal = "n/a" if meter.steal is None else f"{100 * meter.steal:.0f} %"
+    body = f"""`python benchmarks/bench_ope.py --run RUN --repeats {args.repeats} --n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps}`
+on `{run.name}` (`cds train --cohort synth_8000`, default preset). Estimand: expected discounted return (gamma {GAMMA})
+from the start of a test episode ({n_ep} test patients). Truth: mean discounted return of {args.repeats} simulator rollouts
+per test patient from the same admissions (± standard error). Each cell: estimate (estimate − truth) [95 % CI] and
+whether the CI covers the truth; † marks an importance-sampling estimate that `cds evaluate` refuses to report
+(ESS < {est[names[0]]["ess_min"]:g}: "insufficient overlap"). WIS, clipped WIS (trajectory weights truncated at sqrt(n) times their mean)
+and PDWIS resample the test patients ({args.n_boot} resamples). FQE is linear LSTD-Q on precomputed target actions, fitted on the
+training split and refitted on {args.fqe_boot} resamples of its patients, each paired with a resample of the test patients; WDR
+uses those refitted Q. ESS and max weight share: trajectory weights; step match: share of test steps where the policy's
+action is the logged one. Mixtures are evaluated with the logged behaviour probability for their clinician part.
+
+| policy | truth | {' | '.join(label for _, label in ESTIMATORS)} | ESS | max w share | step match |
+|---|---|{'---|' * len(ESTIMATORS)}---|---|---|
 {chr(10).join(rows)}
 
-- Mean absolute error over the {len(est)} policies: WIS {mae['wis']:.3f}, FQE {mae['fqe']:.3f}, WDR {mae['dr']:.3f};
-  CIs covering the truth: WIS {covered['wis']}/{len(est)}, FQE {covered['fqe']}/{len(est)}, WDR {covered['dr']}/{len(est)}.
-{ranking_line(truth, est)}
-- Estimand check: the logged clinicians' mean discounted test return is {behaviour_return:.3f}; their simulator truth
-  from the same admissions is {clin_truth[0]:.3f} ± {clin_truth[1]:.3f}.
-- Cost: ope_estimates took {ope_s:.0f} s for {len(est)} policies (FQE fit + Q, median {statistics.median(fit_s):.1f} s per
-  policy; the rest is WIS/WDR bootstraps); DoubleDQN training {d3_s:.0f} s. The 2-core machine was shared with other jobs.{check}
+Per estimator over the {len(names)} policies (all of them, refused or not; then only those it would report):
+
+| estimator | MAE | CI covers truth | Spearman | reported | MAE (reported) | CI covers (reported) |
+|---|---|---|---|---|---|---|
+{chr(10).join(lines)}
+
+- Default estimator of `cds evaluate`: **{DEFAULT_ESTIMATOR.upper()}** (chosen from this table). Its one-sided 95 % bootstrap lower
+  bound (5th percentile of the refits) lies below the truth for {lb_ok}/{len(names)} policies; the high-confidence bound
+  (empirical Bernstein on clipped trajectory IS, clip 10) for {hc_ok}/{len(names)}, and is informative only near the data
+  (clinicians: {dict((n, h) for n, _, h in lb)['clinicians']:.3f} vs truth {tv['clinicians']:.3f}).
+- Cost: ope_estimates took {meter.wall:.0f} s wall, {meter.cpu:.0f} s CPU for {len(names)} policies (hypervisor steal {steal}), on
+  the shared 2-core machine; the simulator truth {truth_s:.0f} s; DDQN training {ddqn_s:.0f} s (0 = cached).
 """
     print(body)
-    print(json.dumps({"truth": truth, "estimates": est}, indent=1, default=float))
-    update_section("ope", "Off-policy evaluation against the simulator's truth", body)
+    print(json.dumps({"truth": truth, "summary": summary}, indent=1, default=float))
+    if not args.no_write:
+        update_section("ope", "Off-policy evaluation against the simulator's truth", body)
 
 
 if __name__ == "__main__":

@@ -184,24 +184,24 @@ def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: 
                    "clinician, random, oracle, d3rlpy_dqn, d3rlpy_doubledqn, d3rlpy_cql, d3rlpy_bcq, d3rlpy_bc).")
 @click.option("--sweep", type=click.Path(dir_okay=False), default=None,
               help="A `cds sweep` results.json for the sensitivity section.")
-@click.option("--no-ope", is_flag=True, help="Skip the off-policy estimates (WIS, FQE, DR).")
+@click.option("--no-ope", is_flag=True, help="Skip the off-policy estimates (WIS, PDWIS, clipped WIS, FQE, WDR).")
 @click.option("--no-pdf", is_flag=True, help="Write evaluation.json only.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--fqe-steps", type=click.IntRange(min=1), default=5000, show_default=True,
-              help="Gradient steps of fitted Q evaluation.")
+@click.option("--fqe-boot", type=click.IntRange(min=0), default=100, show_default=True,
+              help="Refits of fitted Q evaluation on resamples of the training patients (its interval).")
 @click.option("--n-boot", type=click.IntRange(min=1), default=1000, show_default=True,
               help="Bootstrap resamples for the OPE and value intervals.")
 @click.option("--latency-states", type=click.IntRange(min=1), default=200, show_default=True,
               help="Test states timed one at a time per policy.")
 @click.option("--json", "as_json", is_flag=True, help="Print the evaluation JSON on stdout.")
 @handle_errors
-def evaluate_cmd(run, episodes, noise, baselines, sweep, no_ope, no_pdf, seed, fqe_steps, n_boot, latency_states,
+def evaluate_cmd(run, episodes, noise, baselines, sweep, no_ope, no_pdf, seed, fqe_boot, n_boot, latency_states,
                  as_json) -> None:
     """Evaluate a run against its baselines: simulator rollouts, Table 2 statistics, noise, OPE, PDF."""
     from .evaluate.evaluate import EvaluateOptions, evaluate_run, parse_baselines, parse_noise
 
     opts = EvaluateOptions(episodes=episodes, noise=parse_noise(noise), baselines=parse_baselines(baselines),
-                           ope=not no_ope, sweep=sweep, seed=seed, fqe_steps=fqe_steps, n_boot=n_boot,
+                           ope=not no_ope, sweep=sweep, seed=seed, fqe_boot=fqe_boot, n_boot=n_boot,
                            latency_states=latency_states, pdf=not no_pdf)
     result = evaluate_run(run, options=opts)
     if as_json:

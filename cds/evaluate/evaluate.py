@@ -58,8 +58,6 @@ ERR_NOISE_EMPTY = "--noise is empty; give levels such as 0,0.05,0.1,0.2"
 ERR_EPISODES = "--episodes must be at least 1, got {value}"
 ERR_OPTION = "evaluate option {name} {rule}, got {value!r}"
 ERR_UNKNOWN_OPTION = "unknown evaluate option(s) {names}; valid: {choices}"
-ERR_NO_SIM = ("run {run}: cohort {cohort!r} is {kind!r}: `cds evaluate` rolls policies out in the simulator "
-              "and needs a synthetic cohort")
 ERR_SPLIT = "run {run}: the cohort's {what} no longer match the run's {file} (was the cohort regenerated?)"
 ERR_SWEEP_READ = "--sweep {path}: cannot read it as JSON ({reason})"
 ERR_SWEEP_SHAPE = "--sweep {path}: {reason}"
@@ -114,7 +112,7 @@ class EvaluateOptions:
     seed: int = 0
     latency_states: int = 200  # test states timed one at a time per policy
     n_boot: int = 1000  # bootstrap resamples (OPE intervals, value intervals)
-    fqe_steps: int = 5000
+    fqe_boot: int = 100  # FQE refits on resamples of the training patients (0: no FQE/WDR interval)
     pdf: bool = True
 
     def __post_init__(self):
@@ -122,7 +120,7 @@ class EvaluateOptions:
             raise CdsInputError(ERR_EPISODES.format(value=self.episodes))
         object.__setattr__(self, "noise", parse_noise(self.noise))
         object.__setattr__(self, "baselines", parse_baselines(self.baselines))
-        for name, lo in (("latency_states", 1), ("n_boot", 1), ("fqe_steps", 1), ("seed", 0)):
+        for name, lo in (("latency_states", 1), ("n_boot", 1), ("fqe_boot", 0), ("seed", 0)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise CdsInputError(ERR_OPTION.format(name=name, rule=f"must be an integer >= {lo}", value=v))
@@ -378,8 +376,6 @@ def _load_run_data(run_dir: Path, manifest: dict):
     run_id = manifest.get("run_id", run_dir.name)
     c = manifest.get("cohort", {})
     cohort = load_cohort(c.get("path") or c.get("name"))
-    if not cohort.has_simulator:
-        raise CdsInputError(ERR_NO_SIM.format(run=run_id, cohort=cohort.name, kind=cohort.kind))
     train_opts = manifest["config"]["train"]
     prep = prepare(cohort, seed=int(train_opts.get("seed", manifest.get("seed", 42))),
                    include_sensitive=bool(train_opts.get("include_sensitive", False)))
@@ -436,6 +432,12 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     t = time.perf_counter()
     cohort, prep = _load_run_data(run_dir, manifest)
     timings["prepare_s"] = time.perf_counter() - t
+    if not cohort.has_simulator:  # an imported cohort: the comparison by off-policy evaluation only
+        from .offpolicy import write_offpolicy_evaluation
+
+        return write_offpolicy_evaluation(run_dir, manifest, cohort, prep, options=options, gamma=gamma,
+                                          json_path=json_path, pdf_path=pdf_path, update_manifest=update_manifest,
+                                          timings=timings, t_start=t_all)
 
     t = time.perf_counter()
     contenders = build_contenders(run_dir, manifest, cohort, prep, options)
@@ -604,15 +606,20 @@ def ope_block(prep, cohort, contenders, per, options: EvaluateOptions, gamma: fl
     deciders = {c.name: c.decide for c in contenders if c.decide is not None}
     if not deciders:
         return {}
-    log(f"off-policy estimates (WIS, FQE, DR) of {', '.join(deciders)} on the test split")
+    from .ope import ESTIMATORS, Mixture
+
+    if "clinician" in per:  # the behaviour policy of the cohort: estimated from its own logged probabilities
+        deciders["clinician"] = Mixture(None, 1.0)
+    log(f"off-policy estimates (WIS, PDWIS, clipped WIS, FQE, WDR) of {', '.join(deciders)} on the test split")
     est = ope_estimates(prep, cohort, deciders, split="test", gamma=gamma, n_boot=options.n_boot,
-                        seed=options.seed, fqe_steps=options.fqe_steps)
+                        fqe_boot=options.fqe_boot, seed=options.seed)
     out = {}
     for name, e in est.items():
         true = float(per[name]["returns"].mean())
         e = dict(e)
         e["true"] = true
-        e["error"] = {k: (float(e[k]) - true if e.get(k) is not None else None) for k in ("wis", "fqe", "dr")}
+        e["error"] = {k: (float(e[k]) - true if isinstance(e.get(k), (int, float)) else None) for k in ESTIMATORS}
+        e["error_raw"] = {k: float(e["raw"][k]) - true for k in ESTIMATORS}
         out[name] = e
     return out
 

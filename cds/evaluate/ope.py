@@ -13,6 +13,7 @@ each with a bootstrap 95% interval over episodes. docs/metrics.md defines them.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -61,18 +62,33 @@ def wis_bootstrap(stay_id, reward, pi_e, pi_b, gamma: float = 0.99, n_boot: int 
     return base
 
 
+def has_logged_behaviour(prep, split: str) -> bool:
+    """Whether every row of ``split`` carries a logged behaviour probability in (0, 1]."""
+    bp = prep.of(split).behaviour_prob.astype(float)
+    return bool(len(bp)) and bool(np.isfinite(bp).all() and (bp > 0).all())
+
+
+def fit_behaviour_model(prep):
+    """Multinomial logistic regression of the logged action on the scaled state, on the training split."""
+    from sklearn.linear_model import LogisticRegression
+
+    return LogisticRegression(max_iter=300).fit(prep.train.obs, prep.train.action)
+
+
+def behaviour_model_probs(model, obs: np.ndarray, n_actions: int, *, floor: float = 1e-6) -> np.ndarray:
+    """(N, n_actions) probabilities of a fitted behaviour model, each at least ``floor`` (actions never
+    logged in training included), renormalised to sum to 1."""
+    proba = np.full((len(obs), n_actions), floor)
+    proba[:, model.classes_] = np.maximum(model.predict_proba(obs), floor)
+    return proba / proba.sum(axis=1, keepdims=True)
+
+
 def behaviour_probs(prep, cohort, split: str = "test") -> np.ndarray:
     """Logged behaviour probability of each action in ``split``; estimated if not logged."""
     tr = prep.of(split)
-    bp = tr.behaviour_prob.astype(float)
-    if np.isfinite(bp).all() and (bp > 0).all():
-        return bp
-    from sklearn.linear_model import LogisticRegression
-
-    clf = LogisticRegression(max_iter=300)
-    clf.fit(prep.train.obs, prep.train.action)
-    proba = np.full((len(tr), cohort.n_actions), 1e-6)
-    proba[:, clf.classes_] = np.maximum(clf.predict_proba(tr.obs), 1e-6)
+    if has_logged_behaviour(prep, split):
+        return tr.behaviour_prob.astype(float)
+    proba = behaviour_model_probs(fit_behaviour_model(prep), tr.obs, cohort.n_actions)
     return proba[np.arange(len(tr)), tr.action]
 
 
@@ -168,6 +184,93 @@ def _percentile_ci(est: np.ndarray) -> list[float]:
     return [float(np.percentile(est, a)), float(np.percentile(est, 100.0 - a))]
 
 
+# ---- per-decision WIS, clipped WIS, lower bounds, refusal -------------------------------------
+
+def pdwis(stay_id, reward, pi_e, pi_b, *, gamma: float = 0.99) -> float:
+    """Per-decision WIS: sum_t gamma^t sum_i w_t^i r_t^i with w_t^i = rho_{0:t}^i / sum_j rho_{0:t}^j.
+
+    An ended episode keeps its last rho in the denominator (its later rewards are 0): the
+    weighted doubly robust estimate with a zero model (:func:`doubly_robust`).
+    """
+    zero = np.zeros(len(np.asarray(reward)))
+    return doubly_robust(stay_id, reward, pi_e, pi_b, zero, zero, gamma=gamma, weighted=True)["dr"]
+
+
+def truncation_level(w: np.ndarray) -> float:
+    """Ionides (2008): truncate trajectory weights at sqrt(n) * mean(w)."""
+    w = np.asarray(w, float)
+    return float(np.sqrt(len(w)) * w.mean())
+
+
+def clipped_wis(G: np.ndarray, logw: np.ndarray, *, clip: float | None = None) -> dict:
+    """Self-normalised IS with the trajectory weights truncated, w_i <- min(w_i, c).
+
+    ``clip`` is c relative to the mean weight (c = clip * mean w); None: Ionides' sqrt(n).
+    Returns the estimate, the clip used (relative to the mean weight), the number and weight
+    share of the clipped episodes, and the ESS after clipping. Clipping trades the variance of
+    a few heavy episodes for a bias towards the behaviour policy's return.
+    """
+    G, logw = np.asarray(G, float), np.asarray(logw, float)
+    w = np.exp(logw - logw.max())
+    rel = float(np.sqrt(len(w))) if clip is None else float(clip)
+    c = rel * w.mean()
+    wc = np.minimum(w, c)
+    return {"estimate": float((wc * G).sum() / wc.sum()), "clip": rel, "clip_rule": "sqrt(n)" if clip is None else "fixed",
+            "clipped": int((w > c * (1 + 1e-12)).sum()), "clipped_weight_share": float((w - wc).sum() / w.sum()),
+            "ess": float(wc.sum() ** 2 / (wc**2).sum())}
+
+
+def empirical_bernstein_lower_bound(x: np.ndarray, *, upper: float, delta: float = 0.05) -> float:
+    """One-sided (1 - delta) lower bound on E[X] for i.i.d. X_i in [0, upper] (Maurer & Pontil 2009,
+    Theorem 4): mean - sqrt(2 var ln(2/delta) / n) - 7 upper ln(2/delta) / (3 (n - 1)), var with ddof=1."""
+    x = np.asarray(x, float)
+    n = len(x)
+    if n < 2:
+        return float("-inf")
+    lg = np.log(2.0 / delta)
+    return float(x.mean() - np.sqrt(2.0 * x.var(ddof=1) * lg / n) - 7.0 * upper * lg / (3.0 * (n - 1)))
+
+
+def hcope_lower_bound(G: np.ndarray, logw: np.ndarray, *, g_low: float, g_high: float, clip: float,
+                      delta: float = 0.05) -> float:
+    """High-confidence lower bound on V(pi_e) (Thomas, Theocharous & Ghavamzadeh 2015): the
+    importance-weighted returns X_i = min(rho_i, clip) (G_i - g_low) / (g_high - g_low) lie in [0, clip]
+    and, since clipping only lowers them, E[X] <= (V - g_low) / (g_high - g_low); the empirical
+    Bernstein bound on E[X] is then a bound on V. ``logw`` are the unnormalised log rho_i; it
+    holds whatever the policy, and is loose when few episodes follow it."""
+    rho = np.exp(np.asarray(logw, float))
+    span = float(g_high - g_low)
+    x = np.minimum(rho, clip) * (np.asarray(G, float) - g_low) / span
+    return float(g_low + span * max(0.0, empirical_bernstein_lower_bound(x, upper=clip, delta=delta)))
+
+
+ESS_MIN = 50.0  # episodes; the refusal threshold is min(ESS_MIN, ESS_SHARE * n) (ess_threshold)
+ESS_SHARE = 0.1
+
+
+def ess_threshold(n_episodes: int) -> float:
+    """Below this ESS an IS estimate is refused: 50 episodes, or a tenth of them when there are fewer than 500."""
+    return float(min(ESS_MIN, ESS_SHARE * n_episodes))
+
+
+INSUFFICIENT = "insufficient overlap (ESS {ess:.1f} < {threshold:g})"
+
+
+def refuse(value: float | None, ess: float, *, threshold: float = ESS_MIN) -> float | str | None:
+    """An IS estimate, or the refusal text when its effective sample size is below ``threshold``."""
+    if value is None:
+        return None
+    return INSUFFICIENT.format(ess=ess, threshold=threshold) if ess < threshold else float(value)
+
+
+def per_step_ess(stay_id, log_ratio) -> np.ndarray:
+    """ESS of the cumulative weights rho_{0:t} over episodes, at each step t (ended episodes keep theirs)."""
+    (L,) = _padded(stay_id, log_ratio)
+    L = np.cumsum(L, axis=1)
+    w = np.exp(L - L.max(axis=0, keepdims=True))
+    return w.sum(axis=0) ** 2 / (w**2).sum(axis=0)
+
+
 # ---- all estimators for a set of policies ----------------------------------------------------
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -185,65 +288,176 @@ def soft_probs(actions: np.ndarray, n_actions: int, eps: float = EPS) -> np.ndar
     return p
 
 
-def ope_estimates(prep, cohort, policies: Mapping[str, Policy], *, split: str = "test", gamma: float = 0.99,
-                  n_boot: int = 1000, seed: int = 0, fqe_steps: int = 5000) -> dict[str, dict]:
-    """WIS, FQE and WDR estimates of each policy's expected discounted return from the start of a
-    ``split`` episode, with bootstrap 95% intervals over episodes (the same resamples for all three).
+@dataclass(frozen=True)
+class Mixture:
+    """pi = behaviour_weight * (the logged behaviour policy) + (1 - behaviour_weight) * ``fn``.
 
-    ``policies``: name -> fn(clinical, scaled_obs) -> int actions, a deterministic function of the
-    state. WIS and WDR use it softened eps-greedy (eps = ``EPS``); FQE evaluates it as it is. FQE is
-    fitted on the training split's transitions (never on the episodes it evaluates), with the
-    step index t / H as an extra input, H the longest episode: the estimand is the return up to
-    the end of the observation window, so Q depends on the time left. Its interval resamples the
-    evaluated episodes' start values with the fitted Q held fixed: it leaves out the fitting error.
+    ``Mixture(None, 1.0)`` is the behaviour policy itself (the clinicians). On a logged row the
+    behaviour part is known through pi_b(a_t | h_t) (importance sampling) and through the logged
+    action, a sample of it (the FQE target on the next state, and V in doubly robust).
+    """
+
+    fn: Policy | None
+    behaviour_weight: float
+
+    def __post_init__(self):
+        if not 0.0 <= self.behaviour_weight <= 1.0 or (self.fn is None and self.behaviour_weight != 1.0):
+            raise ValueError(ERR_MIXTURE.format(value=self.behaviour_weight))
+
+
+ERR_MIXTURE = "Mixture: behaviour_weight must be in [0, 1] (and 1 when fn is None), got {value!r}"
+ESTIMATORS = ("wis", "wis_clipped", "pdwis", "fqe", "dr")
+IS_ESTIMATORS = ("wis", "wis_clipped", "pdwis", "dr")
+DEFAULT_ESTIMATOR = "fqe"
+DEFAULT_FQE_BOOT = 100
+HCOPE_CLIP = 10.0
+
+
+def _as_mixture(p) -> Mixture:
+    return p if isinstance(p, Mixture) else Mixture(p, 0.0)
+
+
+def _next_logged_action(stay: np.ndarray, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(next row's logged action, 1 where the row is the last of its episode); rows sorted."""
+    end = np.r_[stay[1:] != stay[:-1], True]
+    return np.r_[action[1:], 0], end
+
+
+def _onehot(a: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros((len(a), n))
+    out[np.arange(len(a)), a] = 1.0
+    return out
+
+
+def ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, split: str = "test",
+                  gamma: float = 0.99, n_boot: int = 1000, fqe_boot: int = DEFAULT_FQE_BOOT, seed: int = 0,
+                  ess_min: float | None = None, ridge: float | None = None) -> dict[str, dict]:
+    """Every estimator of each policy's expected discounted return from the start of a ``split``
+    episode, with 95% intervals that resample patients, and the overlap diagnostics.
+
+    ``policies``: name -> fn(clinical, scaled_obs) -> int actions (a deterministic function of the
+    state) or a :class:`Mixture` with the behaviour policy. IS estimators (WIS, clipped WIS,
+    per-decision WIS, WDR) soften a deterministic part eps-greedy (eps = ``EPS``) and resample the
+    ``split``'s patients ``n_boot`` times. FQE (cds.evaluate.fqe_linear) is fitted on the training
+    split and refitted on ``fqe_boot`` resamples of its patients, each paired with a resample of the
+    ``split``'s patients; WDR uses the same refitted Q. The raw numbers are under ``raw``; the
+    top-level value of an IS estimator whose ESS is below ``ess_min`` (default
+    :func:`ess_threshold` of the number of episodes) is the refusal text.
     """
     import time
 
-    from .fqe import fit_fqe, q_matrix
+    from . import fqe_linear as fl
 
     A = cohort.n_actions
+    rng = np.random.default_rng(seed)
+    # ---- the evaluated split, rows sorted by (stay, step)
     tr = prep.of(split)
     order = _sorted(tr)
     pi_b = behaviour_probs(prep, cohort, split)[order]
     obs, act, rew, stay, step = (np.asarray(getattr(tr, k))[order] for k in ("obs", "action", "reward", "stay_id", "step"))
-    fit = prep.train
-    fo = _sorted(fit)
-    horizon = float(max(fit.step.max(), step.max()) + 1)
-    fstay = fit.stay_id[fo]
-    f_end = np.r_[fstay[1:] != fstay[:-1], True].astype(np.float32)
-    x_fit = np.c_[fit.obs[fo], fit.step[fo] / horizon].astype(np.float32)
-    x_eval = np.c_[obs, step / horizon].astype(np.float32)
+    rew = rew.astype(float)
     ep, _, starts = _episode_index(stay)
     n = len(starts)
-    idx = np.random.default_rng(seed).integers(0, n, (n_boot, n)) if n_boot else None
-    clinical = prep.featurizer.unscale(obs)
+    ess_min = ess_threshold(n) if ess_min is None else float(ess_min)
+    idx = rng.integers(0, n, (n_boot, n)) if n_boot else None
+    # ---- the FQE fit data: the training split, its next states and the time features
+    fit = prep.train
+    fo = _sorted(fit)
+    f_stay, f_act = fit.stay_id[fo], fit.action[fo]
+    f_next_act, f_end = _next_logged_action(f_stay, f_act)
+    horizon = float(max(fit.step.max(), step.max()) + 1)
+    data = fl.FqeData(fl.state_features(fit.obs[fo], fit.step[fo], horizon), f_act, fit.reward[fo].astype(float),
+                      (~f_end).astype(float), fl.state_features(fit.next_obs[fo], fit.step[fo] + 1, horizon), A)
+    ridge = fl.DEFAULT_SHRINK * len(f_act) / A if ridge is None else float(ridge)
+    fw, _ = fl.patient_weights(f_stay, fqe_boot, rng)
+    t0 = time.perf_counter()
+    fstats = fl.policy_free_stats(data, fw)
+    stats_s = time.perf_counter() - t0
+    boot_ep = rng.integers(0, n, (fqe_boot, n))  # the split's patients paired with each refit
+    x_eval = fl.state_features(obs, step, horizon)
     unscale = prep.featurizer.unscale
+    clinical, f_next_clin = unscale(obs), unscale(fit.next_obs[fo])
+    G_logged = np.bincount(ep, weights=rew * gamma ** (np.arange(len(rew)) - starts[ep]))
+    g_low, g_high = float(G_logged.min()), float(G_logged.max())
     results: dict[str, dict] = {}
-    for name, fn in policies.items():
-        actions = np.asarray(fn(clinical, obs), dtype=np.int64)
-        probs = soft_probs(actions, A)
-        pi_e = probs[np.arange(len(act)), act]
-        out = wis_bootstrap(stay, rew, pi_e, pi_b, gamma, n_boot=n_boot, seed=seed) if n_boot else wis(stay, rew, pi_e, pi_b, gamma)
-        G, logw = _per_episode(stay, rew, np.log(pi_e) - np.log(pi_b), gamma)
-        matched = np.bincount(ep, weights=(actions != act).astype(float)) == 0
-        res = {"wis": out["wis"], "wis_ci": out.get("ci"), **weight_diagnostics(logw, matched),
-               "step_match_share": float(np.mean(actions == act)), "behaviour_return": float(G.mean())}
-
-        def pol(x, fn=fn):
-            z = x[:, :-1]
-            return fn(unscale(z), z)
-
+    for name, pol in policies.items():
         t0 = time.perf_counter()
-        fqe = fit_fqe(x_fit, fit.action[fo], fit.reward[fo], f_end, pol, n_actions=A, gamma=gamma,
-                      steps=fqe_steps, seed=seed)
-        Q = q_matrix(fqe, x_eval, A)
-        res["fqe_fit_s"] = time.perf_counter() - t0
-        v0 = Q[starts, actions[starts]]
-        res["fqe"] = float(v0.mean())
-        res["fqe_ci"] = _percentile_ci(v0[idx].mean(axis=1)) if n_boot else None
-        dr = doubly_robust(stay, rew, pi_e, pi_b, Q[np.arange(len(act)), act], (probs * Q).sum(axis=1),
-                           gamma=gamma, weighted=True, n_boot=n_boot, seed=seed)
-        res["dr"], res["dr_ci"] = dr["dr"], dr.get("ci")
-        res.update(n_episodes=n, eps=EPS, gamma=gamma, fqe_steps=fqe_steps, n_boot=n_boot)
+        mix = _as_mixture(pol)
+        beta = mix.behaviour_weight
+        logged = _onehot(act, A)
+        if mix.fn is None:
+            actions = act.copy()
+            soft = det = logged
+        else:
+            actions = np.asarray(mix.fn(clinical, obs), dtype=np.int64)
+            soft, det = soft_probs(actions, A), _onehot(actions, A)
+        # pi_e at the logged action (IS), and the distributions that V(s) averages Q over
+        pi_e = beta * pi_b + (1 - beta) * soft[np.arange(len(act)), act]
+        v_probs = beta * logged + (1 - beta) * soft  # DR's V(s_t) = sum_a v_probs Q(s_t, a)
+        start_probs = beta * logged + (1 - beta) * det  # FQE's V(s_0), the policy as it is
+        logr = np.log(pi_e) - np.log(pi_b)
+        G, logw = _per_episode(stay, rew, logr, gamma)
+        matched = np.bincount(ep, weights=(actions != act).astype(float)) == 0
+        raw: dict = {}
+        res = {**weight_diagnostics(logw, matched), "step_match_share": float(np.mean(actions == act)),
+               "behaviour_return": float(G.mean()), "per_step_ess": [float(x) for x in per_step_ess(stay, logr)]}
+        # ---- IS family, resampling the split's patients
+        raw["wis"] = _wis(G, logw)[0]
+        clip = clipped_wis(G, logw)
+        raw["wis_clipped"] = clip["estimate"]
+        res["clip"] = {k: v for k, v in clip.items() if k != "estimate"}
+        raw["pdwis"] = pdwis(stay, rew, pi_e, pi_b, gamma=gamma)
+        R, Lr = _padded(stay, rew, logr)
+        L = np.cumsum(Lr, axis=1)
+        zero = np.zeros_like(R)
+        boots: dict[str, np.ndarray] = {}
+        if n_boot:
+            lw = logw[idx]
+            w = np.exp(lw - lw.max(axis=1, keepdims=True))
+            boots["wis"] = (w * G[idx]).sum(axis=1) / w.sum(axis=1)
+            boots["wis_clipped"] = np.array([clipped_wis(G[b], logw[b])["estimate"] for b in idx])
+            boots["pdwis"] = np.concatenate([_dr_padded(R[b], zero[b], zero[b], L[b], gamma, True)
+                                             for b in np.array_split(idx, max(1, n_boot // 50))])
+        # ---- FQE on precomputed target actions, refitted on patient resamples
+        if mix.fn is None:
+            nxt = _onehot(f_next_act, A)
+        else:
+            nxt = beta * _onehot(f_next_act, A) + (1 - beta) * _onehot(
+                np.asarray(mix.fn(f_next_clin, fit.next_obs[fo]), dtype=np.int64), A)
+        theta = fl.fit(data, nxt, gamma=gamma, weights=fw, stats=fstats, ridge=ridge)
+        Q = fl.q_values(theta, x_eval)  # (1 + fqe_boot, N, A)
+        V0 = (Q[:, starts] * start_probs[starts]).sum(axis=-1)  # (1 + fqe_boot, n)
+        raw["fqe"] = float(V0[0].mean())
+        q_log = Q[:, np.arange(len(act)), act]
+        v = (Q * v_probs).sum(axis=-1)
+        _, Qp, Vp = _padded(stay, rew, q_log[0], v[0])
+        raw["dr"] = float(_dr_padded(R, Qp, Vp, L, gamma, True))
+        if fqe_boot:
+            boots["fqe"] = np.array([V0[b + 1, boot_ep[b]].mean() for b in range(fqe_boot)])
+            dr_b = np.empty(fqe_boot)
+            for b in range(fqe_boot):
+                _, Qb, Vb = _padded(stay, rew, q_log[b + 1], v[b + 1])
+                e = boot_ep[b]
+                dr_b[b] = _dr_padded(R[e], Qb[e], Vb[e], L[e], gamma, True)
+            boots["dr"] = dr_b
+        ess = res["ess"]
+        for k in ESTIMATORS:
+            ci = _percentile_ci(boots[k]) if k in boots else None
+            res[k + "_ci_raw"] = ci
+            refused = k in IS_ESTIMATORS and ess < ess_min
+            res[k] = refuse(raw[k], ess, threshold=ess_min) if k in IS_ESTIMATORS else raw[k]
+            res[k + "_ci"] = None if refused else ci
+        res["raw"] = raw
+        d = DEFAULT_ESTIMATOR
+        res["default"] = {"estimator": d, "value": res[d], "ci": res[d + "_ci"],
+                          "lower_bound": (float(np.percentile(boots[d], 5.0)) if d in boots and not
+                                          (d in IS_ESTIMATORS and ess < ess_min) else None)}
+        res["hcope_lower_bound"] = hcope_lower_bound(G, logw, g_low=g_low, g_high=g_high,
+                                                     clip=HCOPE_CLIP)
+        res["return_range"] = [g_low, g_high]
+        res.update(n_episodes=n, eps=EPS, gamma=gamma, n_boot=n_boot, fqe_boot=fqe_boot, ess_min=ess_min,
+                   fqe_ridge=ridge, behaviour_weight=beta, seconds=time.perf_counter() - t0)
         results[name] = res
+    for r in results.values():
+        r["fqe_stats_s"] = stats_s
     return results

@@ -91,7 +91,7 @@ def ope_figure(ev: dict) -> str | None:
     for k, (m, lab) in marks.items():
         xs, ys, cis = [], [], []
         for n, e in rows:
-            if e.get(k) is None:
+            if not isinstance(e.get(k), (int, float)):
                 continue
             xs.append(e["true"])
             ys.append(e[k])
@@ -100,7 +100,7 @@ def ope_figure(ev: dict) -> str | None:
             ax.errorbar(xs, ys, yerr=_err(ys, cis), fmt=m, ms=4, capsize=1.5, lw=0.8, label=lab)
             allv += xs + ys
     for n, e in rows:
-        ax.annotate(n, (e["true"], e.get("dr") if e.get("dr") is not None else e["true"]), fontsize=5.5,
+        ax.annotate(n, (e["true"], e["fqe"] if isinstance(e.get("fqe"), (int, float)) else e["true"]), fontsize=5.5,
                     xytext=(3, 3), textcoords="offset points")
     if allv:
         lo, hi = min(allv), max(allv)
@@ -182,17 +182,59 @@ def anova_rows(ev: dict) -> list[dict]:
     return out
 
 
+def _est(x: Any) -> str:
+    """An estimate, or the refusal text of an IS estimate without enough overlap."""
+    return x if isinstance(x, str) else _num(x)
+
+
+OPE_COLUMNS = ("wis", "wis_clipped", "pdwis", "fqe", "dr")
+
+
 def ope_rows(ev: dict) -> list[dict]:
     out = []
     for n, e in (ev.get("ope") or {}).items():
         if not isinstance(e, dict):
             continue
+        d = e.get("default") or {}
         out.append({"policy": n, "true": _num(e.get("true")),
-                    **{k: _num(e.get(k)) for k in ("wis", "fqe", "dr")},
-                    **{f"{k}_ci": _ci(e.get(f"{k}_ci")) for k in ("wis", "fqe", "dr")},
-                    **{f"{k}_err": _num((e.get("error") or {}).get(k)) for k in ("wis", "fqe", "dr")},
-                    "ess": _num(e.get("ess"), 1)})
+                    **{k: _est(e.get(k)) for k in OPE_COLUMNS},
+                    **{f"{k}_ci": _ci(e.get(f"{k}_ci")) for k in OPE_COLUMNS},
+                    **{f"{k}_err": _num((e.get("error") or {}).get(k)) for k in OPE_COLUMNS},
+                    "default": (d.get("estimator") or "").upper(), "default_value": _est(d.get("value")),
+                    "default_ci": _ci(d.get("ci")), "lower_bound": _num(d.get("lower_bound")),
+                    "ess": _num(e.get("ess"), 1), "max_w": _num(e.get("max_weight_share"), 2),
+                    "step_match": _num(e.get("step_match_share"), 2), "match": _num(e.get("match_share"), 3)})
     return out
+
+
+def support_figure(ope: dict, *, threshold: float) -> str | None:
+    """Overlap of each policy with the logged data: the ESS of the cumulative importance weights at
+    every step (left, log scale, with the refusal threshold) and the share of logged steps where the
+    policy takes the logged action (right)."""
+    rows = [(n, e) for n, e in (ope or {}).items() if isinstance(e, dict) and e.get("per_step_ess")]
+    if not rows:
+        return None
+    fig = new_figure(7.0, 2.8)
+    ax1, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1]})
+    for i, (n, e) in enumerate(rows):
+        ess = e["per_step_ess"]
+        ax1.plot(range(len(ess)), ess, color=_color(n, i), lw=1.6 if n == "hybrid" else 0.9, label=n)
+    ax1.axhline(threshold, color="#b00", lw=0.8, ls="--", label=f"ESS {threshold:g}: refusal")
+    ax1.set_yscale("log")
+    ax1.set_xlabel("step t (4-hour block)", fontsize=7)
+    ax1.set_ylabel("ESS of the weights up to t (episodes)", fontsize=7)
+    ax1.tick_params(labelsize=6)
+    ax1.legend(fontsize=5, frameon=False, ncol=2)
+    names = [n for n, _ in rows]
+    ax2.barh(range(len(rows)), [e.get("step_match_share") or 0.0 for _, e in rows],
+             color=[_color(n, i) for i, n in enumerate(names)])
+    ax2.set_yticks(range(len(rows)))
+    ax2.set_yticklabels(names, fontsize=6)
+    ax2.invert_yaxis()
+    ax2.set_xlim(0, 1)
+    ax2.set_xlabel("share of logged steps where the policy takes the logged action", fontsize=6)
+    ax2.tick_params(labelsize=6)
+    return figure_data_uri(fig, fmt="png", dpi=150)
 
 
 def noise_rows(ev: dict) -> tuple[list[str], list[dict]]:
@@ -210,7 +252,12 @@ def noise_rows(ev: dict) -> tuple[list[str], list[dict]]:
 
 def evaluation_context(ev: dict) -> dict:
     scope = ev["scope"]
-    figures = {"tcr": tcr_figure(ev), "noise": noise_figure(ev), "ope": ope_figure(ev)}
+    from .ope import ESS_MIN
+
+    ope = ev.get("ope") or {}
+    threshold = next((e.get("ess_min") for e in ope.values() if isinstance(e, dict) and e.get("ess_min")), ESS_MIN)
+    figures = {"tcr": tcr_figure(ev), "noise": noise_figure(ev), "ope": ope_figure(ev),
+               "support": support_figure(ope, threshold=threshold)}
     levels, nrows = noise_rows(ev)
     pol = ev["policies"]
     headline = []
@@ -233,7 +280,7 @@ def evaluation_context(ev: dict) -> dict:
         "reference": (ev.get("comparison") or {}).get("reference"),
         "comparison_reason": (ev.get("comparison") or {}).get("reason"),
         "noise_levels": levels, "noise_rows": nrows, "noise_note": ev["noise"].get("note", ""),
-        "ope": ope_rows(ev), "ope_given": bool(ev.get("ope")),
+        "ope": ope_rows(ev), "ope_given": bool(ev.get("ope")), "ess_min": threshold,
         "sensitivity": sensitivity_figures(ev), "sweep": ev.get("sensitivity"),
         "figures": figures,
         "latency_notes": sorted({p["latency_ms"]["measures"] for p in pol.values() if p.get("latency_ms")}),
@@ -244,3 +291,31 @@ def evaluation_context(ev: dict) -> dict:
 def write_evaluation_pdf(evaluation: dict, out_path: str | os.PathLike, *, timeout_s: float = 120) -> Path:
     """Render the evaluation PDF atomically at ``out_path``."""
     return render_pdf(TEMPLATE, evaluation_context(evaluation), out_path, timeout_s=timeout_s)
+
+
+OFFPOLICY_TEMPLATE = "evaluation_offpolicy.html"
+
+
+def offpolicy_context(ev: dict) -> dict:
+    scope = ev["scope"]
+    threshold = next((e.get("ess_min") for e in ev["ope"].values() if isinstance(e, dict)), None)
+    sel = ev["selection"]
+    behaviour = ev["behaviour"]
+    return {
+        "title": f"Off-policy evaluation — run {scope['run_id']}",
+        "report_id": f"cds evaluation · run {scope['run_id']} · cohort {scope['cohort']['name']}",
+        "scope": scope, "ope": ope_rows(ev), "ess_min": threshold,
+        "figures": {"support": support_figure(ev["ope"], threshold=threshold)},
+        "kinds": [{"name": n, "kind": e.get("kind", "")} for n, e in ev["ope"].items()],
+        "selection": sel,
+        "selection_rows": [{"label": k, "score": _num(v), "ess": _num(sel["ess"][k], 1),
+                            "chosen": "yes" if k == sel["chosen"] else ""} for k, v in sel["scores"].items()],
+        "behaviour_source": ("logged in the cohort" if behaviour["source"] == "logged"
+                             else "estimated by a behaviour model (calibration in section 4)"),
+        "calibration": behaviour.get("calibration"), "timings": ev.get("timings", {}),
+    }
+
+
+def write_offpolicy_pdf(evaluation: dict, out_path: str | os.PathLike, *, timeout_s: float = 120) -> Path:
+    """Render the off-policy evaluation PDF (a cohort without a simulator) atomically at ``out_path``."""
+    return render_pdf(OFFPOLICY_TEMPLATE, offpolicy_context(evaluation), out_path, timeout_s=timeout_s)

@@ -12,7 +12,7 @@ from cds.evaluate.evaluate import ERR_BASELINE, ERR_NOISE, POLICY_NAMES
 
 POLICIES = ["hybrid", "ddqn", "clinician", "oracle", "d3rlpy_cql"]
 EVAL = ["--episodes", "120", "--baselines", "ddqn,clinician,oracle,d3rlpy_cql", "--noise", "0,0.2",
-        "--latency-states", "5", "--n-boot", "20", "--fqe-steps", "30"]
+        "--latency-states", "5", "--n-boot", "20", "--fqe-boot", "5"]
 
 
 @pytest.fixture(scope="module")
@@ -63,11 +63,18 @@ def test_json_shape_and_rates(evaluated):
     assert noise["levels"] == [0.0, 0.2] and set(noise["policies"]) == set(POLICIES) - {"oracle"}
     assert noise["policies"]["hybrid"][0]["tcr"] == out["policies"]["hybrid"]["tcr"]
     # OPE of the deterministic policies, with the simulator's truth beside each estimate
-    assert set(out["ope"]) == {"hybrid", "ddqn", "d3rlpy_cql"}
+    assert set(out["ope"]) == {"hybrid", "ddqn", "d3rlpy_cql", "clinician"}
     for e in out["ope"].values():
         assert e["true"] is not None
-        for k in ("wis", "fqe", "dr"):
-            assert e["error"][k] == pytest.approx(e[k] - e["true"])
+        for k in ("wis", "wis_clipped", "pdwis", "fqe", "dr"):
+            assert e["error_raw"][k] == pytest.approx(e["raw"][k] - e["true"])
+            if isinstance(e[k], str):  # refused: no number, no interval, no error
+                assert e[k].startswith("insufficient overlap (ESS ") and e[k + "_ci"] is None and e["error"][k] is None
+            else:
+                assert e["error"][k] == pytest.approx(e[k] - e["true"])
+    # the clinicians are the behaviour policy: all weights 1, WIS is their mean logged return
+    clin = out["ope"]["clinician"]
+    assert clin["ess"] == pytest.approx(clin["n_episodes"]) and clin["wis"] == pytest.approx(clin["behaviour_return"])
     assert out["ope"]["hybrid"]["true"] == pytest.approx(out["policies"]["hybrid"]["value"])
     assert [r["value"] for r in out["sensitivity"]["parameters"]["network.n_heads"]] == [4, 8]
 

@@ -127,15 +127,16 @@ def test_fit_fqe_rejects_an_unended_episode():
 
 @pytest.mark.slow
 def test_ope_estimates_on_a_small_cohort():
-    from cds.evaluate.ope import EPS, ope_estimates
+    from cds.evaluate.ope import EPS, ESTIMATORS, INSUFFICIENT, Mixture, ope_estimates
     from cds.prepare import prepare
     from cds.train import ensure_cohort
 
     cohort = ensure_cohort("synth_200")
     prep = prepare(cohort, seed=0)
     W = np.random.default_rng(0).normal(size=(prep.featurizer.n_features, cohort.n_actions))
-    policies = {"constant": lambda c, z: np.full(len(z), 7), "linear": lambda c, z: np.argmax(z @ W, axis=1)}
-    est = ope_estimates(prep, cohort, policies, n_boot=100, seed=3, fqe_steps=150)
+    policies = {"constant": lambda c, z: np.full(len(z), 7), "linear": lambda c, z: np.argmax(z @ W, axis=1),
+                "clinicians": Mixture(None, 1.0)}
+    est = ope_estimates(prep, cohort, policies, n_boot=100, fqe_boot=10, seed=3, ess_min=5.0)
     tr = prep.test
     n = len(np.unique(tr.stay_id))
     G = []
@@ -145,15 +146,27 @@ def test_ope_estimates_on_a_small_cohort():
     G = np.array(G)
     for name, e in est.items():
         assert e["n_episodes"] == n and e["eps"] == EPS
-        for k in ("wis", "fqe", "dr"):
-            assert e[k + "_ci"][0] <= e[k] <= e[k + "_ci"][1], (name, k)
+        for k in ESTIMATORS:
+            lo, hi = e[k + "_ci_raw"]
+            assert lo <= hi and np.isfinite(e["raw"][k]), (name, k)
         assert 1.0 <= e["ess"] <= n and 0 < e["max_weight_share"] <= 1
         assert e["behaviour_return"] == pytest.approx(G.mean())
+        for k in ("wis", "pdwis", "wis_clipped", "dr"):  # a refused IS estimate is the text, with no interval
+            if e["ess"] < 5.0:
+                assert e[k] == INSUFFICIENT.format(ess=e["ess"], threshold=5.0) and e[k + "_ci"] is None
+            else:
+                assert e[k] == e["raw"][k]
+    # the behaviour policy itself: weights 1, every IS estimate is the mean logged return
+    clin = est["clinicians"]
+    assert clin["ess"] == pytest.approx(n)
+    for k in ("wis", "pdwis", "wis_clipped", "dr"):
+        assert clin[k] == pytest.approx(G.mean())
     const = est["constant"]
     # the share of episodes the constant policy matches at every step, counted directly
     match = [np.all(tr.action[tr.stay_id == s] == 7) for s in np.unique(tr.stay_id)]
     assert const["match_share"] == pytest.approx(np.mean(match))
     assert const["step_match_share"] == pytest.approx(np.mean(tr.action == 7))
-    again = ope_estimates(prep, cohort, {"constant": policies["constant"]}, n_boot=100, seed=3, fqe_steps=150)
-    assert {k: again["constant"][k] for k in ("wis", "wis_ci", "dr_ci", "fqe", "dr")} == \
-        {k: const[k] for k in ("wis", "wis_ci", "dr_ci", "fqe", "dr")}
+    again = ope_estimates(prep, cohort, {"constant": policies["constant"]}, n_boot=100, fqe_boot=10, seed=3,
+                          ess_min=5.0)
+    assert again["constant"]["raw"] == const["raw"]
+    assert again["constant"]["fqe_ci"] == const["fqe_ci"]

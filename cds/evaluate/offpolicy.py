@@ -1,0 +1,245 @@
+"""`cds evaluate` on a cohort without a simulator: the Table-2 comparison by off-policy evaluation.
+
+An imported cohort (``--format aiclinician`` or ``transitions``) has no simulator, so the
+off-policy estimate is the only evidence about a learned policy. :func:`evaluate_offpolicy`
+compares, on the test split,
+
+- ``clinician``: the logged policy (its own value, from the logged returns);
+- ``bc``: behaviour cloning, the greedy action of the behaviour model;
+- ``ddqn``: our DDQN on the training transitions, with the run's step budget, no constraint;
+- ``ddqn_constrained``: the same with the BCQ-style behaviour constraint, its threshold chosen
+  by OPE on the validation split (:func:`select_on_validation`), never on the test split;
+- ``hybrid``: the run's model.
+
+Every row carries the estimators of cds.evaluate.ope with intervals that resample patients and
+its overlap diagnostics (ESS, max weight share, per-step match); an importance-sampling estimate
+below the ESS threshold is reported as "insufficient overlap". Behaviour probabilities are the
+logged column when the cohort has one; otherwise a multinomial logistic regression fitted on the
+training split, whose calibration on the validation split is reported
+(:func:`behaviour_calibration`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..io import write_json
+from . import ope
+
+POLICIES = ("clinician", "bc", "ddqn", "ddqn_constrained", "hybrid")
+THRESHOLDS = (0.1, 0.3, 0.5)  # the BCQ thresholds tried for ddqn_constrained
+SELECTION_SPLIT = "val"
+ERR_THRESHOLDS = "select_on_validation: thresholds must be numbers in (0, 1], got {value!r}"
+
+
+def behaviour_calibration(model, prep, n_actions: int, *, split: str = SELECTION_SPLIT, bins: int = 10) -> dict:
+    """How well the fitted behaviour model's probabilities match the logged actions of ``split``:
+    log loss and multi-class Brier score (sklearn), accuracy, and the class-wise expected
+    calibration error: over all (row, action) pairs, predicted probability binned into ``bins``
+    equal-width bins, sum_b (n_b / N) |mean predicted_b - observed frequency_b|, with its
+    reliability table."""
+    from sklearn.metrics import log_loss
+
+    tr = prep.of(split)
+    p = ope.behaviour_model_probs(model, tr.obs, n_actions)
+    onehot = np.zeros_like(p)
+    onehot[np.arange(len(tr)), tr.action] = 1.0
+    flat_p, flat_y = p.ravel(), onehot.ravel()
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(flat_p, edges[1:-1]), 0, bins - 1)
+    table, ece = [], 0.0
+    for b in range(bins):
+        m = which == b
+        if not m.any():
+            continue
+        pred, obs = float(flat_p[m].mean()), float(flat_y[m].mean())
+        ece += m.mean() * abs(pred - obs)
+        table.append({"bin": [float(edges[b]), float(edges[b + 1])], "n": int(m.sum()), "predicted": pred,
+                      "observed": obs})
+    return {"split": split, "rows": int(len(tr)),
+            "log_loss": float(log_loss(tr.action, p, labels=np.arange(n_actions))),
+            "brier": float(((p - onehot) ** 2).sum(axis=1).mean()),
+            "accuracy": float((p.argmax(axis=1) == tr.action).mean()),
+            "ece": float(ece), "reliability": table,
+            "model": "multinomial logistic regression on the scaled features, fitted on the training split"}
+
+
+def _train_ddqn(prep, folder: Path, *, preset_name: str, lcfg, n_actions: int, threshold: float | None):
+    """Our DDQN (optionally with the BCQ constraint at ``threshold``) on the training transitions,
+    with the run's step budget, epoch length and seed; cached as safetensors under ``folder``."""
+    from ..rl.config import preset
+    from ..rl.learner import load_model, save_model, train_offline
+    from .evaluate import CACHE_VERSION, _cache_ok, _data_sha
+
+    changes = {"max_steps": lcfg.max_steps, "steps_per_epoch": lcfg.steps_per_epoch, "seed": lcfg.seed}
+    if threshold is not None:
+        changes["bcq_threshold"] = threshold
+    cfg = preset(preset_name, "ddqn", **changes)
+    expected = {"version": CACHE_VERSION, "name": folder.name, "config": cfg.to_dict(),
+                "data_sha256": _data_sha(prep.train)}
+    if _cache_ok(folder, expected):
+        meta = json.loads((folder / "baseline.json").read_text())
+        return load_model(folder / "model.safetensors").learner, {"train_s": meta.get("train_s"), "cached": True}
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    try:
+        learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions)
+    finally:
+        torch.set_num_threads(threads)
+    train_s = time.perf_counter() - t
+    folder.mkdir(parents=True, exist_ok=True)
+    save_model(folder, learner, {"baseline": folder.name})
+    write_json(folder / "baseline.json", {**expected, "kind": "cds", "train_s": round(train_s, 3),
+                                          "steps": int(history[-1]["step"]) if history else 0,
+                                          "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    return load_model(folder / "model.safetensors").learner, {"train_s": round(train_s, 3), "cached": False}
+
+
+def select_on_validation(candidates: dict, prep, cohort, *, gamma: float, seed: int, fqe_boot: int = 0,
+                         estimator: str = ope.DEFAULT_ESTIMATOR) -> dict:
+    """The candidate with the highest ``estimator`` estimate on the validation split.
+
+    ``candidates``: label -> fn(clinical, scaled) -> actions. Only ``prep.train`` (the FQE fit)
+    and ``prep.val`` (the estimate) are read: the test split is left for the final figures.
+    Returns the chosen label and every candidate's validation estimate.
+    """
+    est = ope.ope_estimates(prep, cohort, candidates, split=SELECTION_SPLIT, gamma=gamma, n_boot=0,
+                            fqe_boot=fqe_boot, seed=seed)
+    scores = {k: float(e["raw"][estimator]) for k, e in est.items()}
+    best = max(scores, key=lambda k: scores[k])
+    return {"chosen": best, "estimator": estimator, "split": SELECTION_SPLIT, "scores": scores,
+            "ess": {k: e["ess"] for k, e in est.items()}}
+
+
+def _check_thresholds(values: Sequence[float]) -> tuple[float, ...]:
+    out = []
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
+            raise ValueError(ERR_THRESHOLDS.format(value=v))
+        out.append(float(v))
+    return tuple(out)
+
+
+def offpolicy_policies(run_dir: Path, manifest: dict, cohort, prep, *, gamma: float, seed: int,
+                       thresholds: Sequence[float] = THRESHOLDS, log=print) -> tuple[dict, dict, dict]:
+    """(name -> policy for ope_estimates, name -> description, the validation selection)."""
+    from ..policy import ModelPolicy
+    from ..rl.config import LearnerConfig
+
+    try:
+        from ..runs import load_policy
+    except ImportError:  # before load_policy moved to cds.runs
+        from ..train import load_policy
+
+    thresholds = _check_thresholds(thresholds)
+    A = cohort.n_actions
+    lcfg = LearnerConfig.from_dict(manifest["config"]["learner"])
+    preset_name = manifest["config"]["train"].get("preset", "default")
+    hybrid, _ = load_policy(run_dir)
+    bm = ope.fit_behaviour_model(prep)
+    base = run_dir / "baselines"
+    info: dict[str, dict] = {
+        "clinician": {"kind": "the logged policy (the behaviour policy of the cohort)"},
+        "bc": {"kind": "behaviour cloning: the greedy action of the behaviour model"},
+    }
+    log(f"training baseline ddqn: {lcfg.max_steps} gradient steps on {len(prep.train)} transitions")
+    ddqn, tinfo = _train_ddqn(prep, base / "ddqn", preset_name=preset_name, lcfg=lcfg, n_actions=A, threshold=None)
+    info["ddqn"] = {"kind": "cds DDQN, same data and step budget, no constraint", **tinfo}
+    constrained = {}
+    for t in thresholds:
+        log(f"training baseline ddqn with the behaviour constraint at threshold {t:g}")
+        learner, tinfo = _train_ddqn(prep, base / f"ddqn_bcq_{t:g}", preset_name=preset_name, lcfg=lcfg,
+                                     n_actions=A, threshold=t)
+        pol = ModelPolicy(learner, prep.featurizer, shield=False)
+        constrained[f"{t:g}"] = (pol, tinfo)
+    cands = {k: (lambda c, z, p=p: p.decide(c, z).actions) for k, (p, _) in constrained.items()}
+    selection = select_on_validation(cands, prep, cohort, gamma=gamma, seed=seed)
+    chosen_pol, chosen_info = constrained[selection["chosen"]]
+    info["ddqn_constrained"] = {"kind": f"cds DDQN with the BCQ constraint, threshold {selection['chosen']} "
+                                        f"chosen by {selection['estimator'].upper()} on the validation split",
+                                "threshold": float(selection["chosen"]), **chosen_info}
+    info["hybrid"] = {"kind": "the run's model", "algo": lcfg.algo, "shield": bool(hybrid.shield)}
+    ddqn_pol = ModelPolicy(ddqn, prep.featurizer, shield=False)
+    policies = {
+        "clinician": ope.Mixture(None, 1.0),
+        "bc": lambda c, z: ope.behaviour_model_probs(bm, z, A).argmax(axis=1),
+        "ddqn": lambda c, z: ddqn_pol.decide(c, z).actions,
+        "ddqn_constrained": lambda c, z: chosen_pol.decide(c, z).actions,
+        "hybrid": lambda c, z: hybrid.decide(c, z).actions,
+    }
+    return policies, info, selection
+
+
+def evaluate_offpolicy(run_dir: Path, manifest: dict, cohort, prep, *, gamma: float, n_boot: int, fqe_boot: int,
+                       seed: int, thresholds: Sequence[float] = THRESHOLDS, log=print) -> dict:
+    """The evaluation dict of a run on a cohort without a simulator (see the module docstring)."""
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    policies, info, selection = offpolicy_policies(run_dir, manifest, cohort, prep, gamma=gamma, seed=seed,
+                                                   thresholds=thresholds, log=log)
+    timings["baselines_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    log(f"off-policy estimates of {', '.join(policies)} on the test split")
+    est = ope.ope_estimates(prep, cohort, policies, split="test", gamma=gamma, n_boot=n_boot, fqe_boot=fqe_boot,
+                            seed=seed)
+    timings["ope_s"] = time.perf_counter() - t
+    for k, e in est.items():
+        e.update(info[k])
+    logged = ope.has_logged_behaviour(prep, "test")
+    calibration = None
+    if not logged:
+        calibration = behaviour_calibration(ope.fit_behaviour_model(prep), prep, cohort.n_actions)
+    return {"ope": est, "selection": selection, "timings": timings,
+            "behaviour": {"source": "logged" if logged else "estimated", "calibration": calibration}}
+
+
+def write_offpolicy_evaluation(run_dir: Path, manifest: dict, cohort, prep, *, options, gamma: float, json_path,
+                               pdf_path, update_manifest: bool, timings: dict, t_start: float):
+    """`cds evaluate` on a cohort without a simulator: ``evaluation.json`` and the PDF, recorded in
+    the manifest. The options that only concern the simulator (episodes, noise, baselines,
+    latency) are not used; --no-ope has nothing left to evaluate and is ignored."""
+    from .. import __version__
+    from .evaluate import DEFAULT_JSON, DEFAULT_PDF, EvaluationResult, _record_artifacts
+    from .evaluate import log as _log
+
+    out = evaluate_offpolicy(run_dir, manifest, cohort, prep, gamma=gamma, n_boot=options.n_boot,
+                             fqe_boot=options.fqe_boot, seed=options.seed, log=_log)
+    timings = {**timings, **out.pop("timings")}
+    train_opts = manifest["config"]["train"]
+    evaluation = {
+        "scope": {
+            "run_id": manifest.get("run_id", run_dir.name), "run_path": str(run_dir.resolve()),
+            "cohort": {"name": cohort.name, "kind": cohort.kind, "sha256": manifest.get("cohort", {}).get("sha256")},
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "code_version": __version__,
+            "algo": train_opts.get("algo"), "preset": train_opts.get("preset"),
+            "steps": manifest["config"]["learner"].get("max_steps"), "gamma": gamma,
+            "test_patients": int(len(np.unique(prep.test.stay_id))), "test_transitions": int(len(prep.test)),
+            "train_transitions": int(len(prep.train)), "simulator": False,
+            "options": {"n_boot": options.n_boot, "fqe_boot": options.fqe_boot, "seed": options.seed},
+            "note": ("no simulator: the values are off-policy estimates of the expected discounted return from the "
+                     "start of a test episode; the default estimator is named in each row"),
+        },
+        "ope": out["ope"], "selection": out["selection"], "behaviour": out["behaviour"],
+        "definitions": "docs/metrics.md §4",
+    }
+    timings["total_s"] = time.perf_counter() - t_start
+    evaluation["timings"] = {k: round(v, 3) for k, v in timings.items()}
+    json_out = Path(json_path) if json_path is not None else run_dir / DEFAULT_JSON
+    pdf_out = Path(pdf_path) if pdf_path is not None else run_dir / DEFAULT_PDF
+    if options.pdf:
+        from .report import write_offpolicy_pdf
+
+        write_offpolicy_pdf(evaluation, pdf_out)
+    write_json(json_out, evaluation)
+    if update_manifest:
+        _record_artifacts(run_dir, json_out, pdf_out if options.pdf else None, run_dir / "baselines")
+    _log(f"off-policy evaluation of {evaluation['scope']['run_id']} done in {timings['total_s']:.0f} s")
+    return EvaluationResult(evaluation, json_out, pdf_out if options.pdf else None)

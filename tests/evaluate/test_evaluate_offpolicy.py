@@ -1,0 +1,123 @@
+"""`cds evaluate` on an imported AI-Clinician cohort (no simulator): the OPE comparison, its overlap
+diagnostics and behaviour-model calibration in JSON and PDF, and selection that never reads the test split."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from pypdf import PdfReader
+
+from cds.cli import cli
+from cds.evaluate.offpolicy import POLICIES, THRESHOLDS, select_on_validation
+from cds.evaluate.ope import ESTIMATORS, IS_ESTIMATORS
+
+
+def mimic_table(n_stays: int = 150, seed: int = 0) -> pd.DataFrame:
+    """A MIMICtable in the AI Clinician's layout: 3-6 blocs per stay, doses that depend on the vitals,
+    90-day mortality that depends on the first heart rate and the fluids given."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in range(n_stays):
+        n = int(rng.integers(3, 7))
+        hr0, died = rng.normal(95, 15), 0
+        fluids = []
+        for b in range(n):
+            hr = hr0 + rng.normal(0, 5) - 3 * b
+            mbp = rng.normal(72, 8)
+            fluid = max(0.0, rng.normal(40 if mbp < 70 else 10, 15)) * (rng.random() < 0.7)
+            vaso = max(0.0, rng.normal(0.1 if mbp < 65 else 0.0, 0.05)) * (rng.random() < 0.5)
+            fluids.append(fluid)
+            rows.append({"bloc": b + 1, "icustayid": 300000 + i, "charttime": 7_000_000 + 14_400 * (i * 10 + b),
+                         "gender": i % 2, "age": float(rng.uniform(30, 85) * 365.25), "HR": hr,
+                         "SysBP": mbp + 35, "MeanBP": mbp, "DiaBP": mbp - 15, "RR": rng.normal(18, 3),
+                         "SpO2": float(np.clip(rng.normal(96, 2), 80, 100)), "Temp_C": rng.normal(37.4, 0.5),
+                         "GCS": 15.0, "Creatinine": rng.uniform(0.6, 2.5), "input_4hourly": fluid,
+                         "max_dose_vaso": vaso})
+        died = int(rng.random() < 1 / (1 + np.exp(-(hr0 - 100) / 10 + np.mean(fluids) / 40)))
+        for r in rows[-n:]:
+            r["mortality_90d"] = died
+    return pd.DataFrame(rows)
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    home = tmp_path_factory.mktemp("offpolicy")
+    data = home / "MIMICtable.csv"
+    mimic_table().to_csv(data, index=False)
+    runner = CliRunner(env={"CDS_COHORTS": str(home / "cohorts")})
+    r = runner.invoke(cli, ["cohort", "import", str(data), "--name", "aic", "--format", "aiclinician"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(cli, ["train", "--cohort", "aic", "--steps", "200", "--no-reports", "--out", str(home / "runs")])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    run = Path(r.output.strip().splitlines()[-1][len("run: "):])
+    r = runner.invoke(cli, ["evaluate", "--run", str(run), "--n-boot", "50", "--fqe-boot", "5", "--json"])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    return run, json.loads(r.stdout)
+
+
+@pytest.mark.slow
+def test_offpolicy_table_json(evaluated):
+    run, out = evaluated
+    assert out["scope"]["simulator"] is False and "policies" not in out
+    assert list(out["ope"]) == list(POLICIES)
+    for name, e in out["ope"].items():
+        for k in ESTIMATORS:
+            lo, hi = e[k + "_ci_raw"]
+            assert lo <= hi
+            if k in IS_ESTIMATORS and e["ess"] < e["ess_min"]:
+                assert e[k] == f"insufficient overlap (ESS {e['ess']:.1f} < {e['ess_min']:g})" and e[k + "_ci"] is None
+            else:
+                assert e[k] == e["raw"][k] and e[k + "_ci"] == [lo, hi]
+        assert 1.0 <= e["ess"] <= e["n_episodes"] and 0 < e["max_weight_share"] <= 1
+        assert 0 <= e["step_match_share"] <= 1 and len(e["per_step_ess"]) >= 3
+        assert e["default"]["estimator"] == "fqe" and e["kind"]
+    # the logged policy: every weight is 1, so its IS estimates are the mean logged return
+    clin = out["ope"]["clinician"]
+    assert clin["ess"] == pytest.approx(clin["n_episodes"])
+    assert clin["raw"]["wis"] == pytest.approx(clin["behaviour_return"]) == pytest.approx(clin["raw"]["pdwis"])
+    # no logged behaviour probabilities in an AI-Clinician table: a fitted model, its calibration reported
+    beh = out["behaviour"]
+    assert beh["source"] == "estimated"
+    cal = beh["calibration"]
+    assert cal["split"] == "val" and 0 <= cal["ece"] <= 1 and cal["log_loss"] > 0 and 0 <= cal["brier"] <= 2
+    assert sum(b["n"] for b in cal["reliability"]) == cal["rows"] * 25  # 25 AI-Clinician actions
+    sel = out["selection"]
+    assert sel["split"] == "val" and set(sel["scores"]) == {f"{t:g}" for t in THRESHOLDS}
+    assert sel["chosen"] == max(sel["scores"], key=sel["scores"].get)
+    assert out["ope"]["ddqn_constrained"]["threshold"] == float(sel["chosen"])
+
+
+@pytest.mark.slow
+def test_offpolicy_pdf_and_manifest(evaluated):
+    run, out = evaluated
+    m = json.loads((run / "manifest.json").read_text())
+    assert m["artifacts"]["evaluation_json"] == "evaluation.json"
+    pdf = run / m["artifacts"]["evaluation_pdf"]
+    text = " ".join(" ".join((p.extract_text() or "") for p in PdfReader(str(pdf)).pages).split())
+    assert "Off-policy evaluation" in text and "Calibration of the behaviour model" in text
+    assert "ddqn_constrained" in text and "Support of each policy" in text
+
+
+class _Untouchable:
+    def __getattr__(self, name):
+        raise AssertionError(f"selection read the test split ({name})")
+
+
+@pytest.mark.slow
+def test_selection_never_reads_the_test_split():
+    from cds.prepare import prepare
+    from cds.train import ensure_cohort
+
+    cohort = ensure_cohort("synth_200")
+    prep = prepare(cohort, seed=0)
+    cands = {"3": lambda c, z: np.full(len(z), 3), "7": lambda c, z: np.full(len(z), 7),
+             "logged-like": lambda c, z: np.full(len(z), int(np.bincount(prep.train.action).argmax()))}
+    blind = dataclasses.replace(prep, test=_Untouchable())
+    a = select_on_validation(cands, blind, cohort, gamma=0.99, seed=0)
+    # and the choice is the one a fresh call makes with the test split present
+    assert a == select_on_validation(cands, prep, cohort, gamma=0.99, seed=0)
+    assert a["chosen"] == max(a["scores"], key=a["scores"].get) and a["split"] == "val"

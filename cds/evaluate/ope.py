@@ -1,13 +1,19 @@
-"""Off-policy evaluation on logged data: WIS, FQE and weighted doubly robust (WDR).
+"""Off-policy evaluation on logged data: WIS, clipped WIS, per-decision WIS, FQE and weighted
+doubly robust (WDR), with intervals that resample patients, overlap diagnostics and refusal.
 
-The evaluated policy is made stochastic, pi_e(a|s) = (1 - eps) 1[a = greedy] + eps / |A|,
-so that trajectories where the clinician deviated keep a small, finite weight. The
-behaviour probabilities are the logged ones; where a cohort has none, a multinomial
-logistic regression fitted on the training split estimates them.
+The evaluated policy is a deterministic function of the state, or a :class:`Mixture` of one with
+the logged behaviour policy. Importance sampling softens a deterministic part eps-greedy,
+pi_e(a|s) = (1 - eps) 1[a = greedy] + eps / |A|, so that trajectories where the clinician deviated
+keep a small, finite weight. The behaviour probabilities are the logged ones; where a cohort has
+none, a multinomial logistic regression fitted on the training split estimates them.
 
-:func:`ope_estimates` gives, per policy, trajectory-wise WIS with its weight diagnostics,
-FQE (d3rlpy's ``DiscreteFQE``, cds/evaluate/fqe.py) and WDR with FQE's Q as the model,
-each with a bootstrap 95% interval over episodes. docs/metrics.md defines them.
+:func:`ope_estimates` gives, per policy: trajectory-wise WIS, WIS with the weights truncated at
+sqrt(n) times their mean, per-decision WIS, FQE (linear, on precomputed target actions,
+cds/evaluate/fqe_linear.py) refitted on bootstrap resamples of the training patients, and WDR with
+those refitted Q-functions; the ESS, max weight share, episode and step match; a bootstrap lower
+bound of the default estimator and a high-confidence (empirical Bernstein) bound. An IS estimate
+whose ESS is below :func:`ess_threshold` is reported as "insufficient overlap (ESS x < t)".
+docs/metrics.md §4 defines them; benchmarks/bench_ope.py measures them against the simulator.
 """
 
 from __future__ import annotations

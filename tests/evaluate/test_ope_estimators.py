@@ -1,4 +1,4 @@
-"""WIS, ESS, doubly robust and FQE against values worked out by hand on tiny MDPs."""
+"""WIS, ESS and doubly robust against values worked out by hand on tiny MDPs (linear FQE: test_ope_calibrated.py)."""
 
 import numpy as np
 import pytest
@@ -95,34 +95,6 @@ def test_bootstrap_ci_contains_estimate_and_is_deterministic():
     w1 = wis_bootstrap(stay, r, pe, pb, gamma=GAMMA, n_boot=300, seed=7)
     assert w1 == wis_bootstrap(stay, r, pe, pb, gamma=GAMMA, n_boot=300, seed=7)
     assert w1["ci"][0] <= w1["wis"] <= w1["ci"][1]
-
-
-def test_fqe_recovers_the_value_of_a_deterministic_chain():
-    from cds.evaluate.fqe import fit_fqe, q_matrix
-
-    # states 0 -> 1 -> 2 -> end (one-hot), r = 1 for action 0 and 0 for action 1; behaviour uniform,
-    # evaluated policy: always action 0. Q(s, 0) = sum of the remaining gamma^k, Q(s, 1) = Q(s, 0) - 1.
-    rng = np.random.default_rng(0)
-    n_ep, H, g = 150, 3, 0.9
-    obs = np.tile(np.eye(H, dtype=np.float32), (n_ep, 1))
-    act = rng.integers(0, 2, n_ep * H)
-    rew = (act == 0).astype(np.float32)
-    end = np.tile([0, 0, 1], n_ep)
-    fqe = fit_fqe(obs, act, rew, end, lambda x: np.zeros(len(x), np.int64), n_actions=2, gamma=g, steps=200,
-                  seed=0, learning_rate=2e-3, target_update_interval=25)
-    q = q_matrix(fqe, np.eye(H, dtype=np.float32), 2)
-    truth0 = np.array([1 + g + g * g, 1 + g, 1.0])
-    np.testing.assert_allclose(q[:, 0], truth0, atol=0.05)
-    np.testing.assert_allclose(q[:, 1], truth0 - 1.0, atol=0.05)
-
-
-def test_fit_fqe_rejects_an_unended_episode():
-    from cds.evaluate.fqe import ERR_UNENDED, fit_fqe
-
-    with pytest.raises(ValueError) as exc:
-        fit_fqe(np.zeros((2, 1)), np.zeros(2, int), np.zeros(2), np.zeros(2), lambda x: np.zeros(len(x), int),
-                n_actions=2, steps=1)
-    assert str(exc.value) == ERR_UNENDED
 
 
 @pytest.mark.slow

@@ -350,6 +350,18 @@ def ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, spl
     top-level value of an IS estimator whose ESS is below ``ess_min`` (default
     :func:`ess_threshold` of the number of episodes) is the refusal text.
     """
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread: the many mid-sized solves and products run several times faster so than
+    # with threads that wait for each other on a shared machine (as cds train does with torch)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _ope_estimates(prep, cohort, policies, split=split, gamma=gamma, n_boot=n_boot, fqe_boot=fqe_boot,
+                              seed=seed, ess_min=ess_min, ridge=ridge)
+
+
+def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, split: str = "test",
+                  gamma: float = 0.99, n_boot: int = 1000, fqe_boot: int = DEFAULT_FQE_BOOT, seed: int = 0,
+                  ess_min: float | None = None, ridge: float | None = None) -> dict[str, dict]:
     import time
 
     from . import fqe_linear as fl

@@ -298,21 +298,24 @@ def imported_main(argv) -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    home = Path(tempfile.mkdtemp(prefix="cds_bench_ope_imported_"))
-    env = {**os.environ, "CDS_COHORTS": str(home / "cohorts")}
-    data = home / "MIMICtable.csv"
-    mimic_table(args.stays).to_csv(data, index=False)
+    with tempfile.TemporaryDirectory(prefix="cds_bench_ope_imported_") as tmp:
+        home = Path(tmp)
+        env = {**os.environ, "CDS_COHORTS": str(home / "cohorts")}
+        data = home / "MIMICtable.csv"
+        mimic_table(args.stays).to_csv(data, index=False)
 
-    def cds(*a):
-        t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "cds.cli", *a], env=env, capture_output=True, text=True, check=True)
-        return r.stdout, time.perf_counter() - t
+        def cds(*a):
+            t = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "cds.cli", *a], env=env, capture_output=True, text=True,
+                               check=True)
+            return r.stdout, time.perf_counter() - t
 
-    cds("cohort", "import", str(data), "--name", "aic", "--format", "aiclinician")
-    out, train_s = cds("train", "--cohort", "aic", "--steps", str(args.steps), "--no-reports", "--out", str(home / "runs"))
-    run = out.strip().splitlines()[-1][len("run: "):]
-    with CpuMeter() as meter:
-        out, eval_s = cds("evaluate", "--run", run, "--json")
+        cds("cohort", "import", str(data), "--name", "aic", "--format", "aiclinician")
+        out, train_s = cds("train", "--cohort", "aic", "--steps", str(args.steps), "--no-reports",
+                           "--out", str(home / "runs"))
+        run = out.strip().splitlines()[-1][len("run: "):]
+        with CpuMeter() as meter:
+            out, eval_s = cds("evaluate", "--run", run, "--json")
     ev = json.loads(out[out.index("{"):out.rindex("}") + 1])
     cal = ev["behaviour"]["calibration"]
     steal = "n/a" if meter.steal is None else f"{100 * meter.steal:.0f} %"

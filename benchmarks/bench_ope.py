@@ -203,7 +203,8 @@ def main() -> None:
         return f"{v:.3f} ({v - tv[n]:+.3f}) [{ci[0]:.2f}, {ci[1]:.2f}] {cov}{refused}"
 
     rows = [f"| {n} | {truth[n][0]:.3f} ± {truth[n][1]:.3f} | " + " | ".join(cell(e, k, n) for k, _ in ESTIMATORS)
-            + f" | {e['ess']:.1f} | {e['max_weight_share']:.2f} | {e['step_match_share']:.2f} |" for n, e in est.items()]
+            + f" | {e['ess']:.1f} | {e['max_weight_share']:.2f} | {e['step_match_share']:.2f} | {e['support']:.2f} |"
+            for n, e in est.items()]
     summary = {}
     for k, label in ESTIMATORS:
         errs = [est[n]["raw"][k] - tv[n] for n in names]
@@ -218,6 +219,13 @@ def main() -> None:
              f"{summary[k]['reported']}/{len(names)} | "
              + (f"{summary[k]['mae_reported']:.3f} | {summary[k]['coverage_reported']}/{summary[k]['reported']}" if summary[k]['reported'] else "— | —")
              + " |" for k, label in ESTIMATORS]
+    dk = DEFAULT_ESTIMATOR
+    kept = [n for n in names if not isinstance(est[n]["default"]["value"], str)]
+    kept_cov = sum(est[n][dk + "_ci_raw"][0] <= tv[n] <= est[n][dk + "_ci_raw"][1] for n in kept)
+    kept_mae = statistics.mean(abs(est[n]["raw"][dk] - tv[n]) for n in kept) if kept else float("nan")
+    kept_rho = (float(spearmanr([tv[n] for n in kept], [est[n]["raw"][dk] for n in kept]).statistic)
+                if len(kept) > 2 else float("nan"))
+    withheld = [n for n in names if n not in kept]
     lb = [(n, est[n]["default"]["lower_bound"], est[n]["hcope_lower_bound"]) for n in names]
     lb_ok = sum(b is not None and b <= tv[n] for n, b, _ in lb)
     hc_ok = sum(h <= tv[n] for n, _, h in lb)
@@ -234,8 +242,8 @@ training split and refitted on {args.fqe_boot} resamples of its patients, each p
 uses those refitted Q. ESS and max weight share: trajectory weights; step match: share of test steps where the policy's
 action is the logged one. Mixtures are evaluated with the logged behaviour probability for their clinician part.
 
-| policy | truth | {' | '.join(label for _, label in ESTIMATORS)} | ESS | max w share | step match |
-|---|---|{'---|' * len(ESTIMATORS)}---|---|---|
+| policy | truth | {' | '.join(label for _, label in ESTIMATORS)} | ESS | max w share | step match | support |
+|---|---|{'---|' * len(ESTIMATORS)}---|---|---|---|
 {chr(10).join(rows)}
 
 Per estimator over the {len(names)} policies (all of them, refused or not; then only those it would report):
@@ -244,8 +252,15 @@ Per estimator over the {len(names)} policies (all of them, refused or not; then 
 |---|---|---|---|---|---|---|
 {chr(10).join(lines)}
 
-- Default estimator of `cds evaluate`: **{DEFAULT_ESTIMATOR.upper()}** (chosen from this table). Its one-sided 95 % bootstrap lower
-  bound (5th percentile of the refits) lies below the truth for {lb_ok}/{len(names)} policies; the high-confidence bound
+- Default estimator of `cds evaluate`: **{DEFAULT_ESTIMATOR.upper()}** (chosen from this table: the smallest error of the
+  estimators that give every policy a number). As `cds evaluate` reports it, it is withheld when the policy's support
+  (the share of steps where the logged action is the policy's, counting a mixture's clinician part as matched) is
+  below 0.1: withheld for {len(withheld)} ({', '.join(withheld) or 'none'}); over the {len(kept)} others, MAE {kept_mae:.3f},
+  CIs cover the truth for {kept_cov}/{len(kept)}, Spearman {kept_rho:+.2f}.
+- The FQE shrinkage (action-specific penalty 0.7 n/|A|, docs/metrics.md §4.1) and the support threshold were chosen
+  on this benchmark; no second synthetic cohort confirms them.
+- The default's one-sided 95 % bootstrap lower bound (5th percentile of the refits) lies below the truth for {lb_ok}/{len(names)} policies
+  (withheld ones not counted as below); the high-confidence bound
   (empirical Bernstein on clipped trajectory IS, clip 10) for {hc_ok}/{len(names)}, and is informative only near the data
   (clinicians: {dict((n, h) for n, _, h in lb)['clinicians']:.3f} vs truth {tv['clinicians']:.3f}).
 - Cost: ope_estimates took {meter.wall:.0f} s wall, {meter.cpu:.0f} s CPU for {len(names)} policies (hypervisor steal {steal}), on

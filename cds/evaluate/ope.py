@@ -316,6 +316,10 @@ ESTIMATORS = ("wis", "wis_clipped", "pdwis", "fqe", "dr")
 IS_ESTIMATORS = ("wis", "wis_clipped", "pdwis", "dr")
 DEFAULT_ESTIMATOR = "fqe"
 DEFAULT_FQE_BOOT = 100
+# the default (model-based) estimate is withheld when the logged action equals the policy's on fewer than
+# this share of the evaluated steps: an estimate of E_s[pi_b(pi(s) | s)], the policy's support in the data
+SUPPORT_MIN = 0.1
+UNSUPPORTED = "insufficient support (the policy's action is the logged one at {support:.2f} < {threshold:.2f} of steps)"
 HCOPE_CLIP = 10.0
 
 
@@ -470,6 +474,12 @@ def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, sp
         res["default"] = {"estimator": d, "value": res[d], "ci": res[d + "_ci"],
                           "lower_bound": (float(np.percentile(boots[d], 5.0)) if d in boots and not
                                           (d in IS_ESTIMATORS and ess < ess_min) else None)}
+        # the model-based default extrapolates where the clinicians seldom take the policy's action
+        support = beta + (1 - beta) * res["step_match_share"]
+        res["support"] = float(support)
+        if d not in IS_ESTIMATORS and support < SUPPORT_MIN:
+            res["default"].update(value=UNSUPPORTED.format(support=support, threshold=SUPPORT_MIN), ci=None,
+                                  lower_bound=None)
         res["hcope_lower_bound"] = hcope_lower_bound(G, logw, g_low=g_low, g_high=g_high,
                                                      clip=HCOPE_CLIP)
         res["return_range"] = [g_low, g_high]

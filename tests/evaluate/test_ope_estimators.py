@@ -133,7 +133,18 @@ def test_ope_estimates_on_a_small_cohort():
     assert clin["ess"] == pytest.approx(n)
     for k in ("wis", "pdwis", "wis_clipped", "dr"):
         assert clin[k] == pytest.approx(G.mean())
+    # support: the behaviour part counts as matched; below SUPPORT_MIN the default (FQE) is withheld
+    from cds.evaluate.ope import SUPPORT_MIN, UNSUPPORTED
+
+    assert clin["support"] == 1.0 and clin["default"]["value"] == clin["fqe"]
+    for e in est.values():
+        if e["support"] < SUPPORT_MIN:
+            assert e["default"]["value"] == UNSUPPORTED.format(support=e["support"], threshold=SUPPORT_MIN)
+            assert e["default"]["ci"] is None and isinstance(e["fqe"], float)
+        else:
+            assert e["default"]["value"] == e["fqe"] and e["default"]["ci"] == e["fqe_ci"]
     const = est["constant"]
+    assert const["support"] == pytest.approx(const["step_match_share"])
     # the share of episodes the constant policy matches at every step, counted directly
     match = [np.all(tr.action[tr.stay_id == s] == 7) for s in np.unique(tr.stay_id)]
     assert const["match_share"] == pytest.approx(np.mean(match))

@@ -14,6 +14,9 @@ One plain function, :func:`evaluate_run`, strings the steps together:
 6. latency of a recommendation (plus its explanation, for the hybrid), MSBE on the test split;
 7. off-policy estimates (cds.evaluate.ope) beside the simulator's true values;
 8. ``<run>/evaluation.json``, ``<run>/reports/evaluation.pdf`` and the manifest's artifacts.
+
+A run of a cohort without a simulator (an imported one) is compared off-policy only, by
+cds.evaluate.offpolicy, into the same files.
 """
 
 from __future__ import annotations

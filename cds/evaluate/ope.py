@@ -319,7 +319,7 @@ DEFAULT_FQE_BOOT = 100
 # the default (model-based) estimate is withheld when the logged action equals the policy's on fewer than
 # this share of the evaluated steps: an estimate of E_s[pi_b(pi(s) | s)], the policy's support in the data
 SUPPORT_MIN = 0.1
-UNSUPPORTED = "insufficient support (the policy's action is the logged one at {support:.2f} < {threshold:.2f} of steps)"
+UNSUPPORTED = "insufficient support (step match {support:.2f} < {threshold:.2f})"
 HCOPE_CLIP = 10.0
 
 

@@ -196,7 +196,11 @@ def ope_rows(ev: dict) -> list[dict]:
         if not isinstance(e, dict):
             continue
         d = e.get("default") or {}
-        out.append({"policy": n, "true": _num(e.get("true")),
+        cells = {f"{k}_cell": _est(e.get(k)) + ("" if isinstance(e.get(k), str) else f" {_ci(e.get(f'{k}_ci'))}")
+                 for k in OPE_COLUMNS}
+        dv = d.get("value")
+        cells["default_cell"] = _est(dv) + ("" if isinstance(dv, str) else f" {_ci(d.get('ci'))}")
+        out.append({"policy": n, "true": _num(e.get("true")), **cells,
                     **{k: _est(e.get(k)) for k in OPE_COLUMNS},
                     **{f"{k}_ci": _ci(e.get(f"{k}_ci")) for k in OPE_COLUMNS},
                     **{f"{k}_err": _num((e.get("error") or {}).get(k)) for k in OPE_COLUMNS},
@@ -232,7 +236,7 @@ def support_figure(ope: dict, *, threshold: float) -> str | None:
     ax2.set_yticklabels(names, fontsize=6)
     ax2.invert_yaxis()
     ax2.set_xlim(0, 1)
-    ax2.set_xlabel("share of logged steps where the policy takes the logged action", fontsize=6)
+    ax2.set_xlabel("share of logged steps matched", fontsize=6)
     ax2.tick_params(labelsize=6)
     return figure_data_uri(fig, fmt="png", dpi=150)
 

@@ -7,8 +7,9 @@ compares, on the test split,
 - ``clinician``: the logged policy (its own value, from the logged returns);
 - ``bc``: behaviour cloning, the greedy action of the behaviour model;
 - ``ddqn``: our DDQN on the training transitions, with the run's step budget, no constraint;
-- ``ddqn_constrained``: the same with the BCQ-style behaviour constraint, its threshold chosen
-  by OPE on the validation split (:func:`select_on_validation`), never on the test split;
+- ``ddqn_constrained``: the same with the BCQ-style behaviour constraint; its threshold and its
+  stopping point (half or all of the step budget) are chosen by OPE on the validation split
+  (:func:`select_on_validation`), never on the test split;
 - ``hybrid``: the run's model.
 
 Every row carries the estimators of cds.evaluate.ope with intervals that resample patients and
@@ -33,6 +34,7 @@ from . import ope
 
 POLICIES = ("clinician", "bc", "ddqn", "ddqn_constrained", "hybrid")
 THRESHOLDS = (0.1, 0.3, 0.5)  # the BCQ thresholds tried for ddqn_constrained
+SNAPSHOTS = 2  # early stopping: each is also tried after half of its step budget
 SELECTION_SPLIT = "val"
 ERR_THRESHOLDS = "select_on_validation: thresholds must be numbers in (0, 1], got {value!r}"
 
@@ -69,9 +71,14 @@ def behaviour_calibration(model, prep, n_actions: int, *, split: str = SELECTION
             "model": "multinomial logistic regression on the scaled features, fitted on the training split"}
 
 
-def _train_ddqn(prep, folder: Path, *, preset_name: str, lcfg, n_actions: int, threshold: float | None):
+def _train_ddqn(prep, folder: Path, *, preset_name: str, lcfg, n_actions: int, threshold: float | None,
+                snapshots: int = 1):
     """Our DDQN (optionally with the BCQ constraint at ``threshold``) on the training transitions,
-    with the run's step budget, epoch length and seed; cached as safetensors under ``folder``."""
+    with the run's step budget, epoch length and seed; cached as safetensors under ``folder``.
+
+    Returns (learner, info, {step: learner}): with ``snapshots`` = k > 1, the weights at the end of
+    the first epoch past each k-th of the budget are kept too (``folder/step_<n>/``), the candidates
+    of early stopping."""
     from ..rl.config import preset
     from ..rl.learner import load_model, save_model, train_offline
     from .evaluate import CACHE_VERSION, _cache_ok, _data_sha
@@ -82,16 +89,34 @@ def _train_ddqn(prep, folder: Path, *, preset_name: str, lcfg, n_actions: int, t
     cfg = preset(preset_name, "ddqn", **changes)
     expected = {"version": CACHE_VERSION, "name": folder.name, "config": cfg.to_dict(),
                 "data_sha256": _data_sha(prep.train)}
+    expected["snapshots"] = int(snapshots)
+
+    def snaps() -> dict:
+        out = {int(p.name[5:]): load_model(p / "model.safetensors").learner
+               for p in sorted(folder.glob("step_*")) if (p / "model.safetensors").is_file()}
+        return out
+
     if _cache_ok(folder, expected):
         meta = json.loads((folder / "baseline.json").read_text())
-        return load_model(folder / "model.safetensors").learner, {"train_s": meta.get("train_s"), "cached": True}
+        learner = load_model(folder / "model.safetensors").learner
+        return learner, {"train_s": meta.get("train_s"), "cached": True, "steps": meta.get("steps")}, snaps()
     import torch
+
+    marks = [lcfg.max_steps * k // snapshots for k in range(1, snapshots)]
+
+    def on_epoch(learner, record):
+        if marks and record["step"] >= marks[0]:
+            while marks and record["step"] >= marks[0]:
+                marks.pop(0)
+            save_model(folder / f"step_{int(record['step'])}", learner, {"baseline": folder.name,
+                                                                       "step": int(record["step"])})
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     t = time.perf_counter()
     try:
-        learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions)
+        learner, history = train_offline(prep.train, cfg, val=prep.val, n_actions=n_actions,
+                                         on_epoch=on_epoch if snapshots > 1 else None)
     finally:
         torch.set_num_threads(threads)
     train_s = time.perf_counter() - t
@@ -100,7 +125,9 @@ def _train_ddqn(prep, folder: Path, *, preset_name: str, lcfg, n_actions: int, t
     write_json(folder / "baseline.json", {**expected, "kind": "cds", "train_s": round(train_s, 3),
                                           "steps": int(history[-1]["step"]) if history else 0,
                                           "created": time.strftime("%Y-%m-%dT%H:%M:%S")})
-    return load_model(folder / "model.safetensors").learner, {"train_s": round(train_s, 3), "cached": False}
+    steps = int(history[-1]["step"]) if history else 0
+    learner = load_model(folder / "model.safetensors").learner
+    return learner, {"train_s": round(train_s, 3), "cached": False, "steps": steps}, snaps()
 
 
 def select_on_validation(candidates: dict, prep, cohort, *, gamma: float, seed: int, fqe_boot: int = 0,
@@ -151,21 +178,24 @@ def offpolicy_policies(run_dir: Path, manifest: dict, cohort, prep, *, gamma: fl
         "bc": {"kind": "behaviour cloning: the greedy action of the behaviour model"},
     }
     log(f"training baseline ddqn: {lcfg.max_steps} gradient steps on {len(prep.train)} transitions")
-    ddqn, tinfo = _train_ddqn(prep, base / "ddqn", preset_name=preset_name, lcfg=lcfg, n_actions=A, threshold=None)
+    ddqn, tinfo, _ = _train_ddqn(prep, base / "ddqn", preset_name=preset_name, lcfg=lcfg, n_actions=A,
+                                 threshold=None)
     info["ddqn"] = {"kind": "cds DDQN, same data and step budget, no constraint", **tinfo}
     constrained = {}
     for t in thresholds:
         log(f"training baseline ddqn with the behaviour constraint at threshold {t:g}")
-        learner, tinfo = _train_ddqn(prep, base / f"ddqn_bcq_{t:g}", preset_name=preset_name, lcfg=lcfg,
-                                     n_actions=A, threshold=t)
-        pol = ModelPolicy(learner, prep.featurizer, shield=False)
-        constrained[f"{t:g}"] = (pol, tinfo)
+        learner, tinfo, snaps = _train_ddqn(prep, base / f"ddqn_bcq_{t:g}", preset_name=preset_name, lcfg=lcfg,
+                                            n_actions=A, threshold=t, snapshots=SNAPSHOTS)
+        for step, lr in {**snaps, tinfo["steps"]: learner}.items():  # early-stopping candidates, then the end
+            constrained[f"{t:g}@{step}"] = (ModelPolicy(lr, prep.featurizer, shield=False),
+                                            {**tinfo, "threshold": t, "steps": step})
     cands = {k: (lambda c, z, p=p: p.decide(c, z).actions) for k, (p, _) in constrained.items()}
     selection = select_on_validation(cands, prep, cohort, gamma=gamma, seed=seed)
     chosen_pol, chosen_info = constrained[selection["chosen"]]
-    info["ddqn_constrained"] = {"kind": f"cds DDQN with the BCQ constraint, threshold {selection['chosen']} "
-                                        f"chosen by {selection['estimator'].upper()} on the validation split",
-                                "threshold": float(selection["chosen"]), **chosen_info}
+    info["ddqn_constrained"] = {"kind": f"cds DDQN with the BCQ constraint, threshold {chosen_info['threshold']:g} "
+                                        f"and {chosen_info['steps']} gradient steps chosen by "
+                                        f"{selection['estimator'].upper()} on the validation split",
+                                **chosen_info, "threshold": float(chosen_info["threshold"])}
     info["hybrid"] = {"kind": "the run's model", "algo": lcfg.algo, "shield": bool(hybrid.shield)}
     ddqn_pol = ModelPolicy(ddqn, prep.featurizer, shield=False)
     policies = {

@@ -86,9 +86,13 @@ def test_offpolicy_table_json(evaluated):
     assert cal["split"] == "val" and 0 <= cal["ece"] <= 1 and cal["log_loss"] > 0 and 0 <= cal["brier"] <= 2
     assert sum(b["n"] for b in cal["reliability"]) == cal["rows"] * 25  # 25 AI-Clinician actions
     sel = out["selection"]
-    assert sel["split"] == "val" and set(sel["scores"]) == {f"{t:g}" for t in THRESHOLDS}
+    # candidates threshold@steps: every threshold, at the end of the budget (200) and any earlier snapshot
+    cands = [k.split("@") for k in sel["scores"]]
+    assert sel["split"] == "val" and {float(t) for t, _ in cands} == set(THRESHOLDS)
+    assert all(0 < int(s) <= 200 for _, s in cands) and {f"{t:g}@200" for t in THRESHOLDS} <= set(sel["scores"])
     assert sel["chosen"] == max(sel["scores"], key=sel["scores"].get)
-    assert out["ope"]["ddqn_constrained"]["threshold"] == float(sel["chosen"])
+    t, s = sel["chosen"].split("@")
+    assert out["ope"]["ddqn_constrained"]["threshold"] == float(t) and out["ope"]["ddqn_constrained"]["steps"] == int(s)
 
 
 @pytest.mark.slow

@@ -77,6 +77,8 @@ def speed(args) -> None:
 
 
 def _f(x, d=3):
+    if isinstance(x, str):  # a refused off-policy estimate: "insufficient overlap (ESS ...)"
+        return x
     return "—" if x is None else f"{x:.{d}f}"
 
 

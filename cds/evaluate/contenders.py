@@ -62,7 +62,7 @@ def _cache_ok(folder: Path, expected: dict) -> bool:
     return all(meta.get(k) == v for k, v in expected.items())
 
 
-def _cached_baseline(name: str, folder: Path, *, settings: dict, data_sha: str, kind: str, steps: int,
+def cached_baseline(name: str, folder: Path, *, settings: dict, data_sha: str, kind: str, steps: int,
                      transitions: int, fit: Callable, save: Callable, load: Callable):
     """A baseline trained once and cached in ``folder`` (baseline.json + model.safetensors),
     reused while its settings and training data (sha256) are the same; returns (model, info).
@@ -110,7 +110,7 @@ def _train_ours(name: str, folder: Path, prep, lcfg, train_opts: dict, n_actions
         # evaluate what was saved (target = online, as for the run's own model), so a cached rerun is identical
         return load_model(path).learner
 
-    return _cached_baseline(name, folder, settings=cfg.to_dict(), data_sha=data_sha, kind="cds",
+    return cached_baseline(name, folder, settings=cfg.to_dict(), data_sha=data_sha, kind="cds",
                             steps=cfg.max_steps, transitions=len(prep.train), fit=fit, save=save,
                             load=lambda path: load_model(path).learner)
 
@@ -132,7 +132,7 @@ def _train_d3rlpy(name: str, folder: Path, prep, lcfg, n_actions: int, data_sha:
                   batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma)
         return algo
 
-    algo, info = _cached_baseline(name, folder, settings=settings, data_sha=data_sha, kind="d3rlpy",
+    algo, info = cached_baseline(name, folder, settings=settings, data_sha=data_sha, kind="d3rlpy",
                                   steps=lcfg.max_steps, transitions=len(prep.train), fit=fit_d3rlpy, save=save,
                                   load=lambda path: load_algo(path)[0])
     return algo, {**info, "final_config": final_config(algo)}

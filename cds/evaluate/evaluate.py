@@ -19,6 +19,9 @@ One plain function, :func:`evaluate_run`, strings the steps together:
 8. off-policy estimates (cds.evaluate.ope) beside the simulator's true values;
 9. ``<run>/evaluation.json``, ``<run>/reports/evaluation.pdf`` and the manifest's artifacts.
 
+A run of a cohort without a simulator (an imported one) is compared off-policy only, by
+cds.evaluate.offpolicy, into the same files.
+
 Length: the steps share the options, the contenders and one set of rollouts, so they stay
 together; the pieces with a job of their own live beside it (stats, regret, survival,
 d3rlpy_baselines, ope, report).
@@ -50,9 +53,10 @@ from ..simulator.env import SimConfig, rollout
 from ..threads import single_thread
 from . import stats
 from .contenders import BASELINES_DIR, D3RLPY_NAMES, OUR_BASELINES, Contender, build_contenders
-from .ope import ope_estimates
+from .offpolicy import offpolicy_evaluation
+from .ope import ESTIMATORS, Mixture, ope_estimates
 from .regret import regret_block
-from .report import write_evaluation_pdf
+from .report import write_evaluation_pdf, write_offpolicy_pdf
 from .survival import discounted_returns, proportion
 
 POLICY_NAMES = ("hybrid", "ddqn", "dqn", "clinician", "random", "oracle", "d3rlpy_dqn", "d3rlpy_doubledqn",
@@ -74,8 +78,6 @@ ERR_NOISE_EMPTY = "--noise is empty; give levels such as 0,0.05,0.1,0.2"
 ERR_EPISODES = "--episodes must be at least 1, got {value}"
 ERR_OPTION = "evaluate option {name} {rule}, got {value!r}"
 ERR_UNKNOWN_OPTION = "unknown evaluate option(s) {names}; valid: {choices}"
-ERR_NO_SIM = ("run {run}: cohort {cohort!r} is {kind!r}: `cds evaluate` rolls policies out in the simulator "
-              "and needs a synthetic cohort")
 ERR_SPLIT = "run {run}: the cohort's {what} no longer match the run's {file} (was the cohort regenerated?)"
 ERR_SWEEP_READ = "--sweep {path}: cannot read it as JSON ({reason})"
 ERR_SWEEP_SHAPE = "--sweep {path}: {reason}"
@@ -131,7 +133,7 @@ class EvaluateOptions:
     noise_episodes: int = 3000  # noise robustness on this many of the episodes (a random subsample)
     regret_episodes: int = 1000  # planner regret recorded on this many of the episodes
     follow_up_blocks: int = FOLLOW_UP_BLOCKS  # patients still in the ICU at 72 h are followed to this cap
-    fqe_steps: int = 5000
+    fqe_boot: int = 100  # FQE refits on resamples of the training patients (0: no FQE/WDR interval)
     pdf: bool = True
 
     def __post_init__(self):
@@ -139,7 +141,7 @@ class EvaluateOptions:
             raise CdsInputError(ERR_EPISODES.format(value=self.episodes))
         object.__setattr__(self, "noise", parse_noise(self.noise))
         object.__setattr__(self, "baselines", parse_baselines(self.baselines))
-        for name, lo in (("latency_states", 1), ("n_boot", 1), ("fqe_steps", 1), ("seed", 0), ("noise_episodes", 1),
+        for name, lo in (("latency_states", 1), ("n_boot", 1), ("fqe_boot", 0), ("seed", 0), ("noise_episodes", 1),
                          ("regret_episodes", 0), ("follow_up_blocks", HORIZON_BLOCKS)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
@@ -226,8 +228,6 @@ def _load_run_data(run_dir: Path, manifest: dict):
     run_id = manifest.get("run_id", run_dir.name)
     c = manifest.get("cohort", {})
     cohort = load_cohort(c.get("path") or c.get("name"))
-    if not cohort.has_simulator:
-        raise CdsInputError(ERR_NO_SIM.format(run=run_id, cohort=cohort.name, kind=cohort.kind))
     train_opts = manifest["config"]["train"]
     prep = prepare(cohort, seed=int(train_opts.get("seed", manifest.get("seed", 42))),
                    include_sensitive=bool(train_opts.get("include_sensitive", False)))
@@ -265,13 +265,18 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     sweep = read_sweep(options.sweep) if options.sweep else None  # a bad --sweep fails before any work
     run_dir = resolve_run(run)
     manifest = read_manifest(run_dir)
-    run_id = manifest.get("run_id", run_dir.name)
 
     lcfg = LearnerConfig.from_dict(manifest["config"]["learner"])
     gamma = lcfg.gamma
     t = time.perf_counter()
     cohort, prep = _load_run_data(run_dir, manifest)
     timings["prepare_s"] = time.perf_counter() - t
+    if not cohort.has_simulator:  # an imported cohort: the comparison by off-policy evaluation only
+        evaluation = offpolicy_evaluation(run_dir, manifest, cohort, prep, options=options, gamma=gamma,
+                                          timings=timings, t_start=t_all)
+        return _write_evaluation(run_dir, evaluation, options=options, json_path=json_path, pdf_path=pdf_path,
+                                 update_manifest=update_manifest, baselines=run_dir / BASELINES_DIR,
+                                 write_pdf=write_offpolicy_pdf)
 
     t = time.perf_counter()
     contenders = build_contenders(run_dir, manifest, cohort, prep, options)
@@ -360,15 +365,22 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     timings["total_s"] = time.perf_counter() - t_all
     evaluation["timings"] = {k2: round(v2, 3) for k2, v2 in timings.items()}
 
+    return _write_evaluation(run_dir, evaluation, options=options, json_path=json_path, pdf_path=pdf_path,
+                             update_manifest=update_manifest, write_pdf=write_evaluation_pdf,
+                             baselines=run_dir / BASELINES_DIR if any(c.name in TRAINED for c in contenders) else None)
+
+
+def _write_evaluation(run_dir: Path, evaluation: dict, *, options: EvaluateOptions, json_path, pdf_path,
+                      update_manifest: bool, baselines: Path | None, write_pdf) -> EvaluationResult:
+    """``evaluation.json`` and (with ``options.pdf``) the PDF, recorded in the run's manifest."""
     json_out = Path(json_path) if json_path is not None else run_dir / DEFAULT_JSON
     pdf_out = Path(pdf_path) if pdf_path is not None else run_dir / DEFAULT_PDF
     if options.pdf:
-        write_evaluation_pdf(evaluation, pdf_out)
+        write_pdf(evaluation, pdf_out)
     write_json(json_out, evaluation)
     if update_manifest:
-        _record_artifacts(run_dir, json_out, pdf_out if options.pdf else None,
-                          run_dir / BASELINES_DIR if any(c.name in TRAINED for c in contenders) else None)
-    log(f"evaluation of {run_id} done in {timings['total_s']:.0f} s")
+        _record_artifacts(run_dir, json_out, pdf_out if options.pdf else None, baselines)
+    log(f"evaluation of {evaluation['scope']['run_id']} done in {evaluation['timings']['total_s']:.0f} s")
     return EvaluationResult(evaluation, json_out, pdf_out if options.pdf else None)
 
 
@@ -470,15 +482,18 @@ def ope_block(prep, cohort, contenders, per, options: EvaluateOptions, gamma: fl
     deciders = {c.name: c.decide for c in contenders if c.decide is not None}
     if not deciders:
         return {}
-    log(f"off-policy estimates (WIS, FQE, DR) of {', '.join(deciders)} on the test split")
+    if "clinician" in per:  # the behaviour policy of the cohort: estimated from its own logged probabilities
+        deciders["clinician"] = Mixture(None, 1.0)
+    log(f"off-policy estimates (WIS, PDWIS, clipped WIS, FQE, WDR) of {', '.join(deciders)} on the test split")
     est = ope_estimates(prep, cohort, deciders, split="test", gamma=gamma, n_boot=options.n_boot,
-                        seed=options.seed, fqe_steps=options.fqe_steps)
+                        fqe_boot=options.fqe_boot, seed=options.seed)
     out = {}
     for name, e in est.items():
         true = float(per[name]["returns"].mean())
         e = dict(e)
         e["true"] = true
-        e["error"] = {k: (float(e[k]) - true if e.get(k) is not None else None) for k in ("wis", "fqe", "dr")}
+        e["error"] = {k: (float(e[k]) - true if isinstance(e.get(k), (int, float)) else None) for k in ESTIMATORS}
+        e["error_raw"] = {k: float(e["raw"][k]) - true for k in ESTIMATORS}
         out[name] = e
     return out
 

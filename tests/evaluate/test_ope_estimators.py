@@ -1,4 +1,4 @@
-"""WIS, ESS, doubly robust and FQE against values worked out by hand on tiny MDPs."""
+"""WIS, ESS and doubly robust against values worked out by hand on tiny MDPs (linear FQE: test_ope_calibrated.py)."""
 
 import numpy as np
 import pytest
@@ -97,45 +97,18 @@ def test_bootstrap_ci_contains_estimate_and_is_deterministic():
     assert w1["ci"][0] <= w1["wis"] <= w1["ci"][1]
 
 
-def test_fqe_recovers_the_value_of_a_deterministic_chain():
-    from cds.evaluate.fqe import fit_fqe, q_matrix
-
-    # states 0 -> 1 -> 2 -> end (one-hot), r = 1 for action 0 and 0 for action 1; behaviour uniform,
-    # evaluated policy: always action 0. Q(s, 0) = sum of the remaining gamma^k, Q(s, 1) = Q(s, 0) - 1.
-    rng = np.random.default_rng(0)
-    n_ep, H, g = 150, 3, 0.9
-    obs = np.tile(np.eye(H, dtype=np.float32), (n_ep, 1))
-    act = rng.integers(0, 2, n_ep * H)
-    rew = (act == 0).astype(np.float32)
-    end = np.tile([0, 0, 1], n_ep)
-    fqe = fit_fqe(obs, act, rew, end, lambda x: np.zeros(len(x), np.int64), n_actions=2, gamma=g, steps=200,
-                  seed=0, learning_rate=2e-3, target_update_interval=25)
-    q = q_matrix(fqe, np.eye(H, dtype=np.float32), 2)
-    truth0 = np.array([1 + g + g * g, 1 + g, 1.0])
-    np.testing.assert_allclose(q[:, 0], truth0, atol=0.05)
-    np.testing.assert_allclose(q[:, 1], truth0 - 1.0, atol=0.05)
-
-
-def test_fit_fqe_rejects_an_unended_episode():
-    from cds.evaluate.fqe import ERR_UNENDED, fit_fqe
-
-    with pytest.raises(ValueError) as exc:
-        fit_fqe(np.zeros((2, 1)), np.zeros(2, int), np.zeros(2), np.zeros(2), lambda x: np.zeros(len(x), int),
-                n_actions=2, steps=1)
-    assert str(exc.value) == ERR_UNENDED
-
-
 @pytest.mark.slow
 def test_ope_estimates_on_a_small_cohort():
-    from cds.evaluate.ope import EPS, ope_estimates
+    from cds.evaluate.ope import EPS, ESTIMATORS, INSUFFICIENT, Mixture, ope_estimates
     from cds.prepare import prepare
     from cds.train import ensure_cohort
 
     cohort = ensure_cohort("synth_200")
     prep = prepare(cohort, seed=0)
     W = np.random.default_rng(0).normal(size=(prep.featurizer.n_features, cohort.n_actions))
-    policies = {"constant": lambda c, z: np.full(len(z), 7), "linear": lambda c, z: np.argmax(z @ W, axis=1)}
-    est = ope_estimates(prep, cohort, policies, n_boot=100, seed=3, fqe_steps=150)
+    policies = {"constant": lambda c, z: np.full(len(z), 7), "linear": lambda c, z: np.argmax(z @ W, axis=1),
+                "clinicians": Mixture(None, 1.0)}
+    est = ope_estimates(prep, cohort, policies, n_boot=100, fqe_boot=10, seed=3, ess_min=5.0)
     tr = prep.test
     n = len(np.unique(tr.stay_id))
     G = []
@@ -145,15 +118,38 @@ def test_ope_estimates_on_a_small_cohort():
     G = np.array(G)
     for name, e in est.items():
         assert e["n_episodes"] == n and e["eps"] == EPS
-        for k in ("wis", "fqe", "dr"):
-            assert e[k + "_ci"][0] <= e[k] <= e[k + "_ci"][1], (name, k)
+        for k in ESTIMATORS:
+            lo, hi = e[k + "_ci_raw"]
+            assert lo <= hi and np.isfinite(e["raw"][k]), (name, k)
         assert 1.0 <= e["ess"] <= n and 0 < e["max_weight_share"] <= 1
         assert e["behaviour_return"] == pytest.approx(G.mean())
+        for k in ("wis", "pdwis", "wis_clipped", "dr"):  # a refused IS estimate is the text, with no interval
+            if e["ess"] < 5.0:
+                assert e[k] == INSUFFICIENT.format(ess=e["ess"], threshold=5.0) and e[k + "_ci"] is None
+            else:
+                assert e[k] == e["raw"][k]
+    # the behaviour policy itself: weights 1, every IS estimate is the mean logged return
+    clin = est["clinicians"]
+    assert clin["ess"] == pytest.approx(n)
+    for k in ("wis", "pdwis", "wis_clipped", "dr"):
+        assert clin[k] == pytest.approx(G.mean())
+    # support: the behaviour part counts as matched; below SUPPORT_MIN the default (FQE) is withheld
+    from cds.evaluate.ope import SUPPORT_MIN, UNSUPPORTED
+
+    assert clin["support"] == 1.0 and clin["default"]["value"] == clin["fqe"]
+    for e in est.values():
+        if e["support"] < SUPPORT_MIN:
+            assert e["default"]["value"] == UNSUPPORTED.format(support=e["support"], threshold=SUPPORT_MIN)
+            assert e["default"]["ci"] is None and isinstance(e["fqe"], float)
+        else:
+            assert e["default"]["value"] == e["fqe"] and e["default"]["ci"] == e["fqe_ci"]
     const = est["constant"]
+    assert const["support"] == pytest.approx(const["step_match_share"])
     # the share of episodes the constant policy matches at every step, counted directly
     match = [np.all(tr.action[tr.stay_id == s] == 7) for s in np.unique(tr.stay_id)]
     assert const["match_share"] == pytest.approx(np.mean(match))
     assert const["step_match_share"] == pytest.approx(np.mean(tr.action == 7))
-    again = ope_estimates(prep, cohort, {"constant": policies["constant"]}, n_boot=100, seed=3, fqe_steps=150)
-    assert {k: again["constant"][k] for k in ("wis", "wis_ci", "dr_ci", "fqe", "dr")} == \
-        {k: const[k] for k in ("wis", "wis_ci", "dr_ci", "fqe", "dr")}
+    again = ope_estimates(prep, cohort, {"constant": policies["constant"]}, n_boot=100, fqe_boot=10, seed=3,
+                          ess_min=5.0)
+    assert again["constant"]["raw"] == const["raw"]
+    assert again["constant"]["fqe_ci"] == const["fqe_ci"]

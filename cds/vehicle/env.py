@@ -5,7 +5,11 @@
 highway-env builds that matrix through pandas, about a quarter of a step here (profiled:
 41 ms of 160 ms);
 ``FastKinematics`` computes the same numbers with numpy (tests/vehicle check it against
-highway-env's ``KinematicObservation.observe`` called directly).
+highway-env's ``KinematicObservation.observe`` called directly). The other hot spot is
+``Road.neighbour_vehicles`` (every IDM vehicle looks for its leader and follower in its
+lane and, for MOBIL, in the adjacent lanes: a Python loop over all vehicles per call,
+about 40 % of a step); ``FastRoad`` does the same projection in numpy, with bit-identical
+results (tests/vehicle replay whole episodes with both roads).
 
 ``rule_features(kin)`` turns a normalised kinematics matrix into the named, physical
 features the distilled rule tree reads (``RULE_FEATURES``, units in ``RULE_UNITS``):
@@ -85,6 +89,77 @@ def _fast_kinematics_class():
     return FastKinematics
 
 
+def _fast_road_class():
+    # lazy: highway-env imports pygame and registers its environments; the rule features and the shield need neither
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import Road
+    from highway_env.vehicle.objects import Landmark
+
+    class FastRoad(Road):
+        """``Road`` whose ``neighbour_vehicles`` projects the vehicles onto a straight lane with
+        numpy instead of a Python loop over all vehicles per call (that loop was 40 % of a
+        step here). While ``act`` runs (every vehicle picks its action; nobody moves) the
+        projections of all vehicles onto each lane are computed once and shared.
+
+        Bit-identical to highway-env's: the same products and sums as ``StraightLane.
+        local_coordinates`` (numpy's 2-vector dot is x0 y0 + x1 y1, tested), the same
+        ``on_lane`` test (margin 1 m) and the same tie-breaking (the last of equal
+        vehicles ahead, the first of equal vehicles behind, in ``vehicles + objects`` order).
+        Other lane types and connected-lane search fall back to highway-env's loop.
+        """
+
+        _lane_cache: dict | None = None
+
+        def act(self) -> None:
+            self._lane_cache = {}
+            try:
+                super().act()
+            finally:
+                self._lane_cache = None
+
+        def _projection(self, lane_index, lane):
+            cache = self._lane_cache
+            if cache is not None and lane_index in cache:
+                return cache[lane_index]
+            objs = [v for v in self.vehicles + self.objects if not isinstance(v, Landmark)]
+            delta = np.array([v.position for v in objs], dtype=np.float64).reshape(-1, 2) - lane.start
+            d, dl = lane.direction, lane.direction_lateral
+            s_v = delta[:, 0] * d[0] + delta[:, 1] * d[1]
+            lat_v = delta[:, 0] * dl[0] + delta[:, 1] * dl[1]
+            on = ((np.abs(lat_v) <= lane.width_at(0.0) / 2 + 1)
+                  & (-lane.VEHICLE_LENGTH <= s_v) & (s_v < lane.length + lane.VEHICLE_LENGTH))
+            entry = (objs, {id(v): i for i, v in enumerate(objs)}, s_v, on)
+            if cache is not None:
+                cache[lane_index] = entry
+            return entry
+
+        def neighbour_vehicles(self, vehicle, lane_index=None):
+            lane_index = lane_index or vehicle.lane_index
+            if not lane_index:
+                return None, None
+            lane = self.network.get_lane(lane_index)
+            if type(lane) is not StraightLane or self.neighbour_vehicles_connected_lanes:
+                return super().neighbour_vehicles(vehicle, lane_index)
+            objs, index, s_v, on = self._projection(lane_index, lane)
+            s = float(np.dot(vehicle.position - lane.start, lane.direction))
+            on = on.copy()
+            i = index.get(id(vehicle))
+            if i is not None and objs[i] is vehicle:
+                on[i] = False
+            front = rear = None
+            ahead = np.where(on & (s <= s_v), s_v, np.inf)
+            j = int(ahead.argmin())
+            if np.isfinite(ahead[j]):  # the loop keeps replacing on s_v <= s_front: the last of the nearest
+                front = objs[int(np.flatnonzero(ahead == ahead[j])[-1])]
+            behind = np.where(on & (s_v < s), s_v, -np.inf)
+            j = int(behind.argmax())  # strict s_v > s_rear: the first of the nearest
+            if np.isfinite(behind[j]):
+                rear = objs[j]
+            return front, rear
+
+    return FastRoad
+
+
 def make_env(config: VehicleConfig, *, render_mode: str | None = None, fast: bool = True):
     """The gymnasium environment of ``config`` with its observation set explicitly."""
     # lazy: highway-env imports pygame and registers its environments; the rule features and the shield need neither
@@ -98,14 +173,18 @@ def make_env(config: VehicleConfig, *, render_mode: str | None = None, fast: boo
 
 class FastObservation(gym.Wrapper):
     """A gymnasium wrapper that swaps highway-env's Kinematics observer for
-    ``FastKinematics`` after every reset (highway-env rebuilds its observer on reset)."""
+    ``FastKinematics`` and its ``Road`` for ``FastRoad`` after every reset (highway-env
+    rebuilds both on reset); the simulation is unchanged (tests/vehicle)."""
 
     def __init__(self, env):
         super().__init__(env)
         self._cls = _fast_kinematics_class()
+        self._road_cls = _fast_road_class()
 
     def _swap(self) -> np.ndarray:
         u = self.env.unwrapped
+        if type(u.road) is self._road_cls.__mro__[1]:  # highway-env's own Road (not a subclass of it)
+            u.road.__class__ = self._road_cls
         cfg = dict(u.config["observation"])
         cfg.pop("type", None)
         u.observation_type = self._cls(u, **cfg)

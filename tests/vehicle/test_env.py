@@ -108,3 +108,51 @@ def test_fast_kinematics_matches_highway_env():
                 obs, *_ = env.step(3 if t % 2 else 0)
     finally:
         env.close()
+
+
+def test_dot_of_two_vectors_is_the_elementwise_sum():
+    # FastRoad relies on numpy's 2-vector dot being x0 y0 + x1 y1 exactly (StraightLane.local_coordinates)
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(2000, 2)) * 300, rng.normal(size=(2000, 2))
+    assert all(float(np.dot(x, y)) == x[0] * y[0] + x[1] * y[1] for x, y in zip(a, b))
+
+
+def test_fast_road_neighbours_equal_highway_env_on_every_lane():
+    from highway_env.road.road import Road
+
+    env = make_env(vehicle_preset("default"))
+    try:
+        env.reset(seed=3)
+        road = env.unwrapped.road
+        assert type(road).__name__ == "FastRoad"
+        checked = 0
+        for t in range(6):
+            for v in road.vehicles:
+                for lane_index in road.network.all_side_lanes(v.lane_index):
+                    assert road.neighbour_vehicles(v, lane_index) == Road.neighbour_vehicles(road, v, lane_index)
+                    checked += 1
+            env.step(t % 5)
+        assert checked > 100
+    finally:
+        env.close()
+
+
+def test_fast_env_replays_highway_env_exactly():
+    # the same actions from the same seed: the same positions, speeds, rewards and ends, step by step
+    cfg = vehicle_preset("default")
+    trajectories = []
+    for fast in (False, True):
+        env = make_env(cfg, fast=fast)
+        rows = []
+        try:
+            env.reset(seed=100_001)
+            for t in range(12):
+                _, r, term, trunc, _ = env.step((3, 1, 0, 2, 4, 1)[t % 6])
+                u = env.unwrapped
+                rows.append((r, term, trunc, [tuple(v.position) + (v.speed, v.heading) for v in u.road.vehicles]))
+                if term or trunc:
+                    break
+        finally:
+            env.close()
+        trajectories.append(rows)
+    assert len(trajectories[0]) >= 5 and trajectories[0] == trajectories[1]

@@ -81,6 +81,43 @@ def _run_info(run: str) -> dict:
             "run": run}
 
 
+TUNE_START = 50_000  # tuning episodes: seeds 150000 + k, disjoint from the evaluation's 100000 + k (k < 50000)
+TECHNIQUES = {  # name: (unsafe_penalty, safety_cost) of the shielded hybrid
+    "shield only": (0.0, 0.0),
+    "shield + punishment": (1.0, 0.0),
+    "shield + punishment + safety cost 0.5": (1.0, 0.5),
+}
+
+
+def techniques(steps: int, episodes: int, out: str, workers: int, seed: int = 7) -> list[str]:
+    """Train the hybrid with each of ``TECHNIQUES`` for ``steps`` environment steps and score it
+    on ``episodes`` tuning episodes, with its shield and without it (the network alone)."""
+    from cds.vehicle.evaluate import metrics, run_episodes
+    from cds.vehicle.policies import run_config
+    from cds.vehicle.train import train_run
+
+    rows = []
+    for name, (penalty, cost) in TECHNIQUES.items():
+        run = train_run(algo="hybrid", steps=steps, seed=seed, out=out, unsafe_penalty=penalty, safety_cost=cost,
+                        progress=False)
+        manifest = json.loads((run / "manifest.json").read_text())
+        cfg = run_config(manifest)
+        shielded = metrics(run_episodes(("run", str(run), False), cfg, episodes, workers=workers, start=TUNE_START))
+        alone = metrics(run_episodes(("run", str(run), False, False), cfg, episodes, workers=workers,
+                                     start=TUNE_START))
+        rows.append((name, manifest["timings"]["train_s"], shielded, alone))
+        print(f"{name}: shielded TCR {shielded['tcr']:.3f}, alone TCR {alone['tcr']:.3f}, "
+              f"overrides {shielded['shield_overrides']:.3f}", file=sys.stderr, flush=True)
+    lines = [f"Hybrid trained for {steps:,} environment steps (seed {seed}) with each technique, scored on {episodes} "
+             f"tuning episodes (seeds {100_000 + TUNE_START} + k, disjoint from the evaluation's 100000 + k).", "",
+             "| technique | training | TCR | SS | return | shield overrides | network alone: TCR | SS | return |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, train_s, m, a in rows:
+        lines.append(f"| {name} | {train_s / 60:.1f} min | {m['tcr']:.3f} | {m['ss']:.3f} | {m['return']:.2f} | "
+                     f"{m['shield_overrides']:.3f} | {a['tcr']:.3f} | {a['ss']:.3f} | {a['return']:.2f} |")
+    return lines
+
+
 def _ci(ci) -> str:
     return f"{ci[0]:.3f}–{ci[1]:.3f}"
 
@@ -97,7 +134,19 @@ def main() -> None:
     ap.add_argument("--noise-episodes", type=int, default=None)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--note", default="", help="a line on the conditions (e.g. how loaded the machine was)")
+    ap.add_argument("--techniques", type=int, default=None, metavar="STEPS",
+                    help="compare the hybrid's safety techniques at this budget (section vehicle-techniques)")
+    ap.add_argument("--tune-episodes", type=int, default=100)
     args = ap.parse_args()
+
+    if args.techniques:
+        lines = [f"`python benchmarks/bench_vehicle.py {' '.join(sys.argv[1:])}`", ""]
+        if args.note:
+            lines += [args.note, ""]
+        lines += techniques(args.techniques, args.tune_episodes, args.out, args.workers)
+        update_section("vehicle-techniques", "Vehicle domain: the hybrid's safety techniques at a small budget",
+                       "\n".join(lines))
+        return
 
     speed = env_speed()
     runs = list(args.runs)

@@ -17,6 +17,9 @@ over the first 50 % of the steps. The hybrid's encoder is ego-attention over veh
 tokens (d = 64, 2 heads of 32, two post-LN blocks), ddqn/dqn an MLP (256, 256) like the
 SB3 peer's.
 
+The hybrid learns with shielding with punishment (``unsafe_penalty`` = 1: the network's
+unsafe first choice is stored with reward -1 as a terminal transition, ``cds.vehicle.train``),
+so that it respects the shield's rules by itself and the shield is a backstop.
 The hybrid drives with its safety shield (``shield``; thresholds in ``shield_settings``,
 ``cds.vehicle.spec.ShieldSettings``): unsafe meta-actions are masked when it explores and
 acts during training and when it recommends; ddqn/dqn are the plain algorithms.
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -59,6 +63,8 @@ class VehicleConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     shield: bool = False  # mask unsafe meta-actions before the greedy choice (cds.vehicle.safety)
     shield_settings: dict = field(default_factory=dict)  # ShieldSettings thresholds ({}: the defaults)
+    unsafe_penalty: float = 0.0  # shielding with punishment: reward of the stored unsafe first choice (> 0: on)
+    safety_cost: float = 0.0  # subtracted from the reward of a step that ends with THW < 1 s or TTC < 3 s
 
     def __post_init__(self) -> None:
         if self.env_id not in ENV_IDS:
@@ -92,6 +98,13 @@ class VehicleConfig:
             raise _err("learner", self.learner.algo, f"algo must be one of {', '.join(ALGOS)}")
         if not isinstance(self.shield, bool):
             raise _err("shield", self.shield, "must be true or false")
+        for name in ("unsafe_penalty", "safety_cost"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v < math.inf):
+                raise _err(name, v, "must be a finite number >= 0")
+            object.__setattr__(self, name, float(v))
+        if self.unsafe_penalty > 0 and not self.shield:
+            raise _err("unsafe_penalty", self.unsafe_penalty, "needs the safety shield (shield = true)")
         valid = [f.name for f in dataclasses.fields(ShieldSettings)]
         if not isinstance(self.shield_settings, dict) or any(k not in valid for k in self.shield_settings):
             raise _err("shield_settings", self.shield_settings, f"keys must be among {', '.join(valid)}")
@@ -158,17 +171,22 @@ def _learner(preset: str, algo: str, seed: int, steps: int) -> LearnerConfig:
 
 
 PRESET_NAMES = ("default", "paper")
+UNSAFE_PENALTY = 1.0  # the shielded presets' punishment: highway-env's rewards are in [0, 1] per step
 
 
 def vehicle_preset(name: str = "default", *, algo: str = "hybrid", seed: int = 42, steps: int | None = None,
-                   env_id: str = "highway-fast-v0", shield: bool | None = None) -> VehicleConfig:
+                   env_id: str = "highway-fast-v0", shield: bool | None = None,
+                   unsafe_penalty: float | None = None) -> VehicleConfig:
     """The preset ``name`` for ``algo``; ``steps`` overrides the environment-step budget.
-    ``shield``: None = on for the hybrid, off for the ddqn/dqn baselines (the plain algorithms)."""
+    ``shield``: None = on for the hybrid, off for the ddqn/dqn baselines (the plain algorithms).
+    ``unsafe_penalty``: None = ``UNSAFE_PENALTY`` with the shield (shielding with punishment), 0 without."""
     if name not in PRESET_NAMES:
         raise ValueError(ERR_BAD_CHOICE.format(cls="preset", name="name", value=name, choices=", ".join(PRESET_NAMES)))
     if algo not in ALGOS:
         raise ValueError(ERR_BAD_CHOICE.format(cls="preset", name="algo", value=algo, choices=", ".join(ALGOS)))
     n = VehicleConfig.steps if steps is None else steps
+    shielded = (algo == "hybrid") if shield is None else bool(shield)
+    penalty = (UNSAFE_PENALTY if shielded else 0.0) if unsafe_penalty is None else unsafe_penalty
     return VehicleConfig(env_id=env_id, steps=n, seed=seed, learner=_learner(name, algo, seed, n),
                          learning_starts=min(VehicleConfig.learning_starts, max(n // 4, 1)),
-                         shield=(algo == "hybrid") if shield is None else bool(shield))
+                         shield=shielded, unsafe_penalty=penalty)

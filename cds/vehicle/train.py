@@ -5,11 +5,25 @@ The online loop, top to bottom, once per environment step t:
 
     eps_t = eps_start + min(1, t / (eps_fraction * steps)) (eps_end - eps_start)
     a_t   = uniform random action with probability eps_t, else argmax_a Q(s_t, a)
+           (with the safety shield: over the actions its rules allow in s_t)
     store (s_t, a_t, r_t, s_t+1, terminal = crashed) in the replay (ring buffer; PER
            priority = running max for the new transition)
     after ``learning_starts`` steps, every ``train_every`` steps: sample a batch,
            ``Learner.update`` (double target for hybrid/ddqn, PER weights for hybrid,
            soft target update tau), new priorities |delta| + eps
+
+Shielding with punishment (``unsafe_penalty`` p > 0, the hybrid's default): the learner
+first proposes an action over all five (uniform with probability eps_t, else argmax Q).
+A proposal the shield's rules forbid is stored as its own transition (s_t, proposal,
+-p, s_t, terminal), so that the value of an unsafe action is learned (it converges to
+-p, below every safe action's, as the rewards are >= 0) instead of never being trained;
+the shield's choice is then executed as above. A safe proposal is executed as proposed.
+Without punishment the network's first choice in a state near traffic stays untrained
+and is unsafe on most steps (benchmarks/RESULTS.md).
+
+Safety cost (``safety_cost`` c > 0): the stored reward of a step is r_t - c when the step
+ends in a crash or with a time headway < 1 s or a time to collision < 3 s to the vehicle
+ahead (the true state, the SS thresholds of ``cds.vehicle.evaluate``).
 
 An episode ends on a crash (terminal: no bootstrap) or at the time limit (truncated: the
 next state is bootstrapped). The run directory has the clinical layout: config.json,
@@ -43,10 +57,12 @@ from .config import VehicleConfig, vehicle_preset
 from .env import (
     RULE_FEATURES,
     RULE_UNITS,
+    SafetyThresholds,
     drive_ego_by_idm,
     input_feature_names,
     make_env,
     rule_features,
+    safety_measures,
 )
 from .policies import RunPolicy, load_run_policy
 from .spec import ACTION_LABELS, KINEMATIC_FEATURES
@@ -55,6 +71,7 @@ DATA_FORMAT = "cds-vehicle-transitions"
 ERR_DATA = "{path}: not a cds vehicle transitions file ({reason})"
 ERR_DATA_ENV = "{path}: the transitions were logged with observation {got}, this config observes {want}"
 ERR_BEHAVIOUR = "--behaviour {value!r}: expected `idm`, `random` or a vehicle run directory"
+SAFE = SafetyThresholds()  # the safety cost's thresholds: those of the SS metric
 RULE_STATES = 5_000  # states (the latest in the replay) the rule tree is distilled on
 
 
@@ -81,7 +98,9 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     lc = config.learner
     n_features, n_actions = config.n_features, len(ACTION_LABELS)
     learner = Learner(lc, n_features, n_actions)
-    cap = min(lc.replay_capacity, config.steps)
+    punish = config.unsafe_penalty > 0
+    # with punishment a step can store two transitions (the unsafe first choice and the executed one)
+    cap = min(lc.replay_capacity, config.steps * (2 if punish else 1))
     sampler = PrioritizedReplay if lc.prioritized else UniformReplay
     replay = sampler(max(cap, 1), **_replay_kwargs(lc), size=0, rng=np.random.default_rng(lc.seed))
     obs_buf = np.zeros((cap, n_features), dtype=np.float32)
@@ -89,6 +108,7 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     act_buf = np.zeros(cap, dtype=np.int64)
     rew_buf = np.zeros(cap, dtype=np.float32)
     term_buf = np.zeros(cap, dtype=np.float32)
+    pun_buf = np.zeros(cap, dtype=bool)  # a punished unsafe first choice (not executed)
     rng = np.random.default_rng(config.seed)
     env = make_env(config)
     obs, _ = env.reset(seed=config.seed)
@@ -102,7 +122,8 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     grad_steps = 0
     rules = config.shield_rules
     obs_config = config.env_config["observation"]
-    masked_steps = 0
+    masked_steps = unsafe_choices = win_unsafe = 0
+    first_choice = np.zeros(1, dtype=np.int64)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -112,15 +133,29 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
             if rules is not None:  # shielded exploration and control: unsafe actions are never taken
                 allowed = ~safety.unsafe_mask(obs.reshape(1, -1, len(KINEMATIC_FEATURES)), rules, obs_config)[0]
                 masked_steps += int(not allowed.all())
-            if rng.random() < eps:
+            explore = rng.random() < eps
+            if punish:  # the learner proposes over all actions; an unsafe proposal is stored, punished
+                first_choice[0] = int(rng.integers(n_actions)) if explore else int(learner.greedy(obs[None])[0])
+                if not allowed[first_choice[0]]:
+                    i = int(replay.add(1)[0])
+                    obs_buf[i], next_buf[i], act_buf[i] = obs, obs, first_choice[0]
+                    rew_buf[i], term_buf[i], pun_buf[i] = -config.unsafe_penalty, 1.0, True
+                    unsafe_choices += 1
+                    win_unsafe += 1
+            if explore:
                 a = int(rng.integers(n_actions)) if allowed is None else int(rng.choice(np.flatnonzero(allowed)))
             else:
                 a = int(learner.greedy(obs[None], None if allowed is None else allowed[None])[0])
+            if punish and allowed[first_choice[0]]:
+                a = int(first_choice[0])  # a safe proposal is executed as proposed
             nxt, r, terminated, truncated, _ = env.step(a)
             nxt = nxt.reshape(-1)
+            if config.safety_cost > 0:
+                _, thw, ttc = safety_measures(env)
+                r = float(r) - config.safety_cost * float(terminated or thw < SAFE.thw_s or ttc < SAFE.ttc_s)
             i = int(replay.add(1)[0])
             obs_buf[i], next_buf[i], act_buf[i], rew_buf[i] = obs, nxt, a, r
-            term_buf[i] = float(terminated)
+            term_buf[i], pun_buf[i] = float(terminated), False
             ep_ret += float(r)
             ep_len += 1
             if terminated or truncated:
@@ -149,11 +184,12 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
                     "epsilon": eps,
                     "loss": float(np.mean(losses)) if losses else None,
                     "gradient_steps": grad_steps,
+                    "unsafe_first_choices": win_unsafe / log_every if (t + 1) % log_every == 0 else None,
                     "steps_per_s": log_every / max(now - t_win, 1e-9) if (t + 1) % log_every == 0 else None,
                     "elapsed_s": now - t0,
                 }
                 history.append(rec)
-                losses, t_win, ep_win = [], now, len(episodes)
+                losses, t_win, ep_win, win_unsafe = [], now, len(episodes), 0
                 if progress:
                     log(f"step {t + 1}/{config.steps}  episodes {len(episodes)}  "
                         f"return {_fmt(rec['mean_return'])}  crashes {_fmt(rec['crash_share'])}  "
@@ -165,11 +201,16 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     info = {
         "states": obs_buf[:filled],
         "actions": act_buf[:filled],
+        "next_states": next_buf[:filled],
+        "rewards": rew_buf[:filled],
+        "terminal": term_buf[:filled],
+        "punished": pun_buf[:filled],
         "env_steps": config.steps,
         "gradient_steps": grad_steps,
         "episodes": len(episodes),
         "crashes": int(sum(e.crashed for e in episodes)),
         "shield_masked_steps": masked_steps,
+        "unsafe_first_choices": unsafe_choices,  # punished proposals (stored with -unsafe_penalty)
         "wall_s": time.perf_counter() - t0,
     }
     return learner, history, info
@@ -321,11 +362,14 @@ def distill_rules(learner, states: np.ndarray, *, seed: int = 0, shield=None, ob
 
 def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | None = None, seed: int = 42,
               env_id: str = "highway-fast-v0", out: str | Path = "runs", offline: str | Path | None = None,
-              offline_steps: int | None = None, shield: bool | None = None, progress: bool = True) -> Path:
+              offline_steps: int | None = None, shield: bool | None = None, unsafe_penalty: float | None = None,
+              safety_cost: float = 0.0, progress: bool = True) -> Path:
     """Train and write a run directory; returns its path (manifest.json written last).
-    ``shield``: None = the preset's (on for the hybrid), True/False to force it."""
+    ``shield``: None = the preset's (on for the hybrid), True/False to force it;
+    ``unsafe_penalty`` (None: the preset's) and ``safety_cost`` as in ``VehicleConfig``."""
     t0 = time.perf_counter()
-    config = vehicle_preset(preset, algo=algo, seed=seed, steps=steps, env_id=env_id, shield=shield)
+    config = vehicle_preset(preset, algo=algo, seed=seed, steps=steps, env_id=env_id, shield=shield,
+                            unsafe_penalty=unsafe_penalty).replace(safety_cost=safety_cost)
     data_meta = None
     if offline is not None:
         tr, data_meta = load_transitions(offline)
@@ -349,7 +393,8 @@ def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | Non
         log(f"training {algo} online on {config.env_id} for {config.steps} environment steps")
         learner, history, info = train_online(config, progress=progress)
         states = info.pop("states")
-        info.pop("actions")
+        for key in ("actions", "next_states", "rewards", "terminal", "punished"):
+            info.pop(key)
         train_metrics = {k: v for k, v in info.items()}
     else:
         log(f"training {algo} offline on {len(tr)} logged transitions ({config.learner.max_steps} gradient steps)")

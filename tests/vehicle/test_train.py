@@ -10,7 +10,7 @@ def test_online_training_smoke():
     assert cfg.learning_starts == 37  # a quarter of a short budget
     learner, history, info = train_online(cfg, progress=False, log_every=50)
     assert info["env_steps"] == 150 and info["gradient_steps"] == 150 - 37
-    assert len(info["states"]) == 150 and info["episodes"] >= 1
+    assert info["episodes"] >= 1
     assert [h["step"] for h in history] == [50, 100, 150]
     assert history[0]["epsilon"] > history[-1]["epsilon"] == cfg.epsilon(149)
     assert all(np.isfinite(h["loss"]) for h in history[1:])
@@ -18,9 +18,38 @@ def test_online_training_smoke():
     assert q.shape == (5, 5) and np.isfinite(q).all()
     assert learner._kernel is None and learner.online.encoder.n_tokens == 5
     # the shield was on while exploring and acting: no executed action breaks a rule
-    unsafe = unsafe_mask(info["states"].reshape(-1, 5, 5), cfg.shield_rules)
-    assert not unsafe[np.arange(150), info["actions"]].any()
+    done = ~info["punished"]  # executed transitions (the others are punished unsafe first choices)
+    assert int(done.sum()) == 150 and len(info["states"]) == 150 + info["unsafe_first_choices"]
+    unsafe = unsafe_mask(info["states"][done].reshape(-1, 5, 5), cfg.shield_rules)
+    assert not unsafe[np.arange(150), info["actions"][done]].any()
     assert 0 <= info["shield_masked_steps"] == int(unsafe.any(axis=1).sum())
+
+
+def test_punishment_stores_each_unsafe_first_choice_as_a_terminal_penalty():
+    cfg = vehicle_preset("default", algo="hybrid", steps=120, seed=5).replace(unsafe_penalty=2.5)
+    _, history, info = train_online(cfg, progress=False, log_every=60)
+    p = info["punished"]
+    assert info["unsafe_first_choices"] == int(p.sum()) > 0  # epsilon ~1: random proposals break rules
+    assert sum(h["unsafe_first_choices"] * 60 for h in history) == p.sum()
+    # (s, the unsafe proposal, -penalty, s, terminal): a rule forbids the stored action in s
+    np.testing.assert_array_equal(info["next_states"][p], info["states"][p])
+    assert (info["rewards"][p] == -2.5).all() and (info["terminal"][p] == 1).all()
+    unsafe = unsafe_mask(info["states"].reshape(-1, 5, 5), cfg.shield_rules)
+    rows = np.arange(len(p))
+    assert unsafe[rows[p], info["actions"][p]].all() and not unsafe[rows[~p], info["actions"][~p]].any()
+    # each punished proposal is followed by the executed transition from the same state
+    nxt = np.flatnonzero(p) + 1
+    np.testing.assert_array_equal(info["states"][nxt], info["states"][p])
+    assert not p[nxt].any()
+
+
+def test_safety_cost_lowers_the_reward_of_unsafe_steps_only():
+    base = vehicle_preset("default", algo="ddqn", steps=160, seed=2)
+    _, _, plain = train_online(base, progress=False, log_every=80)
+    _, _, cost = train_online(base.replace(safety_cost=0.75), progress=False, log_every=80)
+    diff = plain["rewards"] - cost["rewards"]  # the same seed: the same actions until training differs
+    n = min(len(diff), base.learning_starts)  # before the first gradient step the policies are identical
+    assert set(np.round(diff[:n], 6).tolist()) <= {0.0, 0.75} and (diff[:n] > 0).any()
 
 
 def test_unshielded_training_explores_every_action():

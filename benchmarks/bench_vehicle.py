@@ -180,7 +180,8 @@ def main() -> None:
     lines += ["| run | env steps | training wall time |", "|---|---:|---:|"]
     for i in infos:
         lines.append(f"| {i['name']} | {i['steps']:,} | {i['wall_s'] / 60:.1f} min |")
-    lines += ["", f"Evaluation: {res['episodes']} episodes per policy (seeds 100000 + k, the same for every policy); "
+    lines += ["", f"Evaluation: {res['episodes']} episodes per policy (seeds 100000 + k, the same for every policy), "
+              f"{res['workers']} worker process(es); "
               f"SS counts steps with THW ≥ {res['thresholds']['thw_s']:g} s and TTC ≥ {res['thresholds']['ttc_s']:g} s; "
               f"95% CIs Wilson (rates) and t (means). Evaluation took {eval_s / 60:.1f} min.", "",
               "| policy | TCR | 95% CI | SS | ER (per action) | return | 95% CI | speed m/s | shield overrides | "
@@ -191,6 +192,19 @@ def main() -> None:
         lines.append(f"| {name} | {m['tcr']:.3f} | {_ci(m['ci']['tcr'])} | {m['ss']:.3f} | {m['er']:.4f} | "
                      f"{m['return']:.2f} | {_ci(m['ci']['return'])} | {m['speed']:.2f} | {m['shield_overrides']:.3f} | "
                      f"{m['latency_ms']['p50']:.2f} / {m['latency_ms']['p95']:.2f} | {counts} |")
+    if res.get("network_alone"):
+        lines += ["", "The network and the shield apart: each shielded run's own network driving without the shield "
+                  "(`NAME_no_shield`, same weights and episodes), and the steps where the shield overrode the network, "
+                  "by the rule the network's first choice broke and by what it wanted.", "",
+                  "| run | with shield: TCR | network alone: TCR | SS | return | overrides (share of steps) | "
+                  "overridden steps by rule | the network wanted |", "|---|---:|---:|---:|---:|---:|---|---|"]
+        for name, alone_name in res["network_alone"].items():
+            m, a = res["policies"][name], res["policies"][alone_name]
+            sh = m["shield"]
+            rules = ", ".join(f"{k} {v}" for k, v in sh["by_rule"].items() if v) or "—"
+            wanted = ", ".join(f"{k} {v}" for k, v in sh["network_wanted"].items() if v) or "—"
+            lines.append(f"| {name} | {m['tcr']:.3f} | {a['tcr']:.3f} | {a['ss']:.3f} | {a['return']:.2f} | "
+                         f"{sh['overridden_steps']:,} ({m['shield_overrides']:.3f}) | {rules} | {wanted} |")
     if len(res["noise"]) > 1:
         lv = list(res["noise"])
         lines += ["", f"Sensor noise (relative, multiplicative on x, y, vx, vy; {res['noise_episodes']} episodes per "
@@ -207,11 +221,26 @@ def main() -> None:
                   "process waiting for a core on the shared machine)."]
     h = res["policies"].get("hybrid")
     p = res["policies"].get("sb3_dqn")
+    alone = res["policies"].get("hybrid_no_shield")
+    goals = []
+    if h:
+        goals.append(f"hybrid TCR ≥ 0.95: **{'met' if h['tcr'] >= 0.95 else 'not met'}** ({h['tcr']:.3f})")
+        goals.append(f"shield overrides ≤ 5 % of steps: **{'met' if h['shield_overrides'] <= 0.05 else 'not met'}** "
+                     f"({100 * h['shield_overrides']:.1f} %)")
+    if alone:
+        goals.append(f"network alone TCR ≥ 0.85: **{'met' if alone['tcr'] >= 0.85 else 'not met'}** "
+                     f"({alone['tcr']:.3f})")
     if h and p:
-        met = h["tcr"] >= 0.9 and h["return"] >= p["return"] and h["speed"] >= p["speed"]
-        lines += ["", f"Target TCR ≥ 0.90 with return and speed ≥ SB3 DQN's at the same budget: "
-                  f"**{'met' if met else 'not met'}** (hybrid TCR {h['tcr']:.3f}, return {h['return']:.2f} vs "
-                  f"{p['return']:.2f}, speed {h['speed']:.2f} vs {p['speed']:.2f} m/s)."]
+        ok = h["ss"] >= p["ss"] and h["return"] >= p["return"]
+        goals.append(f"hybrid SS and return ≥ SB3 DQN's: **{'met' if ok else 'not met'}** (SS {h['ss']:.3f} vs "
+                     f"{p['ss']:.3f}, return {h['return']:.2f} vs {p['return']:.2f})")
+    elif h:
+        goals.append("hybrid SS and return ≥ SB3 DQN's: **not measured** (no sb3_dqn run in this evaluation)")
+    goals.append(f"evaluation ≤ 15 min: **{'met' if eval_s <= 900 else 'not met'}** ({eval_s / 60:.1f} min for "
+                 f"{sum(m['n_episodes'] for m in res['policies'].values()):,} episodes in all"
+                 f" + {res['noise_episodes']} per noise level and run)")
+    if goals:
+        lines += ["", "Goals (docs/vehicle.md): " + "; ".join(goals) + "."]
     update_section("vehicle", "Vehicle domain: highway-fast-v0", "\n".join(lines))
     print(json.dumps({"latency": lat, "policies": {k: {x: v[x] for x in ("tcr", "ss", "er", "return", "speed")}
                                                    for k, v in res["policies"].items()}}, indent=1))

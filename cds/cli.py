@@ -338,9 +338,10 @@ def vehicle_collect(out, steps, behaviour, epsilon, seed, env_id) -> None:
 @click.option("--peer", "peers", multiple=True, help="Another vehicle run to compare (ddqn, dqn, sb3_dqn); repeatable.")
 @click.option("--episodes", type=click.IntRange(min=1), default=1000, show_default=True)
 @click.option("--noise", default="0,0.05,0.1,0.2", show_default=True, help="Sensor-noise levels (relative).")
-@click.option("--noise-episodes", type=click.IntRange(min=1), default=None,
-              help="Episodes per noise level > 0 (default: --episodes).")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--noise-episodes", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Episodes per noise level > 0.")
+@click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Worker processes (1: evaluate in this process); the records do not depend on it.")
 @click.option("--shield-ablation/--no-shield-ablation", default=True, show_default=True,
               help="Also evaluate a shielded run without its shield (as NAME_no_shield).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
@@ -359,6 +360,11 @@ def vehicle_evaluate(run, peers, episodes, noise, noise_episodes, workers, shiel
         click.echo(f"{name:>8}: TCR {m['tcr']:.3f} {m['ci']['tcr']}  SS {m['ss']:.3f}  ER {m['er']:.4f}  "
                    f"return {m['return']:.2f}  speed {m['speed']:.2f} m/s  latency P95 {m['latency_ms']['p95']:.2f} ms  "
                    f"shield overrides {m['shield_overrides']:.3f}")
+        if m["shield"]["overridden_steps"]:
+            rules = ", ".join(f"{k} {v}" for k, v in m["shield"]["by_rule"].items() if v)
+            wanted = ", ".join(f"{k} {v}" for k, v in m["shield"]["network_wanted"].items() if v)
+            click.echo(f"{'':>10}overridden steps by rule: {rules}; the network wanted: {wanted}")
+    click.echo(f"evaluated in {res['wall_s'] / 60:.1f} min with {res['workers']} worker(s)")
 
 
 @vehicle.command("explain")

@@ -15,7 +15,10 @@ Metrics (docs/vehicle.md): TCR = episodes that reach the time limit without a co
 episodes; SS = safe steps / steps (THW >= 1 s and TTC >= 3 s, crashed steps unsafe); ER =
 collisions / actions; return = mean episode return; speed = mean ego speed over all steps;
 latency_ms = median and P95 per step; shield_overrides = steps where the safety shield
-changed the network's choice / steps. 95 % CIs: Wilson for TCR, SS and ER, Student t for
+changed the network's choice / steps, and ``shield`` the overridden steps by the rule the
+network's first choice broke and by the action it wanted (``shield_breakdown``). The
+network alone is the ``NAME_no_shield`` ablation of ``compare``: the same weights
+driving without the shield. 95 % CIs: Wilson for TCR, SS and ER, Student t for
 the mean return and speed. TCR is only claimed against a peer when the policy's mean
 return and speed are both at least the peer's (``tcr_counts``).
 """
@@ -35,8 +38,10 @@ from statsmodels.stats.proportion import proportion_confint
 from ..errors import CdsInputError
 from .config import VehicleConfig, vehicle_preset
 from .env import SafetyThresholds, add_sensor_noise, make_env, safety_measures
+from . import safety
 from .explain import VehicleExplainer
 from .policies import IDMPolicy, RandomPolicy, check_vehicle_run, load_run_policy, run_config, run_name
+from .spec import ACTION_LABELS
 
 EVAL_SEED_BASE = 100_000
 PEER = "sb3_dqn"
@@ -66,6 +71,8 @@ class EpisodeRecord:
     latency_ms: list[float] = field(default_factory=list)
     actions: list[int] = field(default_factory=list)
     overridden: list[bool] = field(default_factory=list)  # the safety shield changed the network's choice
+    network_actions: list[int] = field(default_factory=list)  # the network's own first choice (-1: not a network)
+    rules_fired: list[list[str]] = field(default_factory=list)  # per step, the rules that choice broke
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,12 +100,15 @@ def rollout(policy, config: VehicleConfig, k: int, *, noise: float = 0.0, env=No
             e = None
             if explainer is not None:  # the recommendation and its explanation from one forward pass
                 e = explainer.explain(seen[None])[0]
-                a, over = e.action, e.shield.overridden
+                a, over, wanted, fired = e.action, e.shield.overridden, e.shield.greedy_action, e.shield.violations
             else:
                 a = policy.act(seen, env)
                 over = getattr(policy, "last_overridden", False)
+                wanted, fired = getattr(policy, "last_network_action", -1), getattr(policy, "last_violations", ())
             rec.latency_ms.append((time.perf_counter() - t0) * 1e3)
             rec.overridden.append(bool(over))
+            rec.network_actions.append(int(wanted))
+            rec.rules_fired.append(list(fired))
             if on_step is not None:
                 on_step(rec.length, seen, a, env, e)
             kin, r, terminated, truncated, info = env.step(a)
@@ -156,6 +166,7 @@ def metrics(records: list[EpisodeRecord], thresholds: SafetyThresholds = SafetyT
     speeds = [s for r in records for s in r.speeds]
     lat = np.asarray([x for r in records for x in r.latency_ms], dtype=np.float64)
     overrides = int(sum(sum(r.overridden) for r in records))
+    shield = shield_breakdown(records)
     return {
         "tcr": completed / n_ep if n_ep else math.nan,
         "ss": safe / steps if steps else math.nan,
@@ -167,10 +178,30 @@ def metrics(records: list[EpisodeRecord], thresholds: SafetyThresholds = SafetyT
         "ci": {"tcr": wilson(completed, n_ep), "ss": wilson(safe, steps), "er": wilson(collisions, steps),
                "return": t_interval(returns), "speed": t_interval(speeds)},
         "shield_overrides": overrides / steps if steps else math.nan,
+        "shield": shield,
         "n_episodes": n_ep,
         "n_steps": steps,
         "collisions": collisions,
     }
+
+
+def shield_breakdown(records: list[EpisodeRecord]) -> dict:
+    """The shield apart from the network, over the overridden steps: how many there were,
+    which rule the network's own first choice broke (a step can break several) and what
+    the network wanted (counts by rule name and by action label)."""
+    by_rule = {name: 0 for name in safety.RULE_NAMES}
+    wanted = {label: 0 for label in ACTION_LABELS}
+    n = 0
+    for r in records:
+        for over, a, fired in zip(r.overridden, r.network_actions, r.rules_fired):
+            if not over:
+                continue
+            n += 1
+            if 0 <= a < len(ACTION_LABELS):
+                wanted[ACTION_LABELS[a]] += 1
+            for name in fired:
+                by_rule[name] = by_rule.get(name, 0) + 1
+    return {"overridden_steps": n, "by_rule": by_rule, "network_wanted": wanted}
 
 
 def parse_noise(text: str) -> list[float]:
@@ -215,24 +246,46 @@ def _episodes_job(job: tuple) -> list[dict]:
         env.close()
 
 
+CHUNK = 20  # episodes per job handed to a worker (small enough to balance, large enough to amortise)
+
+
+def _torch_one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def worker_pool(workers: int):
+    """A pool of ``workers`` spawned processes for ``run_episodes`` (one torch thread each), or
+    None for ``workers`` <= 1: evaluate in this process. Reuse one pool for many policies: a
+    worker keeps the latest policy loaded and starting a process costs seconds of imports."""
+    if workers <= 1:
+        return None
+    return mp.get_context("spawn").Pool(workers, initializer=_torch_one_thread)
+
+
 def run_episodes(spec: tuple, config: VehicleConfig, episodes: int, *, noise: float = 0.0, workers: int = 1,
-                 start: int = 0) -> list[EpisodeRecord]:
+                 start: int = 0, pool=None) -> list[EpisodeRecord]:
     """Episodes ``start .. start + episodes - 1`` of the policy ``spec`` (``("random",)``,
     ``("idm",)``, ``("run", path, explain)`` or ``("run", path, explain, False)``: without the
-    run's safety shield), in ``workers`` processes."""
+    run's safety shield), in ``workers`` processes (or on ``pool``, from ``worker_pool``).
+    Episode k depends only on k (its seeds), so the records are the same for any number of
+    workers (tests/vehicle)."""
     ks = list(range(start, start + episodes))
     cdict = config.to_dict()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    own = pool is None and workers > 1
     try:
-        if workers <= 1:
+        if own:
+            pool = worker_pool(workers)
+        if pool is None:
             out = _episodes_job((spec, cdict, ks, noise))
         else:
-            chunks = [ks[i::workers] for i in range(workers) if ks[i::workers]]
-            with mp.get_context("spawn").Pool(len(chunks)) as pool:
-                parts = pool.map(_episodes_job, [(spec, cdict, c, noise) for c in chunks])
-            out = sorted((d for p in parts for d in p), key=lambda d: d["episode"])
+            jobs = [(spec, cdict, ks[i:i + CHUNK], noise) for i in range(0, len(ks), CHUNK)]
+            out = sorted((d for p in pool.imap_unordered(_episodes_job, jobs) for d in p), key=lambda d: d["episode"])
     finally:
+        if own:
+            pool.close()
+            pool.join()
         torch.set_num_threads(threads)
     return [EpisodeRecord(**d) for d in out]
 
@@ -248,6 +301,7 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
     metrics}}, ...}."""
     config = None
     specs: dict[str, tuple] = {}
+    alone: dict[str, str] = {}  # shielded run -> its network-alone ablation
     for run in runs:
         run_dir, manifest = check_vehicle_run(run)
         name = run_name(manifest)
@@ -257,6 +311,7 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
         run_cfg = run_config(manifest)
         if shield_ablation and run_cfg.shield:
             specs[f"{name}_no_shield"] = ("run", str(run_dir), True, False)
+            alone[name] = f"{name}_no_shield"
         if config is None:
             config = run_cfg
     if config is None:
@@ -264,10 +319,25 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
     for b in baselines:
         specs[b] = (b,)
     out: dict = {"policies": {}, "noise": {}, "episodes": episodes, "env_id": config.env_id,
-                 "thresholds": asdict(thresholds), "peer": PEER, "seeds": f"{EVAL_SEED_BASE} + episode"}
+                 "thresholds": asdict(thresholds), "peer": PEER, "seeds": f"{EVAL_SEED_BASE} + episode",
+                 "network_alone": alone, "workers": workers}
+    t0 = time.perf_counter()
+    pool = worker_pool(workers)
+    try:
+        _compare_into(out, specs, config, episodes, noise_levels, noise_episodes, thresholds, pool, progress)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def _compare_into(out: dict, specs: dict, config, episodes: int, noise_levels, noise_episodes, thresholds, pool,
+                  progress) -> None:
     for name, spec in specs.items():
         t = time.perf_counter()
-        recs = run_episodes(spec, config, episodes, workers=workers)
+        recs = run_episodes(spec, config, episodes, pool=pool)
         out["policies"][name] = metrics(recs, thresholds)
         out["policies"][name]["wall_s"] = time.perf_counter() - t
         if progress:
@@ -287,14 +357,13 @@ def compare(runs: list, *, episodes: int = 1000, noise_levels=(0.0, 0.05, 0.1, 0
         for name, spec in specs.items():
             if spec[0] != "run" or len(spec) > 3:
                 continue  # random ignores the observation; the IDM ego reads the true state
-            recs = run_episodes(("run", spec[1], False), config, n_noise, noise=level, workers=workers)
+            recs = run_episodes(("run", spec[1], False), config, n_noise, noise=level, pool=pool)
             table[name] = _brief(metrics(recs, thresholds))
             if progress:
                 progress(f"{name} at noise {level:g}: TCR {table[name]['tcr']:.3f}")
         out["noise"][f"{level:g}"] = table
     out["noise_episodes"] = n_noise
-    return out
 
 
 def _brief(m: dict) -> dict:
-    return {k: m[k] for k in ("tcr", "ss", "er", "return", "speed", "shield_overrides", "ci", "n_episodes")}
+    return {k: m[k] for k in ("tcr", "ss", "er", "return", "speed", "shield_overrides", "shield", "ci", "n_episodes")}

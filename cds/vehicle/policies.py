@@ -52,14 +52,26 @@ class RunPolicy:
         self.name, self.learner, self.run_dir = name, learner, run_dir
         self.shield, self.obs_config = shield, obs_config
         self.last_overridden = False
+        self.last_network_action = -1  # the network's own first choice at the latest step
+        self.last_violations: tuple[str, ...] = ()  # the rules that choice broke
 
     def reset(self, env, rng) -> None:
         self.last_overridden = False
+        self.last_network_action, self.last_violations = -1, ()
 
     def act(self, kin: np.ndarray, env) -> int:
         kin = np.asarray(kin, dtype=np.float32)
-        a, over = self.act_batch(kin.reshape(1, -1))
+        obs = kin.reshape(1, -1)
+        q = self.learner.q_values(obs)
+        greedy = int(q[0].argmax())
+        self.last_network_action, self.last_overridden, self.last_violations = greedy, False, ()
+        if self.shield is None:
+            return greedy
+        kin3 = obs.reshape(1, -1, 5)
+        masks = safety.rule_masks(kin3, self.shield, self.obs_config)
+        a, over, _ = safety.shield(q, kin3, masks=masks)
         self.last_overridden = bool(over[0])
+        self.last_violations = safety.violations(kin3, np.array([greedy]), masks=masks)[0]
         return int(a[0])
 
     def act_batch(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

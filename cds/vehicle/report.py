@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,20 @@ def _figure(record) -> str:
     return figure_data_uri(fig)
 
 
+def shield_summary(infos) -> list[list[str]]:
+    """Summary rows on the shield apart from the network (``ShieldInfo`` per step): how often
+    it overrode the network, which rules the network's choice broke and what it wanted."""
+    infos = list(infos)
+    if not infos or not infos[0].enabled:
+        return []
+    over = [i for i in infos if i.overridden]
+    rules = Counter(v for i in over for v in i.violations)
+    wanted = Counter(i.greedy_label for i in over)
+    return [["shield overrides", f"{len(over)} of {len(infos)} steps ({100 * len(over) / len(infos):.0f} %)"],
+            ["rules the network's choice broke", ", ".join(f"{k} {n}" for k, n in rules.most_common()) or "none"],
+            ["what the network wanted", ", ".join(f"{k} {n}" for k, n in wanted.most_common()) or "—"]]
+
+
 def episode_report(run, *, episode: int, out: str | Path | None = None) -> Path:
     """Explain evaluation episode ``episode`` of ``run`` and render its PDF; returns the path
     (default: <run>/reports/vehicle-episode-<k>.pdf)."""
@@ -55,6 +70,7 @@ def episode_report(run, *, episode: int, out: str | Path | None = None) -> Path:
                ["mean speed", f"{o['mean_speed']:.2f} m/s"],
                ["safety shield", "on: " + "; ".join(safety.rule_texts(rules).values()) if (rules := res["shield"])
                 else "off"]]
+    summary += shield_summary([s.explanation.shield for s in res["steps"]])
     steps = []
     for s in res["steps"]:
         e = s.explanation

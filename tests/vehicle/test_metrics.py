@@ -61,3 +61,43 @@ def test_parse_noise():
         parse_noise("x")
     with pytest.raises(CdsInputError, match="expected comma-separated levels"):
         parse_noise("0,1.5")
+
+
+def test_shield_breakdown_counts_overridden_steps_by_rule_and_wanted_action():
+    from cds.vehicle.evaluate import shield_breakdown
+    from cds.vehicle.safety import RULE_NAMES
+
+    a, b, c = _episodes()
+    a.overridden, a.network_actions = [False, True, True], [1, 3, 0]
+    a.rules_fired = [[], ["faster_when_close", "keep_speed_when_closing"], ["lane_change_into_traffic"]]
+    b.overridden, b.network_actions, b.rules_fired = [True, False], [1, 0], [["keep_speed_when_closing"], []]
+    c.overridden, c.network_actions, c.rules_fired = [False], [1], [["faster_when_close"]]  # not overridden: ignored
+    m = metrics([a, b, c])
+    assert m["shield_overrides"] == pytest.approx(3 / 6)
+    sh = shield_breakdown([a, b, c])
+    assert m["shield"] == sh and sh["overridden_steps"] == 3
+    assert sh["by_rule"] == {"faster_when_close": 1, "keep_speed_when_closing": 2, "lane_change_into_traffic": 1}
+    assert set(sh["by_rule"]) == set(RULE_NAMES)
+    assert sh["network_wanted"] == {"LANE_LEFT": 1, "IDLE": 1, "LANE_RIGHT": 0, "FASTER": 1, "SLOWER": 0}
+    # baselines record no network choice (-1) and no override
+    d = EpisodeRecord(3, 0.0, 1, False, True, overridden=[False], network_actions=[-1], rules_fired=[[]])
+    assert shield_breakdown([d])["overridden_steps"] == 0
+
+
+@pytest.mark.slow
+def test_worker_pool_gives_the_records_of_one_process():
+    from cds.vehicle.config import vehicle_preset
+    from cds.vehicle.evaluate import run_episodes, worker_pool
+
+    cfg = vehicle_preset("default")
+    pool = worker_pool(2)
+    try:
+        for spec in (("random",), ("idm",)):
+            one = run_episodes(spec, cfg, 3, start=7)
+            two = run_episodes(spec, cfg, 3, start=7, pool=pool)
+            strip = [{k: v for k, v in r.to_dict().items() if k != "latency_ms"} for r in one]
+            assert [r.episode for r in two] == [7, 8, 9]
+            assert strip == [{k: v for k, v in r.to_dict().items() if k != "latency_ms"} for r in two]
+    finally:
+        pool.close()
+        pool.join()

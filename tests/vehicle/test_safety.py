@@ -116,3 +116,18 @@ def test_policy_and_explanation_follow_the_shield():
     assert [e.action for e in plain] == q.argmax(1).tolist() and not plain[0].shield.enabled
     assert IDLE in exps[0].shield.masked_actions and SLOWER not in exps[0].shield.masked_actions
     assert LANE_LEFT in exps[0].shield.masked_actions
+
+
+def test_shield_summary_rows_of_the_episode_pdf():
+    from cds.explain.explanation import ShieldInfo
+    from cds.vehicle.report import shield_summary
+
+    def info(over, label="IDLE", broken=()):
+        return ShieldInfo(True, 1, label, over, tuple(broken), ())
+
+    rows = dict(shield_summary([info(False), info(True, "FASTER", ["faster_when_close", "keep_speed_when_closing"]),
+                                info(True, "FASTER", ["faster_when_close"]), info(False)]))
+    assert rows["shield overrides"] == "2 of 4 steps (50 %)"
+    assert rows["rules the network's choice broke"] == "faster_when_close 2, keep_speed_when_closing 1"
+    assert rows["what the network wanted"] == "FASTER 2"
+    assert shield_summary([ShieldInfo(False, 1, "IDLE", False, (), ())]) == []

@@ -27,19 +27,20 @@ from cds.vehicle.env import make_env  # noqa: E402
 from cds.vehicle.evaluate import compare  # noqa: E402
 
 
-def env_speed(steps: int = 200, seed: int = 0) -> float:
-    """Environment steps/s of highway-fast-v0 (random actions, resets included)."""
-    env = make_env(vehicle_preset())
+def env_speed(steps: int = 200, seed: int = 0, fast: bool = True) -> dict:
+    """Environment steps/s (wall) and CPU ms per step of highway-fast-v0 (random actions,
+    resets included); ``fast=False``: plain highway-env (no FastKinematics / FastRoad)."""
+    env = make_env(vehicle_preset(), fast=fast)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(steps):
         _, _, term, trunc, _ = env.step(int(rng.integers(5)))
         if term or trunc:
             env.reset()
-    dt = time.perf_counter() - t
+    dt, dc = time.perf_counter() - t, time.process_time() - c
     env.close()
-    return steps / dt
+    return {"steps_per_s": steps / dt, "cpu_ms": 1e3 * dc / steps}
 
 
 def explanation_latency(run: str, n: int = 500) -> dict:
@@ -78,6 +79,7 @@ def _run_info(run: str) -> dict:
     metrics = json.loads((Path(run) / "metrics.json").read_text())
     return {"name": "sb3_dqn" if m.get("trainer") == "stable-baselines3" else m["config"]["vehicle"]["learner"]["algo"],
             "steps": metrics["train"].get("env_steps"), "wall_s": metrics["train"].get("wall_s"),
+            "cpu_s": metrics["train"].get("cpu_s"),
             "run": run}
 
 
@@ -137,6 +139,7 @@ def main() -> None:
     ap.add_argument("--techniques", type=int, default=None, metavar="STEPS",
                     help="compare the hybrid's safety techniques at this budget (section vehicle-techniques)")
     ap.add_argument("--tune-episodes", type=int, default=100)
+    ap.add_argument("--eval-baselines", default="random,idm", help="baselines evaluated with the runs ('' for none)")
     args = ap.parse_args()
 
     if args.techniques:
@@ -148,7 +151,7 @@ def main() -> None:
                        "\n".join(lines))
         return
 
-    speed = env_speed()
+    speed, plain = env_speed(), env_speed(fast=False)
     runs = list(args.runs)
     if args.train:
         from cds.vehicle.policies import train_sb3_run
@@ -163,23 +166,27 @@ def main() -> None:
     levels = [float(x) for x in args.noise.split(",")]
     t = time.perf_counter()
     res = compare(runs, episodes=args.episodes, noise_levels=levels, noise_episodes=args.noise_episodes,
-                  workers=args.workers, progress=lambda m: print(m, file=sys.stderr, flush=True))
+                  workers=args.workers, baselines=tuple(b for b in args.eval_baselines.split(",") if b),
+                  progress=lambda m: print(m, file=sys.stderr, flush=True))
     eval_s = time.perf_counter() - t
     hybrid = next((i["run"] for i in infos if i["name"] == "hybrid"), None)
     lat = explanation_latency(hybrid) if hybrid else None
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "bench_vehicle.json").write_text(json.dumps({"compare": res, "latency": lat, "runs": infos,
-                                                                  "env_steps_per_s": speed}, indent=1))
+                                                                  "env_speed": speed, "env_speed_plain": plain}, indent=1))
 
     cmd = "python benchmarks/bench_vehicle.py " + " ".join(sys.argv[1:])
     lines = [f"`{cmd}`", ""]
     if args.note:
         lines += [args.note, ""]
-    lines += [f"highway-fast-v0 ran at **{speed:.1f} environment steps/s** in this process (random actions, "
-              "resets included).", ""]
-    lines += ["| run | env steps | training wall time |", "|---|---:|---:|"]
+    lines += [f"highway-fast-v0 ran at **{speed['steps_per_s']:.1f} environment steps/s** in this process "
+              f"(random actions, resets included, 200 steps): {speed['cpu_ms']:.1f} ms of CPU per step, against "
+              f"{plain['cpu_ms']:.1f} ms for plain highway-env (`make_env(fast=False)`: without FastKinematics "
+              "and FastRoad).", ""]
+    lines += ["| run | env steps | training wall time | training CPU time |", "|---|---:|---:|---:|"]
     for i in infos:
-        lines.append(f"| {i['name']} | {i['steps']:,} | {i['wall_s'] / 60:.1f} min |")
+        cpu = f"{i['cpu_s'] / 60:.1f} min" if i.get("cpu_s") else "—"
+        lines.append(f"| {i['name']} | {i['steps']:,} | {i['wall_s'] / 60:.1f} min | {cpu} |")
     lines += ["", f"Evaluation: {res['episodes']} episodes per policy (seeds 100000 + k, the same for every policy), "
               f"{res['workers']} worker process(es); "
               f"SS counts steps with THW ≥ {res['thresholds']['thw_s']:g} s and TTC ≥ {res['thresholds']['ttc_s']:g} s; "

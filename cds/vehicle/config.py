@@ -7,9 +7,9 @@ learner (``cds.rl.config.LearnerConfig``, shared with the clinical domain).
 
 Presets
 -------
-``default``: 12 000 environment steps, sized for <= 20 minutes of training on one CPU core:
-the hybrid's run took 8.4 minutes here (about 24 steps/s with a gradient step each;
-``time cds vehicle train``, benchmarks/RESULTS.md). gamma = 0.8, lr 5e-4,
+``default``: 12 000 environment steps, sized for <= 20 minutes of training on one CPU core
+(one gradient step per environment step; the measured wall and CPU times are in
+benchmarks/RESULTS.md). gamma = 0.8, lr 5e-4,
 batch 32, 200 warm-up steps and a 15 000-transition replay follow highway-env's documented
 DQN settings; the target net is soft-updated with tau = 0.02 (the documented hard copy
 every 50 steps, as a rate). epsilon anneals linearly from 1.0 to 0.01 (the paper's range)

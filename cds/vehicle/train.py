@@ -118,6 +118,7 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     history: list[dict] = []
     losses: list[float] = []
     t0 = t_win = time.perf_counter()
+    cpu0 = time.process_time()
     ep_win = 0
     grad_steps = 0
     rules = config.shield_rules
@@ -212,6 +213,7 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
         "shield_masked_steps": masked_steps,
         "unsafe_first_choices": unsafe_choices,  # punished proposals (stored with -unsafe_penalty)
         "wall_s": time.perf_counter() - t0,
+        "cpu_s": time.process_time() - cpu0,  # this process's CPU time: the wall time on an idle core
     }
     return learner, history, info
 

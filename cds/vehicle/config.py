@@ -18,8 +18,9 @@ tokens (d = 64, 2 heads of 32, two post-LN blocks), ddqn/dqn an MLP (256, 256) l
 SB3 peer's.
 
 The hybrid learns with shielding with punishment (``unsafe_penalty`` = 1: the network's
-unsafe first choice is stored with reward -1 as a terminal transition, ``cds.vehicle.train``),
-so that it respects the shield's rules by itself and the shield is a backstop.
+unsafe first choice is stored with reward -1 as a terminal transition, ``cds.vehicle.train``)
+and a safety cost (``safety_cost`` = 0.5 off the reward of a step that ends with THW < 1 s
+or TTC < 3 s), so that it respects the shield's rules by itself and the shield is a backstop.
 The hybrid drives with its safety shield (``shield``; thresholds in ``shield_settings``,
 ``cds.vehicle.spec.ShieldSettings``): unsafe meta-actions are masked when it explores and
 acts during training and when it recommends; ddqn/dqn are the plain algorithms.
@@ -172,14 +173,18 @@ def _learner(preset: str, algo: str, seed: int, steps: int) -> LearnerConfig:
 
 PRESET_NAMES = ("default", "paper")
 UNSAFE_PENALTY = 1.0  # the shielded presets' punishment: highway-env's rewards are in [0, 1] per step
+# the shielded presets' safety cost: the best of the techniques compared at 2,000 steps
+# (benchmarks/RESULTS.md, vehicle-techniques)
+SAFETY_COST = 0.5
 
 
 def vehicle_preset(name: str = "default", *, algo: str = "hybrid", seed: int = 42, steps: int | None = None,
                    env_id: str = "highway-fast-v0", shield: bool | None = None,
-                   unsafe_penalty: float | None = None) -> VehicleConfig:
+                   unsafe_penalty: float | None = None, safety_cost: float | None = None) -> VehicleConfig:
     """The preset ``name`` for ``algo``; ``steps`` overrides the environment-step budget.
     ``shield``: None = on for the hybrid, off for the ddqn/dqn baselines (the plain algorithms).
-    ``unsafe_penalty``: None = ``UNSAFE_PENALTY`` with the shield (shielding with punishment), 0 without."""
+    ``unsafe_penalty``: None = ``UNSAFE_PENALTY`` with the shield (shielding with punishment), 0 without;
+    ``safety_cost``: None = ``SAFETY_COST`` with the shield, 0 without."""
     if name not in PRESET_NAMES:
         raise ValueError(ERR_BAD_CHOICE.format(cls="preset", name="name", value=name, choices=", ".join(PRESET_NAMES)))
     if algo not in ALGOS:
@@ -187,6 +192,7 @@ def vehicle_preset(name: str = "default", *, algo: str = "hybrid", seed: int = 4
     n = VehicleConfig.steps if steps is None else steps
     shielded = (algo == "hybrid") if shield is None else bool(shield)
     penalty = (UNSAFE_PENALTY if shielded else 0.0) if unsafe_penalty is None else unsafe_penalty
+    cost = (SAFETY_COST if shielded else 0.0) if safety_cost is None else safety_cost
     return VehicleConfig(env_id=env_id, steps=n, seed=seed, learner=_learner(name, algo, seed, n),
                          learning_starts=min(VehicleConfig.learning_starts, max(n // 4, 1)),
-                         shield=shielded, unsafe_penalty=penalty)
+                         shield=shielded, unsafe_penalty=penalty, safety_cost=cost)

@@ -12,7 +12,7 @@ The online loop, top to bottom, once per environment step t:
            ``Learner.update`` (double target for hybrid/ddqn, PER weights for hybrid,
            soft target update tau), new priorities |delta| + eps
 
-Shielding with punishment (``unsafe_penalty`` p > 0, the hybrid's default): the learner
+Shielding with punishment (``unsafe_penalty`` p > 0, on in the hybrid's presets): the learner
 first proposes an action over all five (uniform with probability eps_t, else argmax Q).
 A proposal the shield's rules forbid is stored as its own transition (s_t, proposal,
 -p, s_t, terminal), so that the value of an unsafe action is learned (it converges to
@@ -21,7 +21,7 @@ the shield's choice is then executed as above. A safe proposal is executed as pr
 Without punishment the network's first choice in a state near traffic stays untrained
 and is unsafe on most steps (benchmarks/RESULTS.md).
 
-Safety cost (``safety_cost`` c > 0): the stored reward of a step is r_t - c when the step
+Safety cost (``safety_cost`` c > 0, 0.5 in the hybrid's presets): the stored reward of a step is r_t - c when the step
 ends in a crash or with a time headway < 1 s or a time to collision < 3 s to the vehicle
 ahead (the true state, the SS thresholds of ``cds.vehicle.evaluate``).
 
@@ -365,13 +365,13 @@ def distill_rules(learner, states: np.ndarray, *, seed: int = 0, shield=None, ob
 def train_run(*, preset: str = "default", algo: str = "hybrid", steps: int | None = None, seed: int = 42,
               env_id: str = "highway-fast-v0", out: str | Path = "runs", offline: str | Path | None = None,
               offline_steps: int | None = None, shield: bool | None = None, unsafe_penalty: float | None = None,
-              safety_cost: float = 0.0, progress: bool = True) -> Path:
+              safety_cost: float | None = None, progress: bool = True) -> Path:
     """Train and write a run directory; returns its path (manifest.json written last).
     ``shield``: None = the preset's (on for the hybrid), True/False to force it;
-    ``unsafe_penalty`` (None: the preset's) and ``safety_cost`` as in ``VehicleConfig``."""
+    ``unsafe_penalty`` and ``safety_cost`` as in ``VehicleConfig`` (None: the preset's)."""
     t0 = time.perf_counter()
     config = vehicle_preset(preset, algo=algo, seed=seed, steps=steps, env_id=env_id, shield=shield,
-                            unsafe_penalty=unsafe_penalty).replace(safety_cost=safety_cost)
+                            unsafe_penalty=unsafe_penalty, safety_cost=safety_cost)
     data_meta = None
     if offline is not None:
         tr, data_meta = load_transitions(offline)

@@ -243,11 +243,17 @@ def main() -> None:
                      f"{p['ss']:.3f}, return {h['return']:.2f} vs {p['return']:.2f})")
     elif h:
         goals.append("hybrid SS and return ≥ SB3 DQN's: **not measured** (no sb3_dqn run in this evaluation)")
-    goals.append(f"evaluation ≤ 15 min: **{'met' if eval_s <= 900 else 'not met'}** ({eval_s / 60:.1f} min for "
-                 f"{sum(m['n_episodes'] for m in res['policies'].values()):,} episodes in all"
-                 f" + {res['noise_episodes']} per noise level and run)")
+    n_eval = sum(m["n_episodes"] for m in res["policies"].values())
+    noisy = [x for x in res["noise"] if x != "0"]
+    extra = f", plus {res['noise_episodes']} per noise level > 0 and run" if noisy else ""
+    if res["episodes"] >= 1000:
+        goals.append(f"evaluation of 1,000 episodes ≤ 15 min: **{'met' if eval_s <= 900 else 'not met'}** "
+                     f"({eval_s / 60:.1f} min for {n_eval:,} episodes in all{extra})")
+    else:
+        goals.append(f"evaluation of 1,000 episodes ≤ 15 min: **not measured** ({eval_s / 60:.1f} min for "
+                     f"{n_eval:,} episodes in all{extra})")
     if goals:
-        lines += ["", "Goals (docs/vehicle.md): " + "; ".join(goals) + "."]
+        lines += ["", f"Goals, on these {res['episodes']:,} episodes per policy: " + "; ".join(goals) + "."]
     update_section("vehicle", "Vehicle domain: highway-fast-v0", "\n".join(lines))
     print(json.dumps({"latency": lat, "policies": {k: {x: v[x] for x in ("tcr", "ss", "er", "return", "speed")}
                                                    for k, v in res["policies"].items()}}, indent=1))

@@ -2,7 +2,13 @@
 
 The shield reads the state in clinical units (charted values carried forward) and masks
 the actions that break a safety rule; the behaviour constraint (BCQ-style, if the model
-has one) masks actions the clinicians rarely took. Shield decisions are reported.
+has one) masks actions the clinicians rarely took. Both filters are reported in the
+:class:`Decision`: the behaviour model's probabilities pi_hat_b(a | s), the ratio
+pi_hat_b(a | s) / max_a' pi_hat_b(a' | s) that the constraint compares with its threshold,
+the actions it kept, and the actions the shield masked.
+
+``decide_from_q`` runs the same decision on Q-values computed elsewhere (an explainer's own
+forward pass), so that the explanation and the recommendation cannot drift apart.
 """
 
 from __future__ import annotations
@@ -12,17 +18,41 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cohort.catalog import N_ACTIONS, VARIABLE_NAMES
-from .simulator.safety import RULE_NAMES, unsafe_mask, violations
+from .rl.targets import bcq_mask
+from .simulator.safety import RULE_NAMES, violations
+
+ERR_Q_SHAPE = "decide_from_q: expected Q-values of shape ({n}, {a}), got {shape}"
 
 
 @dataclass
 class Decision:
     actions: np.ndarray  # (N,) the recommendation
     q_values: np.ndarray  # (N, A)
-    greedy: np.ndarray  # (N,) argmax Q before the shield
+    greedy: np.ndarray  # (N,) argmax Q over the behaviour-allowed actions, before the shield
     overridden: np.ndarray  # (N,) the shield changed the action
     unsafe: np.ndarray  # (N, A) actions masked by the shield
     violations: np.ndarray  # (N, n_rules) rules the unshielded greedy action breaks
+    unsafe_rules: np.ndarray | None = None  # (N, A, n_rules) the rules each action breaks (shield on)
+    allowed: np.ndarray | None = None  # (N, A) kept by the behaviour constraint (None: no constraint)
+    behaviour_probs: np.ndarray | None = None  # (N, A) pi_hat_b(a | s) (None: no constraint)
+    bcq_threshold: float | None = None  # the constraint keeps ratio >= threshold
+
+    @property
+    def behaviour_ratio(self) -> np.ndarray | None:
+        """(N, A) pi_hat_b(a | s) / max_a' pi_hat_b(a' | s): what the threshold is compared with."""
+        if self.behaviour_probs is None:
+            return None
+        p = np.asarray(self.behaviour_probs, dtype=np.float64)
+        return p / p.max(axis=1, keepdims=True)
+
+    @property
+    def candidates(self) -> np.ndarray:
+        """(N, A) the actions the Q-network chose among: behaviour-allowed and (if any is) safe."""
+        allowed = np.ones_like(self.unsafe, dtype=bool) if self.allowed is None else self.allowed
+        ok = allowed & ~self.unsafe
+        none = ~ok.any(axis=1)
+        ok[none] = allowed[none]  # every allowed action unsafe: the shield stands aside
+        return ok
 
 
 def shield_applies(features, n_actions: int) -> bool:
@@ -40,28 +70,63 @@ class ModelPolicy:
     def values(self, clinical: np.ndarray) -> dict[str, np.ndarray]:
         return {name: clinical[:, i] for i, name in enumerate(self.featurizer.features)}
 
+    @property
+    def bcq_threshold(self) -> float | None:
+        """The behaviour constraint's threshold (None: the model has no constraint)."""
+        if getattr(self.learner, "bc", None) is None:
+            return None
+        return getattr(getattr(self.learner, "config", None), "bcq_threshold", None)
+
+    def behaviour(self, scaled: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(pi_hat_b(. | s), the actions the behaviour constraint keeps); (None, None) without one."""
+        thr = self.bcq_threshold
+        if thr is None:
+            return None, None
+        probs = self.learner.behaviour_probs(scaled)
+        return probs, np.asarray(bcq_mask(probs, thr), dtype=bool)
+
     def decide(self, clinical: np.ndarray, scaled: np.ndarray | None = None) -> Decision:
         """Recommend for states given in clinical units (and optionally already scaled)."""
         if scaled is None:
             scaled = self.featurizer.scale(clinical)
-        q = self.learner.q_values(scaled)
-        n = len(q)
-        allowed = self.learner.allowed_actions(scaled)
-        allowed = np.ones_like(q, dtype=bool) if allowed is None else allowed.copy()
+        return self.decide_from_q(clinical, scaled, self.learner.q_values(scaled))
+
+    def decide_from_q(self, clinical: np.ndarray, scaled: np.ndarray, q: np.ndarray) -> Decision:
+        """The decision of :meth:`decide` on Q-values ``q`` (N, A) already computed for ``scaled``."""
+        q = np.asarray(q)
+        n = len(scaled)
+        if q.shape != (n, self.n_actions):
+            raise ValueError(ERR_Q_SHAPE.format(n=n, a=self.n_actions, shape=q.shape))
+        probs, bc_allowed = self.behaviour(scaled)
+        allowed = np.ones_like(q, dtype=bool) if bc_allowed is None else bc_allowed.copy()
         qq = np.where(allowed, q, -np.inf)
         greedy = qq.argmax(axis=1)
         if self.shield:
             vals = self.values(clinical)
-            unsafe = unsafe_mask(vals, self.n_actions)
+            every = np.broadcast_to(np.arange(self.n_actions), (n, self.n_actions))
+            unsafe_rules = violations({k: np.asarray(x, dtype=float)[:, None] for k, x in vals.items()}, every)
+            unsafe = unsafe_rules.any(axis=-1)
             ok = allowed & ~unsafe
             ok[~ok.any(axis=1)] = allowed[~ok.any(axis=1)]  # every action unsafe: no shield for that state
             actions = np.where(ok, q, -np.inf).argmax(axis=1)
-            viol = violations(vals, greedy)
+            viol = unsafe_rules[np.arange(n), greedy]
         else:
             unsafe = np.zeros_like(allowed)
+            unsafe_rules = None
             actions = greedy
             viol = np.zeros((n, len(RULE_NAMES)), bool)
-        return Decision(actions, q, greedy, actions != greedy, unsafe, viol)
+        return Decision(
+            actions=actions,
+            q_values=q,
+            greedy=greedy,
+            overridden=actions != greedy,
+            unsafe=unsafe,
+            violations=viol,
+            unsafe_rules=unsafe_rules,
+            allowed=bc_allowed,
+            behaviour_probs=probs,
+            bcq_threshold=self.bcq_threshold,
+        )
 
 
 class SimulatorPolicy:

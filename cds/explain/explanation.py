@@ -1,22 +1,32 @@
-"""One explanation per recommendation: rule ∪ attention ∪ relevance (Algorithm 1, step 13).
+"""One explanation per recommendation, in the three steps the decision is made (Algorithm 1, step 13).
+
+A recommendation is made in three steps, and its explanation follows them:
+
+1. the behaviour constraint keeps the actions clinicians plausibly take in this state
+   (``behaviour``: the behaviour model's pi_hat_b(a | s) of every action, its ratio to the
+   most likely action, the threshold, and the actions it removed);
+2. the safety shield removes those that break a written rule (``shield``: the actions it
+   removed, each with the rules it breaks);
+3. the Q-network picks the best of what is left (``contrast``: why the recommendation a*
+   beats the runner-up a2, the best action left besides a*: LRP of the margin
+   Q(s, a*) - Q(s, a2), so that what does not differ between the two actions cancels).
 
 ``Explainer.explain(states)`` takes a batch of states in clinical units and returns one
-:class:`Explanation` per state:
+:class:`Explanation` per state, whose ``to_dict()`` has the keys of ``RECORD_KEYS``:
 
-- ``action`` / ``action_label`` / ``q_values``: the recommendation (greedy Q over the
-  allowed actions, after the safety shield) and Q(s, .) of every action;
+- ``action`` / ``action_label`` / ``q_values``: the recommendation and Q(s, .);
+- ``summary``: the decision in one sentence a clinician can read;
+- ``behaviour``, ``shield``, ``contrast``: the three steps above (``behaviour`` None when
+  the model has no constraint, ``contrast`` None when one action was left);
 - ``rule``: the distilled tree's decision path for the state (clinical units), its
-  action, support and purity, and whether the tree agrees with the network;
+  action, support and purity, and whether it agrees with the recommendation;
 - ``attention``: where the model looked: the [CLS] token's attention over the feature
   tokens, averaged over heads (rollout over layers), summing to 1;
-- ``relevance``: epsilon-LRP of Q(s, a) onto the input features, plus the share the biases
-  absorbed (``bias_relevance = Q(s, a) - sum_i R_i``);
-- ``shield``: the network's unshielded choice, whether the shield changed it and the rules
-  that choice breaks;
+- ``relevance``: epsilon-LRP of Q(s, a*) onto the input features, plus the share the
+  biases absorbed (``bias_relevance = Q(s, a*) - sum_i R_i``): how well the patient is
+  expected to do, not why this action (see ``contrast``);
 - ``ood``: Mahalanobis distance of the state to the training states and the flag;
 - ``latency_ms``: wall time of the explanation (a batch's time divided by its size).
-
-``to_dict()`` gives exactly those nine keys, JSON-ready.
 """
 
 from __future__ import annotations
@@ -33,20 +43,24 @@ from ..cohort.catalog import ACTION_LABELS, BY_NAME, N_ACTIONS
 from ..simulator.safety import RULE_NAMES, SAFETY_RULES
 from .lrp import EPSILON, LRPNet
 from .ood import OODModel
-from .rules import Rule, RuleSet, load_rules
+from .rules import Rule, RuleSet, flag_names, load_rules
 
 TOP_K = 5
 RECORD_KEYS = (
     "action",
     "action_label",
     "q_values",
+    "summary",
+    "behaviour",
+    "shield",
+    "contrast",
     "rule",
     "attention",
     "relevance",
-    "shield",
     "ood",
     "latency_ms",
 )
+BEHAVIOUR_RULE = "keeps action a when pi_hat_b(a | s) / max_a' pi_hat_b(a' | s) >= threshold (discrete BCQ)"
 ATTENTION_MEANING = (
     "where the model looked (the [CLS] token's attention over the features); not proof of cause"
 )
@@ -96,9 +110,14 @@ def top_order(scores: np.ndarray, k: int, *, by_abs: bool) -> np.ndarray:
 class RuleMatch:
     rule: Rule
     agrees: bool  # the tree's action is the recommendation
+    abstain: str | None = None  # why the rule is not shown (its held-out precision is too low)
+
+    @property
+    def shown(self) -> bool:
+        return self.abstain is None
 
     def to_dict(self) -> dict:
-        return {**self.rule.to_dict(), "agrees_with_model": self.agrees}
+        return {**self.rule.to_dict(), "agrees": self.agrees, "shown": self.shown, "abstain": self.abstain}
 
 
 @dataclass
@@ -128,16 +147,22 @@ class AttentionWeights:
 
 @dataclass
 class Relevance:
-    values: np.ndarray  # (F,) R_i for Q(s, a)
-    q_value: float  # Q(s, a): the relevance put in at the top
+    values: np.ndarray  # (F,) R_i for the target
+    q_value: float  # the target: the relevance put in at the top (Q(s, a) or a margin)
     state: np.ndarray = field(repr=False)
     ctx: _Context = field(repr=False)
     order: list[int] | None = field(default=None, repr=False)  # the top-k columns by |R|
+    target: str = "Q(s, a)"
+
+    @property
+    def total(self) -> float:
+        """sum_i R_i."""
+        return float(self.values.sum())
 
     @property
     def bias_relevance(self) -> float:
-        """Q(s, a) - sum_i R_i: absorbed by the biases, the [CLS] token and eps."""
-        return float(self.q_value - self.values.sum())
+        """target - sum_i R_i: absorbed by the biases, the [CLS] token and eps."""
+        return float(self.q_value) - self.total
 
     @property
     def bias_share(self) -> float | None:
@@ -152,20 +177,69 @@ class Relevance:
         return _top(self.ctx, self.values, self.state, "relevance", order)
 
     def to_dict(self) -> dict:
-        values = self.values.tolist()
-        total = float(sum(values))
-        bias = float(self.q_value) - total
         return {
-            "target": "Q(s, a)",
+            "target": self.target,
             "q_value": float(self.q_value),
             "method": "LRP",
             "rule": LRP_RULE,
             "epsilon": self.ctx.eps,
-            "per_feature": dict(zip(self.ctx.names, values)),
+            "per_feature": dict(zip(self.ctx.names, self.values.tolist())),
             "top": self.top(),
-            "sum": total,
-            "bias_relevance": bias,
-            "bias_share": bias / self.q_value if self.q_value != 0 else None,
+            "sum": self.total,
+            "bias_relevance": self.bias_relevance,
+            "bias_share": self.bias_share,
+        }
+
+
+@dataclass
+class BehaviourInfo:
+    """Step 1: the behaviour constraint (BCQ-style) in this state."""
+
+    threshold: float
+    probs: np.ndarray  # (A,) pi_hat_b(a | s)
+    allowed: tuple[int, ...]  # the actions it kept
+    ctx: _Context = field(repr=False)
+
+    @property
+    def ratio(self) -> np.ndarray:
+        """(A,) pi_hat_b(a | s) / max_a' pi_hat_b(a' | s): compared with the threshold."""
+        return self.probs / self.probs.max()
+
+    @property
+    def removed(self) -> tuple[int, ...]:
+        keep = set(self.allowed)
+        return tuple(a for a in range(len(self.probs)) if a not in keep)
+
+    def to_dict(self) -> dict:
+        ratio = self.ratio.tolist()
+        probs = self.probs.tolist()
+        return {
+            "rule": BEHAVIOUR_RULE,
+            "threshold": float(self.threshold),
+            "probs": probs,
+            "ratio": ratio,
+            "allowed_actions": list(self.allowed),
+            "removed": [
+                {"action": a, "label": self.ctx.label(a), "prob": probs[a], "ratio": ratio[a]} for a in self.removed
+            ],
+        }
+
+
+@dataclass
+class Contrast:
+    """Step 3: why the recommendation beats the runner-up (the best action left besides it)."""
+
+    runner_up: int
+    runner_up_label: str
+    margin: float  # Q(s, a*) - Q(s, a2)
+    relevance: Relevance  # of the margin
+
+    def to_dict(self) -> dict:
+        return {
+            "runner_up": self.runner_up,
+            "runner_up_label": self.runner_up_label,
+            "margin": float(self.margin),
+            "relevance": self.relevance.to_dict(),
         }
 
 
@@ -178,6 +252,9 @@ class ShieldInfo:
     violations: tuple[str, ...]  # safety rules the greedy action breaks
     masked_actions: tuple[int, ...]  # actions the shield ruled out in this state
     rule_texts: Mapping[str, str] | None = None  # rule name -> text (default: the clinical rules)
+    # step 2: the actions the behaviour constraint had kept and the shield removed, with the rules
+    # each breaks (the shield's other masked actions were already gone)
+    removed: tuple[tuple[int, str, tuple[str, ...]], ...] = ()
 
     def to_dict(self) -> dict:
         texts = _RULE_TEXT if self.rule_texts is None else self.rule_texts
@@ -188,6 +265,10 @@ class ShieldInfo:
             "overridden": self.overridden,
             "violations": [{"rule": v, "text": texts.get(v, v)} for v in self.violations],
             "masked_actions": list(self.masked_actions),
+            "removed": [
+                {"action": a, "label": label, "rules": [{"rule": r, "text": texts.get(r, r)} for r in rules]}
+                for a, label, rules in self.removed
+            ],
         }
 
 
@@ -223,6 +304,9 @@ class Explanation:
     ood: OODInfo | None
     latency_ms: float
     state: np.ndarray = field(repr=False)  # the state: clinical units, then one-hot columns
+    behaviour: BehaviourInfo | None = None  # step 1 (None: the model has no behaviour constraint)
+    contrast: Contrast | None = None  # step 3 (None: only the recommendation was left)
+    n_candidates: int | None = None  # actions left after steps 1 and 2
 
     @property
     def features(self) -> tuple[str, ...]:
@@ -236,13 +320,21 @@ class Explanation:
             "action": int(self.action),
             "action_label": self.action_label,
             "q_values": self.q_values.tolist(),
+            "summary": self.summary(),
+            "behaviour": None if self.behaviour is None else self.behaviour.to_dict(),
+            "shield": self.shield.to_dict(),
+            "contrast": None if self.contrast is None else self.contrast.to_dict(),
             "rule": None if self.rule is None else self.rule.to_dict(),
             "attention": None if self.attention is None else self.attention.to_dict(),
             "relevance": self.relevance.to_dict(),
-            "shield": self.shield.to_dict(),
             "ood": None if self.ood is None else self.ood.to_dict(),
             "latency_ms": float(self.latency_ms),
         }
+
+    def summary(self) -> str | None:
+        """The decision in one sentence: what each step removed, and why a* beat the runner-up
+        (None for an explanation built without the decision steps)."""
+        return None if self.n_candidates is None else decision_sentence(self)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
@@ -250,17 +342,23 @@ class Explanation:
     def text(self) -> str:
         """A few lines a clinician can read."""
         q = float(self.q_values[self.action])
-        lines = [f"recommendation: {self.action_label} (action {self.action}, Q = {q:.3f})"]
+        lines = [f"recommendation: {self.action_label} (action {self.action}, Q = {q:.3f})", f"  {self.summary()}"]
+        if self.contrast is not None:
+            c = self.contrast
+            rel = ", ".join(f"{t['feature']} = {_value(t)} ({t['relevance']:+.3f})" for t in c.relevance.top())
+            lines.append(
+                f"  why not {c.runner_up_label} (margin {c.margin:+.3f}; LRP of the margin): {rel}; "
+                f"features sum to {c.relevance.total:+.3f}, biases absorb {c.relevance.bias_relevance:+.3f}"
+            )
         if self.rule is None:
             lines.append("  rule: (no rules.json in this run)")
+        elif not self.rule.shown:
+            lines.append(f"  rule: {self.rule.abstain}")
         else:
             r = self.rule.rule
-            agree = (
-                "agrees with the model"
-                if self.rule.agrees
-                else f"the tree says {r.action_label}: it disagrees"
-            )
-            lines.append(f"  rule ({agree}; support {r.support}, purity {r.purity:.2f}):")
+            agree = "agrees with the recommendation" if self.rule.agrees else f"the tree says {r.action_label}: it disagrees"
+            held = "" if r.precision is None else f", held-out precision {r.precision:.2f}, coverage {r.coverage:.3f}"
+            lines.append(f"  rule ({agree}; support {r.support}, purity {r.purity:.2f}{held}):")
             lines.append(f"    {r.text}")
         if self.attention is not None:
             top = ", ".join(f"{t['feature']} {100 * t['weight']:.0f}%" for t in self.attention.top())
@@ -268,7 +366,7 @@ class Explanation:
         rel = ", ".join(f"{t['feature']} = {_value(t)} ({t['relevance']:+.3f})" for t in self.relevance.top())
         lines.append(
             f"  relevance for Q(s, a) (LRP-ε): {rel}; "
-            f"all features sum to {self.relevance.values.sum():+.3f}, "
+            f"all features sum to {self.relevance.total:+.3f}, "
             f"biases absorb {self.relevance.bias_relevance:+.3f}"
         )
         s = self.shield
@@ -289,6 +387,49 @@ class Explanation:
                 f" = {100 * o.quantile:.0f}th percentile of training states)"
             )
         return "\n".join(lines)
+
+
+def _join(items: Sequence[str]) -> str:
+    items = list(items)
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def decision_sentence(e: "Explanation", *, n_features: int = 2) -> str:
+    """One readable sentence: what the behaviour constraint and the shield removed, and why
+    the recommendation beats the runner-up (its ``n_features`` largest |relevance| terms)."""
+    n_actions = len(e.q_values)
+    parts = []
+    if e.behaviour is not None:
+        b = e.behaviour
+        parts.append(
+            f"the behaviour constraint kept {len(b.allowed)} of {n_actions} actions (it removed those clinicians "
+            f"rarely chose in such a state: probability below {100 * b.threshold:.0f} % of the most likely one)"
+        )
+    if e.shield.enabled and e.shield.removed:
+        removed = [f"{label} ({', '.join(rules)})" for _, label, rules in e.shield.removed]
+        parts.append(f"the safety shield removed {_join(removed)}")
+    elif e.shield.enabled:
+        parts.append("the safety shield removed none of them")
+    if e.contrast is not None:
+        c = e.contrast
+        top = c.relevance.top()[:n_features]
+        why = _join([f"{t['feature']} = {_value(t)} ({'for' if t['relevance'] > 0 else 'against'})" for t in top])
+        left = f"of the {e.n_candidates} actions left" if e.n_candidates else "of the actions left"
+        parts.append(
+            f"{left} it is preferred to {c.runner_up_label} by {c.margin:.3f} in Q, mostly because of {why}"
+        )
+    else:
+        parts.append("it was the only action left")
+    text = "; ".join(parts)
+    return f"{e.action_label}: {text}."
+
+
+def runner_up(q_values: np.ndarray, candidates: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """(N,) the best candidate action besides ``actions`` by Q; -1 where none is left."""
+    q = np.where(candidates, q_values, -np.inf)
+    q[np.arange(len(actions)), actions] = -np.inf
+    best = q.argmax(axis=1)
+    return np.where(np.isfinite(q.max(axis=1)), best, -1)
 
 
 def _value(t: dict) -> str:
@@ -335,7 +476,7 @@ class Explainer:
             int(top_k),
             float(eps),
         )
-        if rules is not None and tuple(rules.feature_names) != names:
+        if rules is not None and tuple(rules.feature_names) != self.rule_names(rules.uses_allowed_flags):
             raise ValueError(
                 f"the rules were fitted on {list(rules.feature_names)}, the model reads {list(names)}"
             )
@@ -343,14 +484,8 @@ class Explainer:
 
     def refresh(self) -> None:
         """Snapshot the network's weights (again)."""
-        from ..policy import ModelPolicy
-
         self.lrp = LRPNet(self.policy.learner.online, eps=self.eps)
         self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
-        # the policy's own decision logic (allowed actions, shield), fed with the Q-values of
-        # the explanation's forward pass instead of a second forward through the network
-        self._q = _GivenQ(self.policy.learner)
-        self._decider = ModelPolicy(self._q, self.featurizer, shield=bool(self.policy.shield))
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, shield: bool | None = None, top_k: int = TOP_K) -> "Explainer":
@@ -370,28 +505,36 @@ class Explainer:
     # ------------------------------------------------------------------ states
     def decide(self, clinical: np.ndarray, scaled: np.ndarray):
         """The policy's decision (``cds.policy.Decision``), Q-values from the snapshot."""
-        self._q.q = self.lrp.forward(scaled).q_values
-        try:
-            return self._decider.decide(clinical, scaled)
-        finally:
-            self._q.q = None
+        return self.policy.decide_from_q(clinical, scaled, self.lrp.forward(scaled).q_values)
 
     def decide_and_relevance(self, clinical: np.ndarray, scaled: np.ndarray):
         """(Decision, LRPResult for the recommended actions) from one forward pass."""
         fwd = self.lrp.forward(scaled)
-        self._q.q = fwd.q_values
-        try:
-            dec = self._decider.decide(clinical, scaled)
-        finally:
-            self._q.q = None
+        dec = self.policy.decide_from_q(clinical, scaled, fwd.q_values)
         return dec, self.lrp.relevance(fwd, dec.actions, attention=True)
 
-    def rule_inputs(self, clinical: np.ndarray, scaled: np.ndarray) -> np.ndarray:
-        """The tree's input: clinical features in clinical units, then the one-hot columns."""
+    def decide_and_attribute(self, clinical: np.ndarray, scaled: np.ndarray):
+        """(Decision, LRPResult of Q(s, a*), runner-up (N,) with -1 where none, LRPResult of
+        the margin Q(s, a*) - Q(s, a2)) from one forward pass."""
+        fwd = self.lrp.forward(scaled)
+        dec = self.policy.decide_from_q(clinical, scaled, fwd.q_values)
+        rest = runner_up(dec.q_values, dec.candidates, dec.actions)
+        q_rel = self.lrp.relevance(fwd, dec.actions, attention=True)
+        margin = self.lrp.relevance(fwd, dec.actions, attention=False, against=rest)
+        return dec, q_rel, rest, margin
+
+    def rule_names(self, allowed_flags: bool) -> tuple[str, ...]:
+        """The tree's input columns: the state's, then (``allowed_flags``) one flag per action."""
+        return self.ctx.names + (flag_names(self.ctx.action_labels) if allowed_flags else ())
+
+    def rule_inputs(self, clinical: np.ndarray, scaled: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
+        """The tree's input: clinical features in clinical units, then the one-hot columns,
+        then (given ``allowed``, (N, A) bool) the allowed-action flags as 0/1."""
         nc = self.ctx.n_clinical
-        if scaled.shape[1] == nc:
-            return clinical
-        return np.concatenate([clinical, scaled[:, nc:]], axis=1)
+        parts = [clinical] if scaled.shape[1] == nc else [clinical, scaled[:, nc:]]
+        if allowed is not None:
+            parts.append(np.asarray(allowed, dtype=np.float64))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
     def explain(
         self, clinical: np.ndarray, *, scaled: np.ndarray | None = None, stay_attrs=None
@@ -406,18 +549,25 @@ class Explainer:
             )
         if scaled is None:
             scaled = self.featurizer.scale(clinical, stay_attrs)
-        dec, lrp = self.decide_and_relevance(clinical, scaled)
+        dec, lrp, rest, margin = self.decide_and_attribute(clinical, scaled)
         state = self.rule_inputs(clinical, scaled)
-        tree_leaf = self.rules.apply(state) if self.rules is not None else None
+        tree_leaf = None
+        if self.rules is not None:
+            flags = dec.candidates if self.rules.uses_allowed_flags else None
+            tree_leaf = self.rules.apply(self.rule_inputs(clinical, scaled, flags))
         ood_d = self.ood.distance(scaled) if self.ood is not None else None
         n = len(clinical)
         ctx = self.ctx
         actions, greedy, overridden = dec.actions.tolist(), dec.greedy.tolist(), dec.overridden.tolist()
-        target = lrp.target.tolist()
+        target, rest, m_target = lrp.target.tolist(), rest.tolist(), margin.target.tolist()
         shield_on = bool(self.policy.shield)
         viol = dec.violations.tolist() if shield_on else None
         unsafe = dec.unsafe.tolist() if shield_on else None
+        unsafe_rules = dec.unsafe_rules if shield_on else None
+        allowed = dec.allowed.tolist() if dec.allowed is not None else None
+        n_cand = dec.candidates.sum(axis=1).tolist()
         rel_order = top_order(lrp.relevance, ctx.top_k, by_abs=True).tolist()
+        m_order = top_order(margin.relevance, ctx.top_k, by_abs=True).tolist()
         att_order = (
             top_order(lrp.attention, ctx.top_k, by_abs=False).tolist() if lrp.attention is not None else None
         )
@@ -427,34 +577,68 @@ class Explainer:
         for i in range(n):
             a = actions[i]
             rule, att = rule_and_attention(self.rules, leaves, lrp, i, a, self.method, state[i], ctx, att_order)
+            kept = range(len(dec.q_values[i])) if allowed is None else [j for j, ok in enumerate(allowed[i]) if ok]
             if shield_on:
                 v, u = viol[i], unsafe[i]
-                broken = tuple(RULE_NAMES[j] for j in range(len(v)) if v[j])
+                removed = tuple(
+                    (j, ctx.label(j), tuple(RULE_NAMES[r] for r in np.flatnonzero(unsafe_rules[i, j])))
+                    for j in kept
+                    if u[j]
+                )
                 shield = ShieldInfo(
-                    True,
-                    greedy[i],
-                    ctx.label(greedy[i]),
-                    overridden[i],
-                    broken,
-                    tuple(j for j in range(len(u)) if u[j]),
+                    enabled=True,
+                    greedy_action=greedy[i],
+                    greedy_label=ctx.label(greedy[i]),
+                    overridden=overridden[i],
+                    violations=tuple(RULE_NAMES[j] for j in range(len(v)) if v[j]),
+                    masked_actions=tuple(j for j in range(len(u)) if u[j]),
+                    removed=removed if len(removed) < len(kept) else (),  # all unsafe: the shield stood aside
                 )
             else:
-                shield = ShieldInfo(False, greedy[i], ctx.label(greedy[i]), overridden[i], (), ())
+                shield = ShieldInfo(
+                    enabled=False,
+                    greedy_action=greedy[i],
+                    greedy_label=ctx.label(greedy[i]),
+                    overridden=overridden[i],
+                    violations=(),
+                    masked_actions=(),
+                )
+            behaviour = None
+            if allowed is not None:
+                behaviour = BehaviourInfo(
+                    threshold=float(dec.bcq_threshold),
+                    probs=np.asarray(dec.behaviour_probs[i], dtype=np.float64),
+                    allowed=tuple(kept),
+                    ctx=ctx,
+                )
+            contrast = None
+            if rest[i] >= 0:
+                contrast = Contrast(
+                    runner_up=rest[i],
+                    runner_up_label=ctx.label(rest[i]),
+                    margin=m_target[i],
+                    relevance=Relevance(
+                        margin.relevance[i], m_target[i], state[i], ctx, m_order[i], target="Q(s, a*) - Q(s, a2)"
+                    ),
+                )
             ood = None
             if ood_d is not None:
                 ood = OODInfo(ood_d[i], self.ood.threshold, self.ood.quantile, ood_d[i] > self.ood.threshold)
             out.append(
                 Explanation(
-                    a,
-                    ctx.label(a),
-                    dec.q_values[i],
-                    rule,
-                    att,
-                    Relevance(lrp.relevance[i], target[i], state[i], ctx, rel_order[i]),
-                    shield,
-                    ood,
-                    0.0,
-                    state[i],
+                    action=a,
+                    action_label=ctx.label(a),
+                    q_values=dec.q_values[i],
+                    rule=rule,
+                    attention=att,
+                    relevance=Relevance(lrp.relevance[i], target[i], state[i], ctx, rel_order[i]),
+                    shield=shield,
+                    ood=ood,
+                    latency_ms=0.0,
+                    state=state[i],
+                    behaviour=behaviour,
+                    contrast=contrast,
+                    n_candidates=n_cand[i],
                 )
             )
         ms = (time.perf_counter() - t0) * 1e3 / max(n, 1)
@@ -468,29 +652,11 @@ def rule_and_attention(rules, leaves, lrp, i: int, action: int, method: str, val
     rule = None
     if leaves is not None:
         r = rules.rule(leaves[i])
-        rule = RuleMatch(r, r.action == action)
+        rule = RuleMatch(r, r.action == action, None if r.shown else rules.abstain_text)
     att = None
     if att_order is not None:
         att = AttentionWeights(lrp.attention[i], method, values, ctx, att_order[i])
     return rule, att
-
-
-class _GivenQ:
-    """Stands in for the learner inside ``ModelPolicy.decide``: Q-values computed already,
-    the allowed actions (behaviour constraint) from the real learner."""
-
-    def __init__(self, learner):
-        self.learner = learner
-        self.n_actions = learner.n_actions
-        self.q: np.ndarray | None = None
-
-    def q_values(self, obs: np.ndarray) -> np.ndarray:
-        if self.q is None or len(self.q) != len(obs):
-            raise RuntimeError("_GivenQ: no Q-values for these states")
-        return self.q
-
-    def allowed_actions(self, obs: np.ndarray, mask=None):
-        return self.learner.allowed_actions(obs, mask)
 
 
 def _model_action_labels(model_path: Path) -> list[str] | None:

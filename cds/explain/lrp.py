@@ -361,17 +361,25 @@ class LRPNet:
         q = q[0] if _is_np(q[0]) else np.concatenate([t.numpy() for t in q])
         return Forward(q, chunks)
 
-    def relevance(self, fwd: "Forward", actions=None, *, attention: bool = True) -> LRPResult:
-        """The backward pass for ``actions`` (None: argmax Q) on a kept forward pass."""
+    def relevance(
+        self, fwd: "Forward", actions=None, *, attention: bool = True, against=None
+    ) -> LRPResult:
+        """The backward pass for ``actions`` (None: argmax Q) on a kept forward pass.
+
+        ``against`` (B,) action ids: explain the margin Q(s, a) - Q(s, b) instead of Q(s, a)
+        (relevance +1 on a and -1 on b at the top; the pass is linear in it); -1 in a row
+        explains Q(s, a) alone in that row."""
         B = len(fwd.q_values)
         acts = (
             fwd.q_values.argmax(axis=1) if actions is None else np.asarray(actions, dtype=np.int64).reshape(B)
         )
+        vs = None if against is None else np.asarray(against, dtype=np.int64).reshape(B)
         parts, start = [], 0
         with torch.inference_mode():
             for x, (q, trace) in fwd.chunks:
                 n = x.shape[0]
-                parts.append(self._backward(x, q, trace, acts[start : start + n], attention))
+                b = None if vs is None else vs[start : start + n]
+                parts.append(self._backward(x, q, trace, acts[start : start + n], attention, b))
                 start += n
         if len(parts) == 1 and _is_np(parts[0].relevance):
             return parts[0]
@@ -395,11 +403,16 @@ class LRPNet:
             raise ValueError(ERR_SHAPE.format(n=self.n_features, shape=x.shape))
         return x
 
-    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool) -> LRPResult:
+    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool, b=None) -> LRPResult:
         rows = np.arange(x.shape[0])
         g = q * 0
         g[rows, a] = 1.0  # relevance at the top: Q(s, a) for the explained action only
         target = q[rows, a]
+        if b is not None:  # the margin Q(s, a) - Q(s, b) where b >= 0
+            has = np.flatnonzero(b >= 0)
+            g[has, b[has]] -= 1.0
+            target = target.copy() if _is_np(target) else target.clone()
+            target[has] = target[has] - q[has, b[has]]
         g = _mlp_backward(self.head, fwd["head"], g, self.eps)
         if self.kind == "mlp":
             return _result(x * g, q, target, None)

@@ -2,12 +2,17 @@
 
 ``explain_run(run_dir, cohort, prep, policy, opts)``:
 
-1. distils the rules: the network's shielded greedy actions on the training (replay)
-   states, CART on the states in clinical units -> ``rules.json`` and ``rules.txt``;
+1. distils the rules of the decision procedure: the recommendations on the training
+   (replay) states, CART on the states in clinical units plus one allowed-action flag per
+   action, VIPER weights from the Q gap among the allowed actions, the depth chosen and
+   each leaf's precision measured on the validation split -> ``rules.json`` and
+   ``rules.txt`` (see ``cds.explain.rules``);
 2. fits the OOD model on the scaled training states -> ``ood.json``;
-3. measures on the test states: fidelity (overall, per sensitive group, against tree
-   depth 3..12), deletion curves and alignment with the simulator's effect drivers, and
-   the latency of one full explanation and the batched throughput;
+3. measures on the test states: how the shown rules agree with the recommendation
+   (shown rate, agreement where shown, overall with abstentions as misses), fidelity
+   (overall, per sensitive group, and of a plain tree on the state alone against depth
+   3..12, for comparison), deletion curves and alignment, the unattributed share of the
+   relevance, and the latency of one full explanation and the batched throughput;
 4. writes those figures to ``explanation.json`` as ``{"explanation": {...}}``, ready to be
    merged into metrics.json, and returns the artifact paths for the manifest.
 """
@@ -26,7 +31,17 @@ from ..io import write_json
 from .explanation import Explainer, feature_units
 from .faithfulness import K_MAX, alignment, deletion_curves
 from .ood import QUANTILE, OODModel
-from .rules import MAX_DEPTH, MIN_SAMPLES_SPLIT, fidelity, fidelity_by_depth, fit_rules
+from .rules import (
+    MAX_DEPTH,
+    allowed_viper_weights,
+    MIN_PRECISION,
+    MIN_SAMPLES_SPLIT,
+    decision_agreement,
+    fidelity,
+    fidelity_by_depth,
+    fit_decision_rules,
+    fit_rules,
+)
 
 ARTIFACTS = {
     "rules": "rules.json",
@@ -44,7 +59,8 @@ class ExplainOptions:
     viper: bool = True
     max_depth: int = MAX_DEPTH
     min_samples_split: int = MIN_SAMPLES_SPLIT
-    depths: tuple[int, ...] = tuple(range(3, MAX_DEPTH + 1))  # fidelity against depth
+    depths: tuple[int, ...] = tuple(range(3, MAX_DEPTH + 1))  # tried on the validation split; fidelity against depth
+    min_precision: float = MIN_PRECISION  # a rule is shown at this held-out precision
     ood_quantile: float = QUANTILE
     latency_states: int = 200  # explained one at a time for the latency figures
     faithfulness_states: int = 2000  # test states for deletion and alignment (evenly spaced)
@@ -82,21 +98,47 @@ def split_states(cohort, prep, split: str) -> SplitStates:
     )
 
 
-def distill_rules(explainer: Explainer, states: SplitStates, options: ExplainOptions):
-    """The final tree, fitted to the network's recommendations on ``states``."""
+def decision_inputs(explainer: Explainer, states: SplitStates):
+    """(the tree's inputs with the allowed-action flags, the Decision) of ``states``."""
     dec = explainer.decide(states.clinical, states.scaled)
-    X = explainer.rule_inputs(states.clinical, states.scaled)
-    names = explainer.ctx.names
-    rules = fit_rules(
+    return explainer.rule_inputs(states.clinical, states.scaled, dec.candidates), dec
+
+
+def distill_rules(explainer: Explainer, states: SplitStates, options: ExplainOptions, val: SplitStates | None = None):
+    """The tree of the decision procedure, fitted to the recommendations on ``states``,
+    its depth chosen and its leaves' precision measured on ``val`` (without ``val``: a
+    tree of ``options.max_depth`` whose every leaf is shown)."""
+    X, dec = decision_inputs(explainer, states)
+    names = explainer.rule_names(True)
+    units = feature_units(names)
+    if val is None or len(val.clinical) == 0:
+        rules = fit_rules(
+            X,
+            dec.actions,
+            feature_names=names,
+            units=units,
+            action_labels=explainer.ctx.action_labels,
+            max_depth=options.max_depth,
+            min_samples_split=options.min_samples_split,
+            seed=options.seed,
+            sample_weight=allowed_viper_weights(dec.q_values, dec.candidates) if options.viper else None,
+        )
+        rules.meta.update(allowed_flags=True, viper="allowed Q gap" if options.viper else False)
+        return rules, X, dec
+    X_val, dec_val = decision_inputs(explainer, val)
+    rules = fit_decision_rules(
         X,
         dec.actions,
+        X_val,
+        dec_val.actions,
+        q_values=dec.q_values if options.viper else np.ones_like(dec.q_values),
+        allowed=dec.candidates,
         feature_names=names,
-        units=feature_units(names),
+        units=units,
         action_labels=explainer.ctx.action_labels,
-        q_values=dec.q_values,
-        viper=options.viper,
-        max_depth=options.max_depth,
+        depths=options.depths,
         min_samples_split=options.min_samples_split,
+        min_precision=options.min_precision,
         seed=options.seed,
     )
     return rules, X, dec
@@ -136,7 +178,8 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
     t0 = time.perf_counter()
     explainer = Explainer(policy, top_k=options.top_k)
     train = split_states(cohort, prep, "train")
-    rules, _, _ = distill_rules(explainer, train, options)
+    val = split_states(cohort, prep, "val")
+    rules, _, _ = distill_rules(explainer, train, options, val)
     rules.save(run_dir / ARTIFACTS["rules"], run_dir / ARTIFACTS["rules_text"])
     ood = OODModel.fit(train.scaled, quantile=options.ood_quantile)
     ood.save(run_dir / ARTIFACTS["ood"])
@@ -152,19 +195,25 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
             "n_leaves": rules.n_leaves,
             "depth": rules.depth,
             "viper": options.viper,
+            "inputs": "state + allowed-action flags",
+            "min_precision": rules.min_precision,
+            "depth_selection": rules.meta.get("depth_selection"),
             "n_train_states": int(len(train.clinical)),
+            "n_val_states": int(len(val.clinical)),
             "fit_s": round(fit_s, 3),
             "fidelity_train": rules.meta["train_fidelity"],
         },
     }
     if len(test.clinical):
-        dec = explainer.decide(test.clinical, test.scaled)
-        X_test = explainer.rule_inputs(test.clinical, test.scaled)
+        X_flags, dec = decision_inputs(explainer, test)
         groups = {a: test.attrs[a].astype(str).to_numpy() for a in cohort.sensitive if a in test.attrs}
-        fid = fidelity(rules.predict(X_test), dec.actions, groups)
+        fid = fidelity(rules.predict(X_flags), dec.actions, groups)
         metrics["fidelity"] = fid["overall"]
         metrics["fidelity_n"] = fid["n"]
         metrics["fidelity_by_group"] = fid["by_group"]
+        metrics["rule_agreement"] = decision_agreement(rules, X_flags, dec.actions)
+        # for comparison: a plain tree on the state alone (no flags), the network's actions, by depth
+        X_test = explainer.rule_inputs(test.clinical, test.scaled)
         tr_dec = explainer.decide(train.clinical, train.scaled)
         by_depth = fidelity_by_depth(
             explainer.rule_inputs(train.clinical, train.scaled),
@@ -234,8 +283,8 @@ class RuleRefitter:
         t = time.perf_counter()
         explainer = Explainer(ModelPolicy(learner, self.featurizer, shield=self.shield), top_k=self.options.top_k)
         rules, _, _ = distill_rules(explainer, self.train, self.options)
-        dec = explainer.decide(self.val.clinical, self.val.scaled)
-        tree = rules.predict(explainer.rule_inputs(self.val.clinical, self.val.scaled))
+        X_val, dec = decision_inputs(explainer, self.val)
+        tree = rules.predict(X_val)
         self.records.append({"epoch": record["epoch"], "step": record["step"], "n_leaves": rules.n_leaves,
                              "fidelity_val": float(np.mean(tree == dec.actions)),
                              "refit_s": round(time.perf_counter() - t, 3)})

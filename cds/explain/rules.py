@@ -16,6 +16,19 @@ whose network action is the leaf's action).
 
 Fidelity = the share of states on which the tree and the network agree.
 
+**Rules of the decision procedure** (``fit_decision_rules``). cds decides in two steps:
+the behaviour constraint and the shield leave a set of allowed actions, then the
+Q-network prefers one of them. The decision tree reads both: its inputs are the state
+and one flag per action, "allowed: <action>" (1 if the action survived both filters), so
+a path can say "MeanBP <= 62 mmHg AND allowed: antibiotics level 2, fluid bolus -> ...".
+VIPER weights use the Q gap among the allowed actions only (``allowed_viper_weights``);
+the depth is chosen on the validation split, and every leaf carries its **held-out
+precision** (share of validation states reaching it whose recommendation is the leaf's
+action) and **coverage** (share of validation states reaching it). A leaf whose held-out
+precision is below ``MIN_PRECISION`` (or that fewer than ``MIN_HELD_OUT`` validation
+states reach) is not shown: the explanation abstains ("no rule covers this state at
+>= 95 % precision") instead of showing a rule that may disagree.
+
 The tree is stored as JSON (never a pickle): the node arrays (feature, threshold,
 children, class distribution, support, purity) plus feature names, units and action
 labels. ``load_rules`` rebuilds a predictor from the JSON alone; the walk down the tree
@@ -42,6 +55,11 @@ RULES_VERSION = 1
 MAX_DEPTH = 12
 MIN_SAMPLES_SPLIT = 10
 LEAF = -1
+FLAG_PREFIX = "allowed: "  # tree input column: 1 if the action survived the behaviour constraint and the shield
+MIN_PRECISION = 0.95  # a leaf is shown only at this held-out precision
+MIN_HELD_OUT = 10  # ... and only if at least this many held-out states reach it
+VIPER_FLOOR = 0.05  # weight floor (x the mean weight): states with one allowed action still count
+ABSTAIN_TEXT = "no rule covers this state at ≥ {pct:.0f} % precision"
 
 ERR_RULES_FORMAT = "{path}: not a cds rules JSON (format {got!r}, expected {want!r})"
 ERR_RULES_BAD = "{path}: bad rules JSON: {reason}"
@@ -66,6 +84,10 @@ class Condition:
 
     @cached_property
     def text(self) -> str:
+        if self.feature.startswith(FLAG_PREFIX) and self.unit == "":  # an allowed-action flag (0/1)
+            action = self.feature[len(FLAG_PREFIX) :]
+            allowed = self.lower is not None and self.lower >= 0
+            return f"{action} allowed" if allowed else f"{action} not allowed"
         if "=" in self.feature and self.unit == "":  # one-hot column "attr=category"
             attr, cat = self.feature.split("=", 1)
             return f"{attr} = {cat}" if self.lower is not None and self.lower >= 0 else f"{attr} ≠ {cat}"
@@ -96,6 +118,10 @@ class Rule:
     action_label: str
     support: int  # training states that reach the leaf
     purity: float  # share of them whose network action is ``action``
+    precision: float | None = None  # held-out: share of validation states at the leaf with ``action``
+    coverage: float | None = None  # held-out: share of validation states that reach the leaf
+    held_out: int | None = None  # validation states that reach the leaf
+    shown: bool = True  # precision >= the tree's min_precision on enough held-out states
 
     @cached_property
     def text(self) -> str:
@@ -110,6 +136,9 @@ class Rule:
             "action_label": self.action_label,
             "support": self.support,
             "purity": self.purity,
+            "precision": self.precision,
+            "coverage": self.coverage,
+            "held_out": self.held_out,
             "leaf": self.leaf,
         }
 
@@ -139,11 +168,36 @@ class RuleSet:
     units: tuple[str, ...]
     action_labels: tuple[str, ...]
     meta: dict = field(default_factory=dict)
+    precision: np.ndarray | None = None  # float64 (n_nodes,): held-out precision (NaN: no held-out state)
+    held_out: np.ndarray | None = None  # int64 (n_nodes,): held-out states at the node
 
     def __post_init__(self) -> None:
         self._cache: dict[int, Rule] = {}
         self._leaf_action = self.classes[self.value.argmax(axis=1)]
         self.depth = self._depth()
+
+    # --- the decision procedure
+    @property
+    def uses_allowed_flags(self) -> bool:
+        """The tree reads one "allowed: <action>" flag per action after the state."""
+        return bool(self.meta.get("allowed_flags"))
+
+    @property
+    def min_precision(self) -> float:
+        return float(self.meta.get("min_precision", MIN_PRECISION))
+
+    def shown_leaves(self) -> np.ndarray:
+        """bool (n_nodes,): leaves shown to a reader (all, without held-out figures)."""
+        if self.precision is None or self.held_out is None:
+            return np.ones(len(self.feature), bool)
+        with np.errstate(invalid="ignore"):
+            return (self.held_out >= int(self.meta.get("min_held_out", MIN_HELD_OUT))) & (
+                self.precision >= self.min_precision
+            )
+
+    @property
+    def abstain_text(self) -> str:
+        return ABSTAIN_TEXT.format(pct=100 * self.min_precision)
 
     # --- predicting
     @property
@@ -232,8 +286,20 @@ class RuleSet:
             Condition(self.feature_names[f], self.units[f], lo, hi) for f, (lo, hi) in bounds.items()
         )
         action = int(self._leaf_action[leaf])
+        held = None if self.held_out is None else int(self.held_out[leaf])
+        prec = None if self.precision is None or not held else float(self.precision[leaf])
+        n_val = int(self.meta.get("n_held_out", 0))
         return Rule(
-            leaf, conds, action, self.label(action), int(self.support[leaf]), float(self.purity[leaf])
+            leaf=leaf,
+            conditions=conds,
+            action=action,
+            action_label=self.label(action),
+            support=int(self.support[leaf]),
+            purity=float(self.purity[leaf]),
+            precision=prec,
+            coverage=None if held is None or not n_val else held / n_val,
+            held_out=held,
+            shown=bool(self.shown_leaves()[leaf]),
         )
 
     def _parents(self) -> dict[int, tuple[int, bool]]:
@@ -279,6 +345,15 @@ class RuleSet:
             "support": self.support.tolist(),
             "purity": self.purity.tolist(),
             "meta": self.meta,
+            **(
+                {}
+                if self.precision is None
+                else {
+                    # NaN (no held-out state at the node) is written as null
+                    "precision": [None if p != p else p for p in self.precision.tolist()],
+                    "held_out": self.held_out.tolist(),
+                }
+            ),
         }
 
     def to_json(self) -> str:
@@ -331,10 +406,14 @@ def load_rules(src: str | os.PathLike | Mapping) -> RuleSet:
         }
         names, units, labels = tuple(d["feature_names"]), tuple(d["units"]), tuple(d["action_labels"])
         meta = dict(d.get("meta", {}))
+        held = None
+        if "precision" in d or "held_out" in d:
+            arrays["precision"] = np.asarray([np.nan if p is None else p for p in d["precision"]], np.float64)
+            arrays["held_out"] = held = np.asarray(d["held_out"], np.int64)
     except (KeyError, TypeError, ValueError) as exc:
         reason = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
         raise CdsLoadError(ERR_RULES_BAD.format(path=label, reason=reason)) from None
-    for name in ("threshold", "left", "right", "support", "purity"):
+    for name in ("threshold", "left", "right", "support", "purity") + (() if held is None else ("precision", "held_out")):
         if len(arrays[name]) != n:
             raise CdsLoadError(
                 ERR_RULES_BAD.format(
@@ -371,6 +450,119 @@ def viper_weights(q_values: np.ndarray) -> np.ndarray:
     return w / m if m > 0 else np.ones_like(w)
 
 
+def allowed_viper_weights(q_values: np.ndarray, allowed: np.ndarray, *, floor: float = VIPER_FLOOR) -> np.ndarray:
+    """VIPER weights over the allowed actions only: max_(a allowed) Q - min_(a allowed) Q,
+    normalised to mean 1 and floored at ``floor`` (a state with one allowed action has gap
+    0, yet the tree must still learn that its only action is chosen)."""
+    q = np.asarray(q_values, dtype=np.float64)
+    ok = np.asarray(allowed, dtype=bool)
+    hi = np.where(ok, q, -np.inf).max(axis=1)
+    lo = np.where(ok, q, np.inf).min(axis=1)
+    w = np.where(ok.any(axis=1), hi - lo, 0.0)
+    m = w.mean()
+    w = w / m if m > 0 else np.ones_like(w)
+    return np.maximum(w, floor)
+
+
+def flag_names(action_labels: Sequence[str]) -> tuple[str, ...]:
+    """The tree's allowed-action flag columns, one per action."""
+    return tuple(f"{FLAG_PREFIX}{label}" for label in action_labels)
+
+
+def held_out_figures(rules: "RuleSet", X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(precision, count) per node on held-out states ``X`` with recommendations ``y``:
+    count = states whose path passes the node, precision = share of them whose
+    recommendation is the node's majority action (NaN where none)."""
+    leaves = rules.apply(X)
+    n = len(rules.feature)
+    count = np.bincount(leaves, minlength=n).astype(np.int64)
+    hit = np.bincount(leaves, weights=(rules._leaf_action[leaves] == np.asarray(y)).astype(float), minlength=n)
+    # inner nodes: sums over their leaves (children come after parents in sklearn's order)
+    for i in range(n - 1, -1, -1):
+        if rules.feature[i] != LEAF:
+            count[i] = count[rules.left[i]] + count[rules.right[i]]
+            hit[i] = np.nan  # an inner node's majority may differ from its leaves': not a rule
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(count > 0, hit / np.maximum(count, 1), np.nan)
+    return precision, count
+
+
+def decision_agreement(rules: "RuleSet", X: np.ndarray, y: np.ndarray) -> dict:
+    """How the shown rules agree with the recommendations ``y`` on states ``X``:
+    ``shown`` (share of states with a shown rule), ``agree_shown`` (agreement where
+    shown), ``agree_overall`` (abstentions counted as misses), ``fidelity`` (every leaf)."""
+    leaves = rules.apply(X)
+    agree = rules._leaf_action[leaves] == np.asarray(y)
+    shown = rules.shown_leaves()[leaves]
+    n = len(y)
+    return {
+        "n": int(n),
+        "shown": float(shown.mean()) if n else float("nan"),
+        "agree_shown": float(agree[shown].mean()) if shown.any() else float("nan"),
+        "agree_overall": float((agree & shown).mean()) if n else float("nan"),
+        "fidelity": float(agree.mean()) if n else float("nan"),
+    }
+
+
+def fit_decision_rules(
+    train_states: np.ndarray,
+    train_actions: np.ndarray,
+    val_states: np.ndarray,
+    val_actions: np.ndarray,
+    *,
+    q_values: np.ndarray,
+    allowed: np.ndarray,
+    feature_names: Sequence[str],
+    units: Sequence[str] | None = None,
+    action_labels: Sequence[str] | None = None,
+    depths: Sequence[int] = tuple(range(3, MAX_DEPTH + 1)),
+    min_samples_split: int = MIN_SAMPLES_SPLIT,
+    min_precision: float = MIN_PRECISION,
+    min_held_out: int = MIN_HELD_OUT,
+    seed: int = 0,
+) -> RuleSet:
+    """The tree of the decision procedure (see the module docstring).
+
+    ``*_states`` are the state columns followed by the allowed-action flags (0/1), as
+    ``feature_names`` says; ``allowed`` (N_train, A) gives the VIPER weights. One tree per
+    depth in ``depths``; the depth kept is the one whose shown rules agree with the
+    recommendation on the most validation states (abstentions count as misses); ties go
+    to the shallower tree. The kept tree carries the held-out precision and count of
+    every node, and ``meta["depth_selection"]`` the validation figures of every depth.
+    """
+    weights_q = allowed_viper_weights(q_values, allowed)
+    best, table = None, {}
+    for d in depths:
+        rs = fit_rules(
+            train_states,
+            train_actions,
+            feature_names=feature_names,
+            units=units,
+            action_labels=action_labels,
+            max_depth=int(d),
+            min_samples_split=min_samples_split,
+            seed=seed,
+            sample_weight=weights_q,
+        )
+        rs.precision, rs.held_out = held_out_figures(rs, val_states, val_actions)
+        rs.meta.update(
+            allowed_flags=True,
+            viper="allowed Q gap",
+            min_precision=min_precision,
+            min_held_out=min_held_out,
+            n_held_out=int(len(val_actions)),
+        )
+        score = decision_agreement(rs, val_states, val_actions)
+        table[str(int(d))] = {**score, "n_leaves": rs.n_leaves}
+        if best is None or score["agree_overall"] > best[0] + 1e-12:
+            best = (score["agree_overall"], rs)
+    rs = best[1]
+    rs.meta["depth_selection"] = table
+    rs.meta["selected_depth"] = int(rs.meta["max_depth"])
+    rs._cache.clear()
+    return rs
+
+
 def fit_rules(
     states: np.ndarray,
     actions: np.ndarray,
@@ -383,6 +575,7 @@ def fit_rules(
     max_depth: int = MAX_DEPTH,
     min_samples_split: int = MIN_SAMPLES_SPLIT,
     seed: int = 0,
+    sample_weight: np.ndarray | None = None,
 ) -> RuleSet:
     """Fit the CART tree to the network's ``actions`` on ``states`` (clinical units).
 
@@ -404,6 +597,8 @@ def fit_rules(
         if len(q_values) != len(X):
             raise ValueError(ERR_FIT_SHAPE.format(what="q_values", got=len(q_values), n=len(X)))
         weights = viper_weights(q_values)
+    if sample_weight is not None:
+        weights = np.asarray(sample_weight, dtype=np.float64)
     names = tuple(feature_names)
     if len(names) != X.shape[1]:
         raise ValueError(ERR_RULES_SHAPE.format(n=len(names), names=", ".join(names), shape=X.shape))

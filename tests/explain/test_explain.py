@@ -41,10 +41,13 @@ def test_record_has_exactly_the_documented_keys(ctx):
                 "action",
                 "action_label",
                 "q_values",
+                "summary",
+                "behaviour",
+                "shield",
+                "contrast",
                 "rule",
                 "attention",
                 "relevance",
-                "shield",
                 "ood",
                 "latency_ms",
             )
@@ -54,8 +57,9 @@ def test_record_has_exactly_the_documented_keys(ctx):
         rel = d["relevance"]
         assert rel["q_value"] == pytest.approx(d["q_values"][d["action"]], abs=1e-5)
         assert rel["sum"] + rel["bias_relevance"] == pytest.approx(rel["q_value"], abs=1e-6)
-        assert set(d["rule"]) >= {"text", "conditions", "action", "support", "purity", "agrees_with_model"}
-        assert d["rule"]["agrees_with_model"] == (d["rule"]["action"] == d["action"])
+        assert set(d["rule"]) >= {"text", "conditions", "action", "support", "purity", "agrees"}
+        assert d["rule"]["agrees"] == (d["rule"]["action"] == d["action"])
+        assert d["summary"].startswith(d["action_label"] + ": the behaviour constraint kept")
         assert set(d["ood"]) >= {"distance", "threshold", "is_ood"} and d["latency_ms"] > 0
         assert d["shield"]["enabled"] is True and d["shield"]["overridden"] == (
             d["shield"]["greedy_action"] != d["action"]
@@ -78,12 +82,91 @@ def test_explanations_recommend_what_the_policy_recommends(ctx, run_dir):
     assert recs["recommended_action"].tolist() == dec.actions.tolist()  # the same rows, the same order
 
 
+def test_three_layer_decision_matches_the_policy_and_its_filters(ctx, run_dir):
+    """Each layer says what that step decided: the behaviour filter's kept set is
+    pi_hat_b / max >= threshold, the shield's removed actions break the rules it names,
+    and the recommendation is the best action left, the runner-up the next best."""
+    from cds.simulator.safety import RULE_NAMES, violations
+    from cds.train import load_policy
+
+    policy, _ = load_policy(run_dir)
+    ex, test = ctx["explainer"], ctx["test"]
+    clinical, scaled = test.clinical[:300], test.scaled[:300]
+    probs = policy.learner.behaviour_probs(scaled)
+    thr = policy.learner.config.bcq_threshold
+    exps = ex.explain(clinical, scaled=scaled)
+    vals = policy.values(clinical)
+    n_removed = n_contrast = 0
+    for i, e in enumerate(exps):
+        d = e.to_dict()
+        b = d["behaviour"]
+        kept = np.flatnonzero(probs[i] / probs[i].max() >= thr).tolist()
+        assert b["allowed_actions"] == kept and b["threshold"] == thr
+        assert [r["action"] for r in b["removed"]] == sorted(set(range(15)) - set(kept))
+        assert all(r["ratio"] < thr for r in b["removed"])
+        np.testing.assert_allclose(b["probs"], probs[i], rtol=1e-5)
+        left = [a for a in kept if a not in {r["action"] for r in d["shield"]["removed"]}]
+        for r in d["shield"]["removed"]:
+            n_removed += 1
+            broken = violations({k: x[i : i + 1] for k, x in vals.items()}, np.array([r["action"]]))[0]
+            assert [x["rule"] for x in r["rules"]] == [RULE_NAMES[j] for j in np.flatnonzero(broken)] != []
+            assert r["action"] in kept
+        q = np.asarray(d["q_values"])
+        assert d["action"] == left[int(np.argmax(q[left]))]
+        if len(left) == 1:
+            assert d["contrast"] is None and d["summary"].endswith("it was the only action left.")
+            continue
+        n_contrast += 1
+        c = d["contrast"]
+        others = [a for a in left if a != d["action"]]
+        assert c["runner_up"] == others[int(np.argmax(q[others]))]
+        assert c["margin"] == pytest.approx(q[d["action"]] - q[c["runner_up"]], abs=1e-5) and c["margin"] >= 0
+        rel = c["relevance"]
+        assert rel["target"] == "Q(s, a*) - Q(s, a2)"
+        assert rel["sum"] + rel["bias_relevance"] == pytest.approx(rel["q_value"], abs=1e-6)
+        assert f"preferred to {c['runner_up_label']}" in d["summary"]
+    assert n_contrast > 0
+
+
+def test_margin_relevance_is_the_difference_of_the_two_relevances(ctx):
+    """LRP is linear in the relevance put in at the top: R(Q(a) - Q(b)) = R(Q(a)) - R(Q(b))."""
+    ex, test = ctx["explainer"], ctx["test"]
+    x = test.scaled[:50]
+    fwd = ex.lrp.forward(x)
+    a = fwd.q_values.argmax(axis=1)
+    b = (a + 1) % 15
+    ra, rb = ex.lrp.relevance(fwd, a), ex.lrp.relevance(fwd, b)
+    m = ex.lrp.relevance(fwd, a, against=b)
+    np.testing.assert_allclose(m.relevance, ra.relevance - rb.relevance, atol=1e-6)
+    np.testing.assert_allclose(m.target, ra.target - rb.target, atol=1e-6)
+    none = ex.lrp.relevance(fwd, a, against=np.full(50, -1))
+    np.testing.assert_array_equal(none.relevance, ra.relevance)
+
+
+def test_decide_from_q_is_decide(run_dir, ctx):
+    from cds.policy import ERR_Q_SHAPE
+    from cds.train import load_policy
+
+    policy, _ = load_policy(run_dir)
+    test = ctx["test"]
+    a = policy.decide(test.clinical, test.scaled)
+    b = policy.decide_from_q(test.clinical, test.scaled, policy.learner.q_values(test.scaled))
+    for name in ("actions", "greedy", "overridden", "unsafe", "violations", "allowed"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    with pytest.raises(ValueError) as err:
+        policy.decide_from_q(test.clinical, test.scaled, np.zeros((3, 15)))
+    assert str(err.value) == ERR_Q_SHAPE.format(n=len(test.scaled), a=15, shape=(3, 15))
+
+
 def test_explain_run_writes_rules_ood_and_figures(ctx, run_dir):
     arts = ctx["manifest"]["artifacts"]
     for key in ("rules", "rules_text", "ood", "explanation_metrics"):
         assert (run_dir / arts[key]).is_file(), key
     rules = load_rules(run_dir / arts["rules"])
-    assert rules.meta["max_depth"] == 12 and rules.depth <= 12
+    sel = rules.meta["depth_selection"]  # the depth with the most validation states covered by an agreeing rule
+    best = max(sel.values(), key=lambda v: v["agree_overall"])["agree_overall"]
+    assert rules.meta["max_depth"] == rules.meta["selected_depth"] == min(int(d) for d in sel if sel[d]["agree_overall"] == best)
+    assert rules.depth <= rules.meta["max_depth"]
     assert (run_dir / arts["rules_text"]).read_text(encoding="utf-8").count("→") == rules.n_leaves
     OODModel.load(run_dir / arts["ood"])
     m = json.loads((run_dir / arts["explanation_metrics"]).read_text())["explanation"]
@@ -94,10 +177,25 @@ def test_explain_run_writes_rules_ood_and_figures(ctx, run_dir):
     assert set(m["deletion"]["methods"]) == {"lrp", "lrp_abs", "attention", "random"}
     assert m["alignment"]["k"] == [1, 3, 5] and len(m["alignment"]["lrp"]) == 3
     assert m["batched"]["states_per_s"] > 0
-    # the tree's test fidelity, recomputed
+    # the tree's test fidelity and the shown rules' agreement, recomputed
     test, ex = ctx["test"], ctx["explainer"]
     dec = ex.decide(test.clinical, test.scaled)
-    assert m["fidelity"] == pytest.approx(float((rules.predict(test.clinical) == dec.actions).mean()))
+    X = ex.rule_inputs(test.clinical, test.scaled, dec.candidates)
+    assert rules.uses_allowed_flags and X.shape[1] == len(rules.feature_names) == 32 + 15
+    assert m["fidelity"] == pytest.approx(float((rules.predict(X) == dec.actions).mean()))
+    assert set(m["rules"]["depth_selection"]) == {str(d) for d in range(3, 13)}
+    exps = ex.explain(test.clinical, scaled=test.scaled)
+    rec = [e.to_dict()["rule"] for e in exps]
+    shown = np.array([r["shown"] for r in rec])
+    agree = np.array([r["agrees"] for r in rec])
+    assert m["rule_agreement"]["shown"] == pytest.approx(shown.mean())
+    assert m["rule_agreement"]["agree_overall"] == pytest.approx((shown & agree).mean())
+    for r in rec:  # a shown rule has enough held-out states at >= 95 % precision; else the record says why not
+        if r["shown"]:
+            assert r["precision"] >= 0.95 and r["held_out"] >= 10 and r["abstain"] is None
+        else:
+            assert r["abstain"] == "no rule covers this state at ≥ 95 % precision"
+            assert r["held_out"] < 10 or r["precision"] < 0.95
 
 
 def test_ood_model():

@@ -8,9 +8,14 @@ from cds.errors import CdsLoadError
 from cds.explain.rules import (
     LEAF,
     RuleSet,
+    allowed_viper_weights,
+    decision_agreement,
     fidelity,
     fidelity_by_depth,
+    fit_decision_rules,
     fit_rules,
+    flag_names,
+    held_out_figures,
     load_rules,
     viper_weights,
 )
@@ -173,3 +178,67 @@ def test_load_rules_refuses_other_files(tmp_path):
         load_rules(json.dumps(fit_rules(*_data(300), feature_names=NAMES).to_dict())).predict(
             np.zeros((2, 3))
         )
+
+
+# ----------------------------------------------------------------------------- the decision procedure
+def test_allowed_viper_weights_by_hand():
+    q = np.array([[1.0, 0.0, 0.5], [0.2, 0.9, 0.4], [3.0, 1.0, 2.0]])
+    allowed = np.array([[True, False, True], [False, True, False], [True, True, True]])
+    # gaps among the allowed actions: 0.5, 0 (one action), 2.0; mean 2.5/3; floor 0.05
+    w = allowed_viper_weights(q, allowed)
+    np.testing.assert_allclose(w, [0.5 / (2.5 / 3), 0.05, 2.0 / (2.5 / 3)])
+
+
+def test_held_out_precision_and_abstention_by_hand():
+    from cds.cohort.catalog import ACTION_LABELS
+
+    rs = _hand_tree(ACTION_LABELS)
+    # leaves: 2 (MeanBP > 62.5 -> action 0), 3 (lactate <= 3.9 -> 0), 5 (-> 8), 6 (-> 11)
+    X = np.array([[70, 1, 0, 0]] * 20 + [[60, 1, 0, 0]] * 12 + [[50, 5, 0, 0]] * 3 + [[60, 5, 0, 0]] * 10, float)
+    y = np.array([0] * 19 + [3] + [0] * 11 + [4] + [8] * 3 + [11] * 10)
+    prec, count = held_out_figures(rs, X, y)
+    assert count.tolist() == [45, 25, 20, 12, 13, 3, 10]
+    np.testing.assert_allclose(prec[[2, 3, 5, 6]], [19 / 20, 11 / 12, 1.0, 1.0])
+    assert np.isnan(prec[[0, 1, 4]]).all()
+    rs.precision, rs.held_out = prec, count
+    rs.meta.update(min_precision=0.95, min_held_out=10, n_held_out=45)
+    # shown: leaf 2 (0.95 on 20), leaf 6 (1.0 on 10); not leaf 3 (0.917) nor leaf 5 (3 states)
+    assert np.flatnonzero(rs.shown_leaves() & (rs.feature == LEAF)).tolist() == [2, 6]
+    r = rs.rule(6)
+    assert r.shown and r.precision == 1.0 and r.coverage == pytest.approx(10 / 45) and r.held_out == 10
+    assert not rs.rule(3).shown and rs.abstain_text == "no rule covers this state at ≥ 95 % precision"
+    a = decision_agreement(rs, X, y)
+    assert a["shown"] == pytest.approx(30 / 45) and a["agree_shown"] == pytest.approx(29 / 30)
+    assert a["agree_overall"] == pytest.approx(29 / 45) and a["fidelity"] == pytest.approx(43 / 45)
+    back = load_rules(rs.to_json())  # the held-out figures round-trip (NaN as null)
+    np.testing.assert_array_equal(back.held_out, count)
+    np.testing.assert_allclose(back.precision, prec)
+    assert back.rule(6).to_dict() == rs.rule(6).to_dict()
+
+
+def test_decision_rules_read_the_allowed_flags_and_choose_depth_on_validation():
+    """A 'policy' that takes action 2 where it is allowed and MeanBP is low, else action 0:
+    the tree needs the flag, and a depth of at least 2."""
+    rng = np.random.default_rng(0)
+    names = ("MeanBP", "HR", *flag_names(["a0", "a1", "a2"]))
+
+    def data(n):
+        bp, hr = rng.normal(70, 10, n), rng.normal(90, 15, n)
+        ok2 = rng.random(n) < 0.6
+        flags = np.column_stack([np.ones(n), np.ones(n), ok2]).astype(float)
+        y = np.where(ok2 & (bp < 65), 2, 0)
+        return np.column_stack([bp, hr, flags]), y, flags.astype(bool)
+
+    X, y, allowed = data(3000)
+    Xv, yv, _ = data(1000)
+    Xt, yt, _ = data(1000)
+    rs = fit_decision_rules(
+        X, y, Xv, yv, q_values=rng.random((3000, 3)), allowed=allowed, feature_names=names,
+        units=("mmHg", "bpm", "", "", ""), action_labels=["a0", "a1", "a2"], depths=(1, 2, 3),
+    )
+    sel = rs.meta["depth_selection"]
+    assert sel["1"]["agree_overall"] < sel["2"]["agree_overall"] and rs.meta["selected_depth"] == 2
+    a = decision_agreement(rs, Xt, yt)
+    assert a["shown"] > 0.99 and a["agree_shown"] > 0.99  # a test state may fall between the split and 65
+    texts = {r.text for r in rs.rules(Xt)}
+    assert {"MeanBP ≤ 65 mmHg AND a2 allowed → a2", "MeanBP ≤ 65 mmHg AND a2 not allowed → a0"} <= texts

@@ -61,6 +61,9 @@ RECORD_KEYS = (
     "latency_ms",
 )
 BEHAVIOUR_RULE = "keeps action a when pi_hat_b(a | s) / max_a' pi_hat_b(a' | s) >= threshold (discrete BCQ)"
+# attention is "nearly uniform" (and not worth showing as a ranking) when no feature gets more than
+# this many times the uniform share 1 / F
+ATTENTION_UNIFORM_RATIO = 2.0
 ATTENTION_MEANING = (
     "where the model looked (the [CLS] token's attention over the features); not proof of cause"
 )
@@ -136,10 +139,16 @@ class AttentionWeights:
         )
         return _top(self.ctx, self.weights, self.values, "weight", order)
 
+    @property
+    def nearly_uniform(self) -> bool:
+        """No feature gets ``ATTENTION_UNIFORM_RATIO`` times the uniform share 1 / F."""
+        return bool(self.weights.max() < ATTENTION_UNIFORM_RATIO / len(self.weights))
+
     def to_dict(self) -> dict:
         return {
             "method": self.method,
             "meaning": ATTENTION_MEANING,
+            "nearly_uniform": self.nearly_uniform,
             "weights": dict(zip(self.ctx.names, self.weights.tolist())),
             "top": self.top(),
         }

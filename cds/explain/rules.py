@@ -87,7 +87,7 @@ class Condition:
         if self.feature.startswith(FLAG_PREFIX) and self.unit == "":  # an allowed-action flag (0/1)
             action = self.feature[len(FLAG_PREFIX) :]
             allowed = self.lower is not None and self.lower >= 0
-            return f"{action} allowed" if allowed else f"{action} not allowed"
+            return f"“{action}” allowed" if allowed else f"“{action}” not allowed"
         if "=" in self.feature and self.unit == "":  # one-hot column "attr=category"
             attr, cat = self.feature.split("=", 1)
             return f"{attr} = {cat}" if self.lower is not None and self.lower >= 0 else f"{attr} ≠ {cat}"

@@ -246,9 +246,19 @@ def patient_payloads(run_dir: Path, manifest: dict, cohort, explainer, stay_ids:
                 "rule": None if e.rule is None else {"text": e.rule.rule.text, "action": int(e.rule.rule.action),
                                                      "label": e.rule.rule.action_label,
                                                      "support": int(e.rule.rule.support),
-                                                     "purity": float(e.rule.rule.purity), "agrees": bool(e.rule.agrees)},
+                                                     "purity": float(e.rule.rule.purity), "agrees": bool(e.rule.agrees),
+                                                     "shown": e.rule.shown, "abstain": e.rule.abstain,
+                                                     "precision": e.rule.rule.precision,
+                                                     "coverage": e.rule.rule.coverage},
+                "summary": e.summary(),
                 "attention": None if e.attention is None else _top(e.attention.top(), "weight"),
+                "attention_uniform": None if e.attention is None else {
+                    "nearly_uniform": e.attention.nearly_uniform, "max": float(e.attention.weights.max()),
+                    "uniform": 1.0 / len(e.attention.weights)},
                 "relevance": _top(e.relevance.top(), "relevance"),
+                "contrast": None if e.contrast is None else {
+                    "runner_up": int(e.contrast.runner_up), "runner_up_label": e.contrast.runner_up_label,
+                    "margin": float(e.contrast.margin), "relevance": _top(e.contrast.relevance.top(), "relevance")},
                 "relevance_sum": float(e.relevance.values.sum()),
                 "bias_relevance": float(e.relevance.bias_relevance),
                 "timeline": {v: float(clinical[r, col[v]]) for v in tvars},
@@ -360,14 +370,26 @@ def decision_figure(s: dict, labels: Sequence[str]) -> bytes:
     n = max(len(s["attention"] or []), len(s["relevance"]), len(q_names), 5)
     h = 19 + 12 * n
     cv = Canvas(700, h + 2, scale=1.25)
-    if s["attention"]:
+    uni = s.get("attention_uniform")
+    if s["attention"] and uni and uni["nearly_uniform"]:
+        cv.text((0, 0), "Attention: nearly uniform, not shown", size=10, bold=True)
+        cv.text((0, 16), f"largest weight {100 * uni['max']:.1f} %, uniform {100 * uni['uniform']:.1f} % each:",
+                size=9, fill=(95, 95, 95))
+        cv.text((0, 30), "the model looked at every feature alike here", size=9, fill=(95, 95, 95))
+    elif s["attention"]:
         names, vals = feature_bars(s["attention"])
         bar_panel(cv, (0, 0, 228, h), names, vals, title="Attention: where the model looked",
                   value_labels=[f"{100 * v:.0f}%" for v in vals], label_frac=0.56)
     else:
         cv.text((0, 0), "Attention: none (this network has no attention)", size=10, bold=True)
-    names, vals = feature_bars(s["relevance"])
-    bar_panel(cv, (236, 0, 464, h), names, vals, title="LRP relevance for Q(s, a)", signed=True, label_frac=0.56)
+    c = s.get("contrast")
+    if c:  # why the recommendation and not the runner-up: relevance of the Q margin
+        names, vals = feature_bars(c["relevance"])
+        title = f"Why not {short_label(c['runner_up_label'])}: relevance of the margin"
+    else:
+        names, vals = feature_bars(s["relevance"])
+        title = "LRP relevance for Q(s, a) (only action left)"
+    bar_panel(cv, (236, 0, 464, h), names, vals, title=title, signed=True, label_frac=0.56)
     lo = min(q_vals)  # bars from the lowest value shown, so that close Q-values stay apart
     bar_panel(cv, (472, 0, 700, h), q_names, [v - lo + 0.05 * (max(q_vals) - lo or 1.0) for v in q_vals],
               title="Q-value per action (best 5)", value_labels=[fmt(v) for v in q_vals], highlight=q_hl,
@@ -394,13 +416,16 @@ def patient_context(p: dict) -> tuple[dict, dict[str, bytes]]:
             name = f"step_{s['step']}.jpg"
             figures[name] = decision_figure(s, labels)
             row["figure"] = FIGURE_SCHEME + name
-            text = s["rule"]["text"] if s["rule"] else None
+            text = s["rule"]["text"] if s["rule"] and s["rule"].get("shown", True) else None
             if text is not None and text in first_step and not latest:
                 row["rule_same_as"] = first_step[text]
             elif text is not None:
                 first_step.setdefault(text, s["step"])
         rows.append(row)
-    disagree = [s["step"] for s in steps if s["rule"] is not None and not s["rule"]["agrees"]]
+    disagree = [s["step"] for s in steps if s["rule"] is not None and s["rule"].get("shown", True)
+                and not s["rule"]["agrees"]]
+    abstain = [s["step"] for s in steps if s["rule"] is not None and not s["rule"].get("shown", True)]
+    uniform = [s["step"] for i, s in enumerate(steps) if i in keep and (s.get("attention_uniform") or {}).get("nearly_uniform")]
     ood = [s["step"] for s in steps if s["ood"] and s["ood"]["is_ood"]]
     overridden = [s["step"] for s in steps if s["overridden"]]
     differ = [s["step"] for s in steps if s["action"] != s["clinician_action"]]
@@ -416,7 +441,8 @@ def patient_context(p: dict) -> tuple[dict, dict[str, bytes]]:
         "steps": rows,
         "left_out": left_out,
         "n_differ": len(differ),
-        "caveats": {"disagree": disagree, "ood": ood, "overridden": overridden},
+        "caveats": {"disagree": disagree, "abstain": abstain, "uniform": uniform, "ood": ood,
+                    "overridden": overridden},
         "outcome_text": {0: "survived to discharge", 1: "died in hospital"}.get(p.get("outcome"), "unknown"),
     }, figures
 
@@ -458,7 +484,9 @@ def _index_entry(payload: dict, target: Path) -> dict:
             "differs_from_clinician": sum(s["action"] != s["clinician_action"] for s in st),
             "shield_overrides": sum(s["overridden"] for s in st),
             "ood_steps": sum(bool(s["ood"] and s["ood"]["is_ood"]) for s in st),
-            "rule_disagrees": sum(bool(s["rule"] and not s["rule"]["agrees"]) for s in st)}
+            "rule_disagrees": sum(bool(s["rule"] and s["rule"].get("shown", True) and not s["rule"]["agrees"])
+                                  for s in st),
+            "rule_abstains": sum(bool(s["rule"] and not s["rule"].get("shown", True)) for s in st)}
 
 
 def report_file(out_dir: Path, stay_id: int) -> Path:

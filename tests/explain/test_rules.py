@@ -241,4 +241,4 @@ def test_decision_rules_read_the_allowed_flags_and_choose_depth_on_validation():
     a = decision_agreement(rs, Xt, yt)
     assert a["shown"] > 0.99 and a["agree_shown"] > 0.99  # a test state may fall between the split and 65
     texts = {r.text for r in rs.rules(Xt)}
-    assert {"MeanBP ≤ 65 mmHg AND a2 allowed → a2", "MeanBP ≤ 65 mmHg AND a2 not allowed → a0"} <= texts
+    assert {"MeanBP ≤ 65 mmHg AND “a2” allowed → a2", "MeanBP ≤ 65 mmHg AND “a2” not allowed → a0"} <= texts

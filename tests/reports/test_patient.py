@@ -60,7 +60,12 @@ def test_pdf_holds_the_stay_the_recommendation_and_the_rule(run):
     assert f"Stay {stay}" in text and "Model facts" in text and "Synthetic data" in text
     assert f"{last['step']} · recommend {last['short']}" in text and f"latest: {last['label']} · Rule" in text
     flat = "".join(text.split())
-    assert "".join(last["rule"]["text"].split()) in flat  # the rule path, in clinical units
+    if last["rule"]["shown"]:
+        assert "".join(last["rule"]["text"].split()) in flat  # the rule path, in clinical units
+    else:  # no rule reaches the held-out precision: the report says so instead of showing one
+        assert "Rule: no rule covers this state at ≥ 95 % precision." in text
+    # the decision in one sentence, before the bars
+    assert last["summary"].startswith(last["label"]) and "".join(last["summary"].split()) in flat
     for line in ("Intended use", "Not for", "Training data", "Performance", "Fairness", "Caveats", "How to read"):
         assert line in text, line
 
@@ -124,7 +129,8 @@ def test_a_repeated_rule_path_refers_to_its_first_step(run):
     steps = []
     for k, text in enumerate(["path A", "path B", "path A", "path A", "path B", "path A"]):
         base = payload["steps"][k % len(payload["steps"])]
-        steps.append({**base, "step": k, "action": 1, "clinician_action": 0, "rule": {**template, "text": text}})
+        steps.append({**base, "step": k, "action": 1, "clinician_action": 0, "rule": {**template, "text": text, "shown": True,
+                                                                                      "abstain": None}})
     ctx, _ = P.patient_context({**payload, "steps": steps})
     assert [r["rule_same_as"] for r in ctx["steps"]] == [None, None, 0, 0, 1, None]  # the latest is in full
     html = environment().get_template(P.TEMPLATE).render(**ctx)

@@ -4,7 +4,7 @@ See docs/explanations.md for what each part means and how to read it.
 """
 
 from .explanation import RECORD_KEYS, Explainer, Explanation
-from .faithfulness import EFFECT_DRIVERS, alignment, deletion_curves, drivers_of_action
+from .faithfulness import alignment, conditional_impute, deletion_curves
 from .lrp import EPSILON, LRPNet, LRPResult, lrp_epsilon, zero_biases
 from .ood import OODModel
 from .pipeline import ExplainOptions, explain_run
@@ -14,10 +14,9 @@ __all__ = [
     "RECORD_KEYS",
     "Explainer",
     "Explanation",
-    "EFFECT_DRIVERS",
     "alignment",
+    "conditional_impute",
     "deletion_curves",
-    "drivers_of_action",
     "EPSILON",
     "LRPNet",
     "LRPResult",

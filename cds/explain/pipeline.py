@@ -241,13 +241,29 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
         metrics["deletion"] = deletion_curves(
             explainer, test.clinical[sub], scaled=test.scaled[sub], k_max=options.k_max, seed=options.seed
         )
-        metrics["alignment"] = alignment(explainer, test.clinical[sub], scaled=test.scaled[sub])
-        lrp = explainer.decide_and_relevance(test.clinical[sub], test.scaled[sub])[1]
-        share = lrp.bias_share
+        truth = hidden_truth(cohort, test, sub)
+        metrics["alignment"] = (
+            None
+            if truth is None
+            else alignment(
+                explainer,
+                test.clinical[sub],
+                scaled=test.scaled[sub],
+                truth_state=truth[0],
+                truth_params=truth[1],
+                seed=options.seed,
+            )
+        )
+        dec, q_rel, rest, margin = explainer.decide_and_attribute(test.clinical[sub], test.scaled[sub])
+        share = q_rel.bias_share
+        m_share = margin.bias_share[rest >= 0]
         metrics["lrp"] = {
             "epsilon": explainer.eps,
             "bias_share_median": float(np.nanmedian(share)),
             "bias_share_abs_median": float(np.nanmedian(np.abs(share))),
+            "margin_bias_share_median": float(np.nanmedian(m_share)) if m_share.size else None,
+            "margin_bias_share_abs_median": float(np.nanmedian(np.abs(m_share))) if m_share.size else None,
+            "runner_up_share": float((rest >= 0).mean()),
         }
         lat = latency(explainer, test.clinical, test.scaled, n=options.latency_states)
         metrics["batched"] = {"states_per_s": lat.pop("batched_states_per_s"), "n": lat.pop("batched_n")}
@@ -255,6 +271,27 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
     metrics["total_s"] = round(time.perf_counter() - t0, 3)
     write_json(run_dir / ARTIFACTS["explanation_metrics"], {"explanation": metrics})
     return dict(ARTIFACTS)
+
+
+def hidden_truth(cohort, states: SplitStates, rows: np.ndarray):
+    """(LatentState, PatientParams) of ``states`` rows ``rows`` from a synthetic cohort's
+    ground-truth tables; None for a cohort without them (an imported one)."""
+    tables = getattr(cohort, "tables", {})
+    if "truth_latent" not in tables or "truth_params" not in tables:
+        return None
+    from ..simulator import physiology as phys
+
+    key = pd.DataFrame({"stay_id": states.stay_id[rows], "step": states.step[rows]})
+    lat = key.merge(
+        tables["truth_latent"].rename(columns={"bloc": "step"}), on=["stay_id", "step"], how="left"
+    )
+    par = key[["stay_id"]].merge(tables["truth_params"], on="stay_id", how="left")
+    if lat[list(phys.LATENT_NAMES)].isna().any().any():
+        return None
+    return (
+        phys.LatentState(**{k: lat[k].to_numpy(float) for k in phys.LATENT_NAMES}),
+        phys.PatientParams(**{k: par[k].to_numpy(float) for k in phys.PARAM_NAMES}),
+    )
 
 
 class RuleRefitter:

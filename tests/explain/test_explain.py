@@ -7,8 +7,7 @@ from click.testing import CliRunner
 
 from cds.cli import cli
 from cds.cohort import validate as v
-from cds.explain import RECORD_KEYS, Explainer, OODModel, drivers_of_action, load_rules
-from cds.explain.faithfulness import ALL_DRIVERS, EFFECT_DRIVERS
+from cds.explain import RECORD_KEYS, Explainer, OODModel, load_rules
 from cds.explain.pipeline import split_states
 from cds.explain.service import ERR_OUT_EXT
 
@@ -174,8 +173,9 @@ def test_explain_run_writes_rules_ood_and_figures(ctx, run_dir):
     assert 0 <= m["fidelity"] <= 1 and set(m["fidelity_by_group"]) == {"gender", "age_band", "race"}
     assert list(m["fidelity_by_depth"]) == [str(d) for d in range(3, 13)]
     assert m["deletion"]["k"] == list(range(1, 11))
-    assert set(m["deletion"]["methods"]) == {"lrp", "lrp_abs", "attention", "random"}
-    assert m["alignment"]["k"] == [1, 3, 5] and len(m["alignment"]["lrp"]) == 3
+    assert set(m["deletion"]["methods"]) == {"contrast", "lrp_q", "attention", "random", "constant", "abs_z"}
+    assert m["alignment"]["k"] == [1, 3, 5]
+    assert set(m["alignment"]["methods"]["contrast"]) == {"score", "shuffled_control"}
     assert m["batched"]["states_per_s"] > 0
     # the tree's test fidelity and the shown rules' agreement, recomputed
     test, ex = ctx["test"], ctx["explainer"]
@@ -206,16 +206,6 @@ def test_ood_model():
     assert m.is_ood(np.full((1, 5), 8.0))[0] and not m.is_ood(np.zeros((1, 5)))[0]
     m2 = OODModel.from_dict(json.loads(json.dumps(m.to_dict())))
     np.testing.assert_allclose(m2.distance(X[:100]), m.distance(X[:100]))
-
-
-def test_effect_drivers_follow_the_actions():
-    infection = set(EFFECT_DRIVERS["antibiotics"]["infection"])
-    assert drivers_of_action(3) == infection  # antibiotics level 1, no fluids
-    assert drivers_of_action(12) == infection | set(
-        EFFECT_DRIVERS["antibiotics"]["kidneys_high_dose"]
-    )  # level 4
-    assert drivers_of_action(2) >= {"MeanBP", "SpO2"} and "Temp_C" not in drivers_of_action(2)  # bolus only
-    assert drivers_of_action(0) == ALL_DRIVERS
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -89,6 +89,21 @@ def _softmax(s, axis: int):
     return s / s.sum(axis=axis, keepdims=True)
 
 
+def _rowsum(t):
+    """Sum over every axis but the first (the batch)."""
+    return t.reshape(t.shape[0], -1).sum(axis=1) if _is_np(t) else t.reshape(t.shape[0], -1).sum(dim=1)
+
+
+def _absorb(acc, z, g, r, b):
+    """Add to ``acc`` what a linear layer z = W a + b keeps of its output relevance
+    sum_j z_j g_j: the bias share sum_j b_j r_j and the eps leak sum_j (z_j g_j - r_j z_j)."""
+    if acc is None:
+        return
+    acc.append(_rowsum(z * g - r * z))
+    if b is not None:
+        acc.append(_rowsum(r * b))
+
+
 def _perm(x, dims):
     return x.transpose(dims) if _is_np(x) else x.permute(dims)
 
@@ -136,8 +151,10 @@ class _Linear:
             z += self.b.of(x)
         return z
 
-    def back(self, z, g, eps: float):
-        return _ratio(z, g, eps) @ self.w.of(z)
+    def back(self, z, g, eps: float, acc=None):
+        r = _ratio(z, g, eps)
+        _absorb(acc, z, g, r, self.b.of(z))
+        return r @ self.w.of(z)
 
 
 class _LayerNorm:
@@ -158,10 +175,13 @@ class _LayerNorm:
             y += self.beta.of(x)
         return y, inv
 
-    def back(self, g, inv):
-        """Transpose of x -> gamma (x - mean x) / sigma: (gamma g - mean(gamma g)) / sigma."""
+    def back(self, g, inv, acc=None):
+        """Transpose of x -> gamma (x - mean x) / sigma: (gamma g - mean(gamma g)) / sigma
+        (beta keeps sum beta g of the relevance, added to ``acc``)."""
         if self.identity:
             return g
+        if acc is not None and self.beta.n is not None:
+            acc.append(_rowsum(g * self.beta.of(g)))
         u = g * self.gamma.of(g) if self.gamma.n is not None else g
         return (u - u.mean(axis=-1, keepdims=True)) * inv
 
@@ -190,9 +210,9 @@ def _mlp_forward(layers: list, h):
     return h, trace
 
 
-def _mlp_backward(layers: list, trace: list, g, eps: float):
+def _mlp_backward(layers: list, trace: list, g, eps: float, acc=None):
     for layer, t in zip(reversed(layers), reversed(trace)):
-        g = g * (t > 0) if layer == "relu" else layer.back(t, g, eps)
+        g = g * (t > 0) if layer == "relu" else layer.back(t, g, eps, acc)
     return g
 
 
@@ -225,17 +245,17 @@ class _Block:
         a = self.o(c)
         return a, (p, v, c, a)
 
-    def attn_back(self, g_a, st, cls_only: bool, eps: float):
+    def attn_back(self, g_a, st, cls_only: bool, eps: float, acc=None):
         p, v, c, a = st
         B, T, _ = v.shape
         H, dk = self.H, self.dk
-        g_c = self.o.back(a, g_a, eps)  # (B, Tq, H dk)
+        g_c = self.o.back(a, g_a, eps, acc)  # (B, Tq, H dk)
         if cls_only:  # p (B, T, H), g_c (B, 1, H dk): g_v[t] = p_t g_c
             g_v = (p[..., None] * g_c.reshape(B, 1, H, dk)).reshape(B, T, H * dk)
         else:  # p (B, H, T, T): g_v = p^T g_c per head
             gh = _perm(g_c.reshape(B, T, H, dk), (0, 2, 1, 3))
             g_v = _perm(_perm(p, (0, 1, 3, 2)) @ gh, (0, 2, 1, 3)).reshape(B, T, H * dk)
-        return self.v.back(v, g_v, eps)
+        return self.v.back(v, g_v, eps, acc)
 
     @staticmethod
     def cls_attention(p, cls_only: bool):
@@ -260,19 +280,19 @@ class _Block:
         out, inv2 = self.ln2(x1 + z2)
         return out, (inv1, ast, inv2, z1, z2)
 
-    def ff_back(self, g, z1, z2, eps: float):
-        g_h = self.ff2.back(z2, g, eps)
-        return self.ff1.back(z1, g_h * (z1 > 0), eps)
+    def ff_back(self, g, z1, z2, eps: float, acc=None):
+        g_h = self.ff2.back(z2, g, eps, acc)
+        return self.ff1.back(z1, g_h * (z1 > 0), eps, acc)
 
-    def backward(self, g_out, st, cls_only: bool, eps: float):
+    def backward(self, g_out, st, cls_only: bool, eps: float, acc=None):
         inv1, ast, inv2, z1, z2 = st
         if self.pre_ln:  # out = x1 + FF(LN2(x1)),  x1 = x + MHA(LN1(x))
-            g_x1 = g_out + self.ln2.back(self.ff_back(g_out, z1, z2, eps), inv2)
-            g_x = self.ln1.back(self.attn_back(g_x1, ast, cls_only, eps), inv1)
+            g_x1 = g_out + self.ln2.back(self.ff_back(g_out, z1, z2, eps, acc), inv2, acc)
+            g_x = self.ln1.back(self.attn_back(g_x1, ast, cls_only, eps, acc), inv1, acc)
         else:  # out = LN2(x1 + FF(x1)),  x1 = LN1(x + MHA(x))
-            g_s2 = self.ln2.back(g_out, inv2)
-            g_x1 = self.ln1.back(g_s2 + self.ff_back(g_s2, z1, z2, eps), inv1)  # at the sum x + MHA(x)
-            g_x = self.attn_back(g_x1, ast, cls_only, eps)
+            g_s2 = self.ln2.back(g_out, inv2, acc)
+            g_x1 = self.ln1.back(g_s2 + self.ff_back(g_s2, z1, z2, eps, acc), inv1, acc)  # at the sum x + MHA(x)
+            g_x = self.attn_back(g_x1, ast, cls_only, eps, acc)
         if cls_only:
             g_x[:, :1] += g_x1
         else:
@@ -288,6 +308,9 @@ class LRPResult:
     q_values: np.ndarray  # (B, A) Q(s, .) from the same forward pass
     target: np.ndarray  # (B,) Q(s, a) of the explained action: the relevance put in at the top
     attention: np.ndarray | None  # (B, F) per-feature (grouped: (B, n_tokens) per-token) attention; None for an MLP
+    # (B,) with ``account=True``: the relevance each bias, LayerNorm beta, the [CLS] token and the eps
+    # stabiliser kept, summed layer by layer (conservation: relevance.sum(1) + absorbed = target)
+    absorbed: np.ndarray | None = None
 
     @property
     def bias_relevance(self) -> np.ndarray:
@@ -362,7 +385,7 @@ class LRPNet:
         return Forward(q, chunks)
 
     def relevance(
-        self, fwd: "Forward", actions=None, *, attention: bool = True, against=None
+        self, fwd: "Forward", actions=None, *, attention: bool = True, against=None, account: bool = False
     ) -> LRPResult:
         """The backward pass for ``actions`` (None: argmax Q) on a kept forward pass.
 
@@ -379,7 +402,7 @@ class LRPNet:
             for x, (q, trace) in fwd.chunks:
                 n = x.shape[0]
                 b = None if vs is None else vs[start : start + n]
-                parts.append(self._backward(x, q, trace, acts[start : start + n], attention, b))
+                parts.append(self._backward(x, q, trace, acts[start : start + n], attention, b, account))
                 start += n
         if len(parts) == 1 and _is_np(parts[0].relevance):
             return parts[0]
@@ -389,6 +412,7 @@ class LRPNet:
             cat("q_values"),
             cat("target"),
             cat("attention") if attention and self.has_attention else None,
+            cat("absorbed") if account else None,
         )
 
     def q_values(self, x) -> np.ndarray:
@@ -403,7 +427,7 @@ class LRPNet:
             raise ValueError(ERR_SHAPE.format(n=self.n_features, shape=x.shape))
         return x
 
-    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool, b=None) -> LRPResult:
+    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool, b=None, account: bool = False) -> LRPResult:
         rows = np.arange(x.shape[0])
         g = q * 0
         g[rows, a] = 1.0  # relevance at the top: Q(s, a) for the explained action only
@@ -413,15 +437,20 @@ class LRPNet:
             g[has, b[has]] -= 1.0
             target = target.copy() if _is_np(target) else target.clone()
             target[has] = target[has] - q[has, b[has]]
-        g = _mlp_backward(self.head, fwd["head"], g, self.eps)
+        acc = [] if account else None
+        g = _mlp_backward(self.head, fwd["head"], g, self.eps, acc)
         if self.kind == "mlp":
-            return _result(x * g, q, target, None)
-        g = self.final_ln.back(g, fwd["inv_f"])[:, None, :]  # (B, 1, d): the CLS token
+            return _result(x * g, q, target, None, acc)
+        g = self.final_ln.back(g, fwd["inv_f"], acc)[:, None, :]  # (B, 1, d): the CLS token
         last = len(self.blocks) - 1
         for i in range(last, -1, -1):
-            g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, self.eps)
+            g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, self.eps, acc)
         e = fwd["tokens"]
         r = _ratio(e, g[:, self.n_prefix :], self.eps)  # (B, n_tokens, d)
+        if acc is not None:
+            _absorb(acc, e, g[:, self.n_prefix :], r, self.b_tok.of(x))  # token biases b_i and eps
+            if self.n_prefix:
+                acc.append(_rowsum(g[:, : self.n_prefix] * self.cls.of(x)))  # the [CLS] token, a constant input
         if self.token_size == 1:
             g_x = (r * self.w_tok.of(x)).sum(axis=-1)  # token i -> feature i
         else:  # token j -> the features of group j
@@ -429,7 +458,7 @@ class LRPNet:
             w = self.w_tok.of(x).reshape(n, ts, -1)
             g_x = (r[:, :, None, :] * w).sum(axis=-1).reshape(B, n * ts)
         att = _feature_attention(fwd["cls_rows"], fwd["maps"], self.n_prefix) if attention else None
-        return _result(x * g_x, q, target, att)
+        return _result(x * g_x, q, target, att, acc)
 
     def _forward(self, x):
         if self.kind == "mlp":
@@ -476,9 +505,12 @@ class Forward:
     chunks: list = field(repr=False)
 
 
-def _result(relevance, q, target, attention) -> LRPResult:
+def _result(relevance, q, target, attention, acc=None) -> LRPResult:
     to_np = (lambda t: t) if _is_np(relevance) else (lambda t: None if t is None else t.numpy())
-    return LRPResult(to_np(relevance), to_np(q), to_np(target), to_np(attention))
+    absorbed = None
+    if acc is not None:
+        absorbed = sum(acc) if acc else relevance.sum(axis=1) * 0
+    return LRPResult(to_np(relevance), to_np(q), to_np(target), to_np(attention), to_np(absorbed))
 
 
 def _feature_attention(

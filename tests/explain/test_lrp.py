@@ -141,9 +141,11 @@ def test_conservation_with_biases_zeroed_is_exact_without_eps(norm, layers):
     net, x = zero_biases(_net(norm, layers)), _states()
     r = lrp_epsilon(net, x, eps=0.0)
     np.testing.assert_allclose(r.relevance.sum(axis=1), r.target, rtol=1e-10)
-    full = lrp_epsilon(_net(norm, layers), x)  # with biases: they absorb a share, reported
-    np.testing.assert_allclose(full.relevance.sum(axis=1) + full.bias_relevance, full.target, rtol=1e-12)
-    assert np.abs(full.bias_relevance).max() > 1e-3
+    # with biases: what they keep, summed layer by layer, closes the balance
+    lrp = LRPNet(_net(norm, layers))
+    full = lrp.relevance(lrp.forward(x), account=True)
+    np.testing.assert_allclose(full.relevance.sum(axis=1) + full.absorbed, full.target, rtol=1e-10)
+    assert np.abs(full.absorbed).max() > 1e-3
 
 
 def _conservation_error(net, x):
@@ -163,6 +165,53 @@ def test_conservation_with_biases_zeroed_trained_attention_network(run_dir):
     policy, _ = load_policy(run_dir)
     obs = np.random.default_rng(0).normal(size=(300, policy.featurizer.n_features))
     assert _conservation_error(policy.learner.online, torch.as_tensor(obs)).max() <= 1e-9
+
+
+def _balance_error(lrp, x, against=None):
+    """Relative error of sum_i R_i + (what every bias, beta, the [CLS] token and eps kept,
+    summed layer by layer) against the relevance put in at the top, on states whose target
+    is not tiny (where the relative error is defined)."""
+    fwd = lrp.forward(x)
+    r = lrp.relevance(fwd, against=against, account=True)
+    keep = np.abs(r.target) >= 1e-3
+    assert keep.sum() >= 10
+    return (np.abs(r.relevance.sum(axis=1) + r.absorbed - r.target) / np.abs(r.target))[keep]
+
+
+def test_conservation_on_the_explained_network_and_real_states(run_dir):
+    """The trained network as it is explained (biases, [CLS], eps = 1e-6), on the cohort's
+    test states, in float64: relevance is conserved layer by layer to 1e-5 relative, for
+    Q(s, a) and for the margin over another action; a rule that does not conserve (the
+    LayerNorm transpose without its mean term, a residual that drops its skip) fails it."""
+    from unittest import mock
+
+    from cds.cohort.store import load_cohort
+    from cds.explain import lrp as L
+    from cds.explain.pipeline import split_states
+    from cds.prepare import prepare
+    from cds.train import load_policy
+
+    policy, manifest = load_policy(run_dir)
+    cohort = load_cohort(manifest["cohort"]["path"])
+    x = split_states(cohort, prepare(cohort, seed=42), "test").scaled[:400]
+    lrp = LRPNet(policy.learner.online, dtype=np.float64)
+    assert lrp.eps == EPSILON and lrp.has_attention
+    other = (lrp.forward(x).q_values.argmax(axis=1) + 1) % policy.n_actions
+    assert _balance_error(lrp, x).max() <= 1e-5
+    assert _balance_error(lrp, x, against=other).max() <= 1e-5
+
+    def no_mean(self, g, inv, acc=None):  # drops the mean term of the LayerNorm transpose
+        return g if self.identity else g * self.gamma.of(g) * inv
+
+    with mock.patch.object(L._LayerNorm, "back", no_mean):
+        assert _balance_error(lrp, x).max() > 1e-3
+    original = L._Block.backward
+
+    def no_skip(self, g_out, st, cls_only, eps, acc=None):  # a residual that loses the skip path
+        return original(self, g_out, st, cls_only, eps, acc) * 0.5
+
+    with mock.patch.object(L._Block, "backward", no_skip):
+        assert _balance_error(lrp, x).max() > 1e-3
 
 
 def test_conservation_with_biases_zeroed_mlp():

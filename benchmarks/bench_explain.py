@@ -1,16 +1,27 @@
-"""Explanation figures on a synth_8000 run: latency, throughput, fidelity, VIPER, faithfulness.
+"""Explanation figures on a synth_8000 run: latency, throughput, the decision layers, rules,
+faithfulness and completeness.
 
-    python benchmarks/bench_explain.py [--run RUN] [--repeats 5] [--states 500]
+    python benchmarks/bench_explain.py [--run RUN [--reexplain]] [--repeats 5] [--states 500]
 
 Without --run it trains a synth_8000 hybrid with the default settings (a few minutes) and
-the explanation step run by training itself, in a temporary
-folder. One thread (``torch.set_num_threads(1)``). Medians over ``repeats``:
+the explanation step run by training itself, in a temporary folder. ``--reexplain`` reruns
+the explanation step of this code on RUN first (rules.json, ood.json, explanation.json are
+rewritten: give it a copy of a run). One thread (``torch.set_num_threads(1)``). Medians
+over ``repeats``:
 
-- latency: one full explanation (decision + shield + rule + attention + LRP + OOD) of one
-  state, ``states`` test states explained one at a time: mean and P95 per repeat;
+- latency: one full explanation (decision with the behaviour constraint and the shield,
+  rule, attention, LRP of Q and of the margin, OOD) of one state, ``states`` test states
+  explained one at a time: mean and P95 per repeat;
 - batched: all test states in one ``explain`` call: states/s (and with ``to_dict``);
-- fidelity of the tree against depth 3..12, with and without VIPER weights;
-- deletion curves and alignment with the simulator's effect drivers on the test states;
+- the decision layers on the test states: what the behaviour constraint and the shield
+  removed, how often a runner-up is left;
+- the rules of the decision procedure (shown rate, agreement where shown, overall) from
+  the run's explanation.json, and a plain tree's fidelity against depth 3..12, with and
+  without VIPER weights, for comparison;
+- deletion (margin and Q, MoRF and LeRF, conditional imputation) and alignment with the
+  per-state true drivers, every ranking against its baselines;
+- completeness: the share of LRP left on the biases and [CLS], the layer-by-layer
+  conservation error, and the reference attribution's unattributed share;
 - a peer: epsilon-LRP of an MLP Q-network, ours against zennit's, batched.
 """
 
@@ -46,7 +57,7 @@ def _train_run() -> Path:
     return run
 
 
-def _setup(run: Path):
+def _setup(run: Path, reexplain: bool = False):
     from cds.cohort.store import load_cohort
     from cds.explain import Explainer
     from cds.explain.pipeline import explain_run, split_states
@@ -57,9 +68,11 @@ def _setup(run: Path):
     cohort = load_cohort(manifest["cohort"]["path"])
     topts = TrainOptions.from_dict(manifest["config"]["train"])
     prep = prepare(cohort, seed=topts.seed, include_sensitive=topts.include_sensitive)
-    if not (run / "rules.json").exists():
+    if reexplain or not (run / "rules.json").exists():
         policy, _ = load_policy(run)
+        t = time.perf_counter()
         explain_run(run, cohort, prep, policy, topts)
+        print(f"explanation step in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     return (
         cohort,
         prep,
@@ -81,12 +94,14 @@ def _timed(fn, n: int) -> list[float]:
 def latency(ex, test, states: int, repeats: int) -> dict:
     idx = np.linspace(0, len(test.clinical) - 1, states).round().astype(int)
     C, S = test.clinical, test.scaled
-    X = ex.rule_inputs(C, S)
+    X = ex.rule_inputs(C, S, ex.decide(C, S).candidates if ex.rules.uses_allowed_flags else None)
     one = lambda i: ex.explain(C[idx[i] : idx[i] + 1], scaled=S[idx[i] : idx[i] + 1])  # noqa: E731
     parts = {
         "full explanation": one,
         "full explanation + to_dict": lambda i: one(i)[0].to_dict(),
-        "  LRP + attention (forward and backward)": lambda i: ex.lrp(S[idx[i] : idx[i] + 1]),
+        "  decision, LRP of Q and of the margin": lambda i: ex.decide_and_attribute(
+            C[idx[i] : idx[i] + 1], S[idx[i] : idx[i] + 1]
+        ),
         "  rule (tree walk)": lambda i: ex.rules.rule(int(ex.rules.apply(X[idx[i] : idx[i] + 1])[0])),
         "  OOD distance": lambda i: ex.ood.distance(S[idx[i] : idx[i] + 1]),
         "  scale a clinical state": lambda i: ex.featurizer.scale(C[idx[i] : idx[i] + 1]),
@@ -156,15 +171,63 @@ def tree_figures(ex, train, test) -> dict:
     return out
 
 
-def faithfulness(ex, test, n: int) -> dict:
+def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     from cds.explain import alignment, deletion_curves
+    from cds.explain.lrp import LRPNet
+    from cds.explain.pipeline import hidden_truth
+    from cds.explain.reference import ReferenceAttribution
 
     sub = np.unique(np.linspace(0, len(test.clinical) - 1, min(n, len(test.clinical))).round().astype(int))
     C, S = test.clinical[sub], test.scaled[sub]
-    return {
-        "deletion": deletion_curves(ex, C, scaled=S),
-        "alignment": alignment(ex, C, scaled=S, ks=(1, 3, 5, 10)),
+    dec, q_rel, rest, margin = ex.decide_and_attribute(C, S)
+    has = rest >= 0
+    # decision layers
+    n_actions = dec.q_values.shape[1]
+    allowed = dec.allowed if dec.allowed is not None else np.ones_like(dec.unsafe)
+    shield_removed = (allowed & dec.unsafe).any(axis=1) & (allowed & ~dec.unsafe).any(axis=1)
+    layers = {
+        "n": int(len(sub)),
+        "behaviour_kept_median": float(np.median(allowed.sum(axis=1))),
+        "behaviour_removed_any": float((allowed.sum(axis=1) < n_actions).mean()),
+        "shield_removed_any": float(shield_removed.mean()),
+        "candidates_median": float(np.median(dec.candidates.sum(axis=1))),
+        "runner_up_share": float(has.mean()),
+        "rec_is_unconstrained_argmax": float((dec.actions == dec.q_values.argmax(axis=1)).mean()),
+        "margin_median": float(np.median((dec.q_values[np.arange(len(sub)), dec.actions]
+                                          - dec.q_values[np.arange(len(sub)), np.where(has, rest, dec.actions)])[has])),
     }
+    # completeness: LRP's unattributed share, its layer-by-layer balance, and the reference attribution
+    lrp64 = LRPNet(ex.policy.learner.online, dtype=np.float64)
+    acc = lrp64.relevance(lrp64.forward(S), dec.actions, against=np.where(has, rest, -1), account=True)
+    big = np.abs(acc.target) >= 1e-3
+    ig_idx = np.flatnonzero(has)[np.unique(np.linspace(0, has.sum() - 1, min(n_reference, int(has.sum()))).round().astype(int))]
+    ig = ReferenceAttribution.from_featurizer(ex.policy.learner.online, ex.featurizer, steps=32)
+    t = time.perf_counter()
+    ref = ig(S[ig_idx], dec.actions[ig_idx], rest[ig_idx])
+    ig_ms = (time.perf_counter() - t) * 1e3 / len(ig_idx)
+    ig_share = np.abs(ref.unattributed_share)
+    completeness = {
+        "lrp_q_abs_share_median": float(np.nanmedian(np.abs(q_rel.bias_share))),
+        "lrp_margin_abs_share_median": float(np.nanmedian(np.abs(margin.bias_share[has]))),
+        "lrp_balance_max_rel_error": float((np.abs(acc.relevance.sum(1) + acc.absorbed - acc.target)
+                                            / np.abs(acc.target))[big].max()),
+        "reference_n": int(len(ig_idx)),
+        "reference_steps": 32,
+        "reference_abs_share_median": float(np.nanmedian(ig_share)),
+        "reference_abs_share_p90": float(np.nanpercentile(ig_share, 90)),
+        "reference_ms_per_state": ig_ms,
+    }
+    # deletion with the reference attribution as one more ranking (on the states it was computed on)
+    extra_rel = np.zeros_like(S, dtype=np.float64)
+    extra_rel[ig_idx] = ref.relevance
+    deletion = deletion_curves(ex, C, scaled=S)
+    deletion_ref = deletion_curves(ex, C[ig_idx], scaled=S[ig_idx], extra={"reference": ref.relevance}, k_max=5)
+    truth = hidden_truth(cohort, test, sub)
+    align = None
+    if truth is not None:
+        align = alignment(ex, C, scaled=S, truth_state=truth[0], truth_params=truth[1], ks=(1, 3, 5))
+    return {"layers": layers, "completeness": completeness, "deletion": deletion,
+            "deletion_reference": deletion_ref, "alignment": align}
 
 
 def zennit_peer(batch: int = 4096, repeats: int = 5) -> dict | None:
@@ -219,7 +282,7 @@ def report(
     full = lat["full explanation"]
     ok_lat = full["mean"] <= 5 and full["p95"] <= 5
     ok_bat = bat["states_per_s"] >= 5000
-    cmd = COMMAND + (" --run RUN" if args.run else "")
+    cmd = COMMAND + (" --run RUN" if args.run else "") + (" --reexplain" if args.reexplain else "")
     how = (
         "on a run that an earlier `python benchmarks/bench_explain.py` trained"
         if args.run
@@ -259,7 +322,8 @@ def report(
     ]
     plain, viper = trees["plain"], trees["viper"]
     L += [
-        "Fidelity of the tree (share of test states where tree and network agree), by maximum depth; "
+        "For comparison, a plain tree on the state alone (no allowed-action flags, no abstention), fitted to the "
+        "recommendations: fidelity (share of test states where tree and network agree), by maximum depth; "
         "'weighted' weights each state by its Q-gap max Q - min Q; 'Q loss' is the mean Q(s, a_net) - "
         "Q(s, a_tree) under the network's Q:",
         "",
@@ -291,44 +355,89 @@ def report(
         ),
         "",
     ]
+    lay = faith["layers"]
+    L += [
+        f"The decision layers ({lay['n']:,} test states): the behaviour constraint keeps a median of "
+        f"{lay['behaviour_kept_median']:.0f} of 15 actions (it removes some on {100 * lay['behaviour_removed_any']:.0f} % "
+        f"of states); the shield removes at least one of those on {100 * lay['shield_removed_any']:.1f} %; a runner-up "
+        f"is left on {100 * lay['runner_up_share']:.0f} % (median margin over it {lay['margin_median']:.3f} in Q); the "
+        f"recommendation is the unconstrained argmax Q on {100 * lay['rec_is_unconstrained_argmax']:.0f} %.",
+        "",
+    ]
+    ra = metrics.get("rule_agreement")
+    if ra:
+        ok = ra["agree_shown"] >= 0.95 and ra["shown"] >= 0.80 and ra["agree_overall"] >= 0.90
+        L += [
+            f"Rules of the decision procedure (state + allowed-action flags, VIPER weights from the allowed Q gap, "
+            f"depth {r.get('depth')} chosen on the validation split, {r.get('n_leaves')} leaves; a rule is shown where "
+            f"its leaf reaches {100 * r.get('min_precision', 0.95):.0f} % precision on >= 10 validation states), "
+            f"on {ra['n']:,} test states: shown on **{100 * ra['shown']:.1f} %**, agreement where shown "
+            f"**{100 * ra['agree_shown']:.1f} %**, overall (abstentions as misses) **{100 * ra['agree_overall']:.1f} %**, "
+            f"fidelity of every leaf {100 * ra['fidelity']:.1f} %. Targets >= 95 % / >= 80 % / >= 90 %: "
+            f"**{'met' if ok else 'missed'}**.",
+            "",
+            "| depth (validation) | shown | agree where shown | overall | fidelity | leaves |",
+            "|---:|---:|---:|---:|---:|---:|",
+        ]
+        for d, v in (r.get("depth_selection") or {}).items():
+            L.append(f"| {d} | {v['shown']:.3f} | {v['agree_shown']:.3f} | {v['agree_overall']:.3f} | "
+                     f"{v['fidelity']:.3f} | {v['n_leaves']} |")
+        L.append("")
     dl = faith["deletion"]
     L += [
-        f"Deletion ({dl['n_states']:,} test states; the top-k features replaced by their training medians; "
-        f"mean Q(s, a) = {dl['mean_q']:.3f}): mean drop in Q(s, a) / share of changed recommendations:",
+        f"Deletion ({dl['n_states']:,} test states, {dl['n_margin_states']:,} with a runner-up; the top-k features "
+        "replaced by their conditional expectation given the rest): mean |change of the margin Q(s, a*) - Q(s, a2)|, "
+        "most relevant first (MoRF); the area is the mean over k = 1..10 of MoRF - LeRF, for the margin and for "
+        "Q(s, a*):",
         "",
-        "| k | " + " | ".join(dl["methods"]) + " |",
-        "|---:|" + "---:|" * len(dl["methods"]),
+        "| ranking | " + " | ".join(f"k={k}" for k in dl["k"][:5]) + " | area (margin) | area (Q) |",
+        "|---|" + "---:|" * 7,
     ]
-    for i, k in enumerate(dl["k"]):
-        L.append(
-            f"| {k} | "
-            + " | ".join(
-                f"{m['q_drop'][i]:.3f} / {m['action_change'][i]:.2f}" for m in dl["methods"].values()
-            )
-            + " |"
-        )
+    for name, m in dl["methods"].items():
+        L.append(f"| {name} | " + " | ".join(f"{v:.4f}" for v in m["morf"]["margin_change"][:5])
+                 + f" | {m['area_margin']:.4f} | {m['area_q']:.4f} |")
+    base = [b for b in ("random", "constant", "abs_z") if b in dl["methods"]]
+    ours = dl["methods"]["contrast"]["morf"]["margin_change"][:5]
+    beats = all(all(o > b for o, b in zip(ours, dl["methods"][x]["morf"]["margin_change"][:5])) for x in base)
+    L += ["", f"Target: the default (contrast) moves the margin more than random, constant and |z| at every "
+          f"k <= 5: **{'met' if beats else 'missed'}**.", ""]
+    dr = faith["deletion_reference"]
+    L += [
+        f"The same on the {dr['n_states']:,} states of the reference attribution: area (margin) "
+        + ", ".join(f"{n} {m['area_margin']:.4f}" for n, m in dr["methods"].items()) + ".",
+        "",
+    ]
     al = faith["alignment"]
     if al is not None:
         L += [
+            f"Alignment with the per-state true drivers ({al['n_states']:,} test states with a runner-up; truth: the "
+            f"observed variables measuring a hidden variable the true margin V(a*) - V(a2) is sensitive to, "
+            f"{al['truth_size_mean']:.1f} of 32 on average): share of the top-k features in the truth, and the "
+            "shuffled-action control (the truth of another state's decision pair):",
             "",
-            f"Alignment with the simulator's effect drivers ({al['n_states']:,} test states): share of the "
-            "top-k features that drive the recommended treatments, against chance:",
-            "",
-            "| k | LRP (abs) | attention | chance |",
-            "|---:|---:|---:|---:|",
+            "| ranking | " + " | ".join(f"k={k}" for k in al["k"]) + " | " + " | ".join(f"control k={k}" for k in al["k"]) + " |",
+            "|---|" + "---:|" * (2 * len(al["k"])),
         ]
-        for i, k in enumerate(al["k"]):
-            L.append(
-                f"| {k} | {al['lrp'][i]:.3f} | {al.get('attention', [float('nan')] * 9)[i]:.3f} | "
-                f"{al['chance'][i]:.3f} |"
-            )
-    lrp = metrics.get("lrp", {})
-    if lrp:
-        L += [
-            "",
-            f"LRP bias share (Q(s, a) - sum of feature relevance, over Q(s, a)): median "
-            f"{lrp['bias_share_median']:.3f}, median |share| {lrp['bias_share_abs_median']:.3f}.",
-        ]
+        for name, m in al["methods"].items():
+            L.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in m["score"]) + " | "
+                     + " | ".join(f"{v:.3f}" for v in m["shuffled_control"]) + " |")
+        L.append("| chance | " + " | ".join(f"{v:.3f}" for v in al["chance"]) + " | | | |")
+        k3 = al["k"].index(3)
+        best = al["methods"]["contrast"]
+        ok = best["score"][k3] >= 0.80 and best["score"][k3] - best["shuffled_control"][k3] >= 0.15
+        L += ["", f"Target (contrast, k = 3): >= 0.80 and >= 0.15 above its control: **{'met' if ok else 'missed'}** "
+              f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}).", ""]
+    c = faith["completeness"]
+    L += [
+        f"Completeness: LRP-ε of Q(s, a*) leaves a median |share| of {c['lrp_q_abs_share_median']:.3f} on the biases "
+        f"and [CLS]; LRP-ε of the margin {c['lrp_margin_abs_share_median']:.3f}. Accounted layer by layer (every bias, "
+        f"LayerNorm beta, [CLS] and eps), the balance closes to {c['lrp_balance_max_rel_error']:.1e} relative at most "
+        f"(float64). The reference attribution (integrated gradients of the margin from the training median patient, "
+        f"{c['reference_steps']} Gauss-Legendre nodes, {c['reference_n']:,} states) leaves a median |unattributed "
+        f"share| of **{c['reference_abs_share_median']:.3f}** (P90 {c['reference_abs_share_p90']:.3f}), at "
+        f"{c['reference_ms_per_state']:.1f} ms per state. Target <= 0.05: "
+        f"**{'met' if c['reference_abs_share_median'] <= 0.05 else 'missed'}**.",
+    ]
     if peer is not None:
         L += [
             "",
@@ -378,12 +487,14 @@ def main() -> None:
     ap.add_argument("--run", default=None, help="an existing synth_8000 run (default: train one)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--states", type=int, default=500, help="test states explained one at a time")
-    ap.add_argument("--faithfulness-states", type=int, default=5000)
+    ap.add_argument("--faithfulness-states", type=int, default=2000)
+    ap.add_argument("--reference-states", type=int, default=300, help="states for the reference attribution")
+    ap.add_argument("--reexplain", action="store_true", help="rerun this code's explanation step on --run first")
     ap.add_argument("--no-write", action="store_true", help="print, do not update RESULTS.md")
     args = ap.parse_args()
     torch.set_num_threads(1)
     run = Path(args.run) if args.run else _train_run()
-    cohort, prep, train, test, ex = _setup(run)
+    cohort, prep, train, test, ex = _setup(run, args.reexplain)
     print(f"{len(train.clinical)} train / {len(test.clinical)} test states", file=sys.stderr)
     load = [open("/proc/loadavg").read().split()[0]]
     lat = latency(ex, test, args.states, args.repeats)
@@ -392,7 +503,7 @@ def main() -> None:
     bat = batched(ex, test, args.repeats)
     print(json.dumps({"latency": lat, "batched": bat}, indent=1), file=sys.stderr)
     trees = tree_figures(ex, train, test)
-    faith = faithfulness(ex, test, args.faithfulness_states)
+    faith = faithfulness(ex, cohort, test, args.faithfulness_states, args.reference_states)
     peer = zennit_peer(repeats=args.repeats)
     metrics = json.loads((run / "explanation.json").read_text())["explanation"]
     body = report(run, lat, bat, trees, faith, peer, metrics, args)

@@ -91,13 +91,20 @@ class ModelPolicy:
             scaled = self.featurizer.scale(clinical)
         return self.decide_from_q(clinical, scaled, self.learner.q_values(scaled))
 
-    def decide_from_q(self, clinical: np.ndarray, scaled: np.ndarray, q: np.ndarray) -> Decision:
-        """The decision of :meth:`decide` on Q-values ``q`` (N, A) already computed for ``scaled``."""
+    def decide_from_q(
+        self, clinical: np.ndarray, scaled: np.ndarray, q: np.ndarray, *, behaviour_probs: np.ndarray | None = None
+    ) -> Decision:
+        """The decision of :meth:`decide` on Q-values ``q`` (N, A) already computed for ``scaled``
+        (and, optionally, the behaviour model's probabilities, also computed already)."""
         q = np.asarray(q)
         n = len(scaled)
         if q.shape != (n, self.n_actions):
             raise ValueError(ERR_Q_SHAPE.format(n=n, a=self.n_actions, shape=q.shape))
-        probs, bc_allowed = self.behaviour(scaled)
+        if behaviour_probs is not None and self.bcq_threshold is not None:
+            probs = np.asarray(behaviour_probs)
+            bc_allowed = np.asarray(bcq_mask(probs, self.bcq_threshold), dtype=bool)
+        else:
+            probs, bc_allowed = self.behaviour(scaled)
         allowed = np.ones_like(q, dtype=bool) if bc_allowed is None else bc_allowed.copy()
         qq = np.where(allowed, q, -np.inf)
         greedy = qq.argmax(axis=1)

@@ -495,6 +495,20 @@ class Explainer:
         """Snapshot the network's weights (again)."""
         self.lrp = LRPNet(self.policy.learner.online, eps=self.eps)
         self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
+        # the behaviour model (an MLP) snapshotted the same way: its probabilities in numpy
+        bc = getattr(self.policy.learner, "bc", None)
+        self._bc = LRPNet(bc) if bc is not None and self.policy.bcq_threshold is not None else None
+
+    def behaviour_probs(self, scaled: np.ndarray) -> np.ndarray | None:
+        """pi_hat_b(. | s) from the snapshot (None without a behaviour constraint)."""
+        if self._bc is None:
+            return None
+        z = self._bc.forward(scaled).q_values.astype(np.float64)
+        z = np.exp(z - z.max(axis=1, keepdims=True))
+        return z / z.sum(axis=1, keepdims=True)
+
+    def _decide(self, clinical, scaled, q):
+        return self.policy.decide_from_q(clinical, scaled, q, behaviour_probs=self.behaviour_probs(scaled))
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, shield: bool | None = None, top_k: int = TOP_K) -> "Explainer":
@@ -514,19 +528,19 @@ class Explainer:
     # ------------------------------------------------------------------ states
     def decide(self, clinical: np.ndarray, scaled: np.ndarray):
         """The policy's decision (``cds.policy.Decision``), Q-values from the snapshot."""
-        return self.policy.decide_from_q(clinical, scaled, self.lrp.forward(scaled).q_values)
+        return self._decide(clinical, scaled, self.lrp.forward(scaled).q_values)
 
     def decide_and_relevance(self, clinical: np.ndarray, scaled: np.ndarray):
         """(Decision, LRPResult for the recommended actions) from one forward pass."""
         fwd = self.lrp.forward(scaled)
-        dec = self.policy.decide_from_q(clinical, scaled, fwd.q_values)
+        dec = self._decide(clinical, scaled, fwd.q_values)
         return dec, self.lrp.relevance(fwd, dec.actions, attention=True)
 
     def decide_and_attribute(self, clinical: np.ndarray, scaled: np.ndarray):
         """(Decision, LRPResult of Q(s, a*), runner-up (N,) with -1 where none, LRPResult of
         the margin Q(s, a*) - Q(s, a2)) from one forward pass."""
         fwd = self.lrp.forward(scaled)
-        dec = self.policy.decide_from_q(clinical, scaled, fwd.q_values)
+        dec = self._decide(clinical, scaled, fwd.q_values)
         rest = runner_up(dec.q_values, dec.candidates, dec.actions)
         q_rel = self.lrp.relevance(fwd, dec.actions, attention=True)
         margin = self.lrp.relevance(fwd, dec.actions, attention=False, against=rest)

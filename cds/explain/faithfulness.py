@@ -134,8 +134,11 @@ def deletion_curves(
     k_max: int = K_MAX,
     seed: int = 0,
     imputer=None,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> dict:
     """Deletion curves of every ranking (see the module docstring).
+
+    ``extra``: more attributions to rank by, name -> (B, F) relevance (ranked by |R|).
 
     ``imputer``: an object with ``mean`` (F,) and ``precision`` (F, F) on the scaled state
     (default: the explainer's OOD model). Returns ``{"k", "n_states", "n_margin_states",
@@ -168,6 +171,8 @@ def deletion_curves(
         n_clinical=nc,
         seed=seed,
     )
+    for name, rel in (extra or {}).items():
+        orders[name] = _order(np.abs(np.asarray(rel)[:, :nc]))
     out = {
         "k": list(range(1, k_max + 1)),
         "n_states": int(len(a)),

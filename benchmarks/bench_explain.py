@@ -284,7 +284,9 @@ def report(
     ok_bat = bat["states_per_s"] >= 5000
     cmd = COMMAND + (" --run RUN" if args.run else "") + (" --reexplain" if args.reexplain else "")
     how = (
-        "on a run that an earlier `python benchmarks/bench_explain.py` trained"
+        "on a copy of a default synth_8000 run, its explanation step rerun with this code"
+        if args.run and args.reexplain
+        else "on a run that an earlier `python benchmarks/bench_explain.py` trained"
         if args.run
         else "which trains"
     )

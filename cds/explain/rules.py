@@ -197,7 +197,10 @@ class RuleSet:
 
     @property
     def abstain_text(self) -> str:
-        return ABSTAIN_TEXT.format(pct=100 * self.min_precision)
+        text = self.__dict__.get("_abstain")
+        if text is None:
+            text = self.__dict__["_abstain"] = ABSTAIN_TEXT.format(pct=100 * self.min_precision)
+        return text
 
     # --- predicting
     @property
@@ -299,8 +302,14 @@ class RuleSet:
             precision=prec,
             coverage=None if held is None or not n_val else held / n_val,
             held_out=held,
-            shown=bool(self.shown_leaves()[leaf]),
+            shown=bool(self._shown()[leaf]),
         )
+
+    def _shown(self) -> np.ndarray:
+        shown = self.__dict__.get("_shown_leaves")
+        if shown is None:
+            shown = self.__dict__["_shown_leaves"] = self.shown_leaves()
+        return shown
 
     def _parents(self) -> dict[int, tuple[int, bool]]:
         if not hasattr(self, "_parent"):
@@ -545,6 +554,7 @@ def fit_decision_rules(
             sample_weight=weights_q,
         )
         rs.precision, rs.held_out = held_out_figures(rs, val_states, val_actions)
+        rs._cache.clear()
         rs.meta.update(
             allowed_flags=True,
             viper="allowed Q gap",
@@ -560,6 +570,8 @@ def fit_decision_rules(
     rs.meta["depth_selection"] = table
     rs.meta["selected_depth"] = int(rs.meta["max_depth"])
     rs._cache.clear()
+    rs.__dict__.pop("_shown_leaves", None)
+    rs.__dict__.pop("_abstain", None)
     return rs
 
 

@@ -405,7 +405,8 @@ def _join(items: Sequence[str]) -> str:
 
 def decision_sentence(e: "Explanation", *, n_features: int = 2) -> str:
     """One readable sentence: what the behaviour constraint and the shield removed, and why
-    the recommendation beats the runner-up (its ``n_features`` largest |relevance| terms)."""
+    the recommendation beats the runner-up (its ``n_features`` largest |relevance| terms:
+    those for the recommendation, and those that pull towards the runner-up)."""
     n_actions = len(e.q_values)
     parts = []
     if e.behaviour is not None:
@@ -415,22 +416,26 @@ def decision_sentence(e: "Explanation", *, n_features: int = 2) -> str:
             f"rarely chose in such a state: probability below {100 * b.threshold:.0f} % of the most likely one)"
         )
     if e.shield.enabled and e.shield.removed:
-        removed = [f"{label} ({', '.join(rules)})" for _, label, rules in e.shield.removed]
+        removed = [f"“{label}” ({', '.join(rules)})" for _, label, rules in e.shield.removed]
         parts.append(f"the safety shield removed {_join(removed)}")
     elif e.shield.enabled:
         parts.append("the safety shield removed none of them")
     if e.contrast is not None:
         c = e.contrast
         top = c.relevance.top()[:n_features]
-        why = _join([f"{t['feature']} = {_value(t)} ({'for' if t['relevance'] > 0 else 'against'})" for t in top])
+        pos = [f"{t['feature']} = {_value(t)}" for t in top if t["relevance"] > 0]
+        neg = [f"{t['feature']} = {_value(t)}" for t in top if t["relevance"] <= 0]
+        why = []
+        if pos:
+            why.append(f"mainly because of {_join(pos)}")
+        if neg:
+            why.append(f"despite {_join(neg)}" if pos else f"although {_join(neg)} point{'s' if len(neg) == 1 else ''} "
+                       "the other way")
         left = f"of the {e.n_candidates} actions left" if e.n_candidates else "of the actions left"
-        parts.append(
-            f"{left} it is preferred to {c.runner_up_label} by {c.margin:.3f} in Q, mostly because of {why}"
-        )
+        parts.append(f"{left} it is preferred to “{c.runner_up_label}” by {c.margin:.3f} in Q, {', '.join(why)}")
     else:
         parts.append("it was the only action left")
-    text = "; ".join(parts)
-    return f"{e.action_label}: {text}."
+    return f"{e.action_label}: {'; '.join(parts)}."
 
 
 def runner_up(q_values: np.ndarray, candidates: np.ndarray, actions: np.ndarray) -> np.ndarray:

@@ -59,7 +59,10 @@ class ExplainOptions:
     viper: bool = True
     max_depth: int = MAX_DEPTH
     min_samples_split: int = MIN_SAMPLES_SPLIT
-    depths: tuple[int, ...] = tuple(range(3, MAX_DEPTH + 1))  # tried on the validation split; fidelity against depth
+    depths: tuple[int, ...] = tuple(range(3, MAX_DEPTH + 1))  # a plain tree's fidelity against depth
+    # depths of the decision tree tried on the validation split (each is one fit on the training
+    # states; on synth_8000 depths 11-12 covered the most validation states, 6 and below the fewest)
+    rule_depths: tuple[int, ...] = (6, 8, 10, 12)
     min_precision: float = MIN_PRECISION  # a rule is shown at this held-out precision
     ood_quantile: float = QUANTILE
     latency_states: int = 200  # explained one at a time for the latency figures
@@ -71,6 +74,7 @@ class ExplainOptions:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["depths"] = list(self.depths)
+        d["rule_depths"] = list(self.rule_depths)
         return d
 
 
@@ -136,7 +140,7 @@ def distill_rules(explainer: Explainer, states: SplitStates, options: ExplainOpt
         feature_names=names,
         units=units,
         action_labels=explainer.ctx.action_labels,
-        depths=options.depths,
+        depths=options.rule_depths,
         min_samples_split=options.min_samples_split,
         min_precision=options.min_precision,
         seed=options.seed,

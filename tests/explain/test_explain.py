@@ -123,7 +123,12 @@ def test_three_layer_decision_matches_the_policy_and_its_filters(ctx, run_dir):
         rel = c["relevance"]
         assert rel["target"] == "Q(s, a*) - Q(s, a2)"
         assert rel["sum"] + rel["bias_relevance"] == pytest.approx(rel["q_value"], abs=1e-6)
-        assert f"preferred to {c['runner_up_label']}" in d["summary"]
+        assert f"preferred to “{c['runner_up_label']}” by {c['margin']:.3f} in Q, " in d["summary"]
+        top = rel["top"][:2]  # the two largest terms, each on its side
+        for t in top:
+            assert t["feature"] in d["summary"]
+        if top[0]["relevance"] > 0:
+            assert "mainly because of " + top[0]["feature"] in d["summary"]
     assert n_contrast > 0
 
 
@@ -183,7 +188,7 @@ def test_explain_run_writes_rules_ood_and_figures(ctx, run_dir):
     X = ex.rule_inputs(test.clinical, test.scaled, dec.candidates)
     assert rules.uses_allowed_flags and X.shape[1] == len(rules.feature_names) == 32 + 15
     assert m["fidelity"] == pytest.approx(float((rules.predict(X) == dec.actions).mean()))
-    assert set(m["rules"]["depth_selection"]) == {str(d) for d in range(3, 13)}
+    assert set(m["rules"]["depth_selection"]) == {"6", "8", "10", "12"}
     exps = ex.explain(test.clinical, scaled=test.scaled)
     rec = [e.to_dict()["rule"] for e in exps]
     shown = np.array([r["shown"] for r in rec])

@@ -197,7 +197,7 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
                                           - dec.q_values[np.arange(len(sub)), np.where(has, rest, dec.actions)])[has])),
     }
     # completeness: LRP's unattributed share, its layer-by-layer balance, and the reference attribution
-    lrp64 = LRPNet(ex.policy.learner.online, dtype=np.float64)
+    lrp64 = LRPNet(ex.policy.learner.online, dtype=np.float64, attention_rule=ex.attention_rule)
     acc = lrp64.relevance(lrp64.forward(S), dec.actions, against=np.where(has, rest, -1), account=True)
     big = np.abs(acc.target) >= 1e-3
     ig_idx = np.flatnonzero(has)[np.unique(np.linspace(0, has.sum() - 1, min(n_reference, int(has.sum()))).round().astype(int))]
@@ -209,6 +209,7 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     completeness = {
         "lrp_q_abs_share_median": float(np.nanmedian(np.abs(q_rel.bias_share))),
         "lrp_margin_abs_share_median": float(np.nanmedian(np.abs(margin.bias_share[has]))),
+        "attention_rule": ex.attention_rule,
         "lrp_balance_max_rel_error": float((np.abs(acc.relevance.sum(1) + acc.absorbed - acc.target)
                                             / np.abs(acc.target))[big].max()),
         "reference_n": int(len(ig_idx)),
@@ -220,7 +221,11 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     # deletion with the reference attribution as one more ranking (on the states it was computed on)
     extra_rel = np.zeros_like(S, dtype=np.float64)
     extra_rel[ig_idx] = ref.relevance
-    deletion = deletion_curves(ex, C, scaled=S)
+    # the other rule through the attention, beside the default (``contrast``)
+    other = "constant" if ex.attention_rule == "attnlrp" else "attnlrp"
+    alt = LRPNet(ex.policy.learner.online, attention_rule=other)
+    alt_rel = alt.relevance(alt.forward(S), dec.actions, against=np.where(has, rest, -1), attention=False)
+    deletion = deletion_curves(ex, C, scaled=S, extra={f"contrast ({other} rule)": alt_rel.relevance})
     deletion_ref = deletion_curves(ex, C[ig_idx], scaled=S[ig_idx], extra={"reference": ref.relevance}, k_max=5)
     truth = hidden_truth(cohort, test, sub)
     align = None
@@ -431,9 +436,10 @@ def report(
               f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}).", ""]
     c = faith["completeness"]
     L += [
-        f"Completeness: LRP-ε of Q(s, a*) leaves a median |share| of {c['lrp_q_abs_share_median']:.3f} on the biases "
-        f"and [CLS]; LRP-ε of the margin {c['lrp_margin_abs_share_median']:.3f}. Accounted layer by layer (every bias, "
-        f"LayerNorm beta, [CLS] and eps), the balance closes to {c['lrp_balance_max_rel_error']:.1e} relative at most "
+        f"Completeness (LRP with the {c['attention_rule']} rule through the attention, the default): LRP of Q(s, a*) "
+        f"leaves a median |share| of {c['lrp_q_abs_share_median']:.3f} on the biases, [CLS] and the softmax; LRP of "
+        f"the margin {c['lrp_margin_abs_share_median']:.3f}. Accounted layer by layer (every bias, LayerNorm beta, "
+        f"[CLS], the softmax rule and eps), the balance closes to {c['lrp_balance_max_rel_error']:.1e} relative at most "
         f"(float64). The reference attribution (integrated gradients of the margin from the training median patient, "
         f"{c['reference_steps']} Gauss-Legendre nodes, {c['reference_n']:,} states) leaves a median |unattributed "
         f"share| of **{c['reference_abs_share_median']:.3f}** (P90 {c['reference_abs_share_p90']:.3f}), at "

@@ -71,6 +71,16 @@ LRP_RULE = (
     "epsilon rule (eq. 7, eps on the sign of z) on every linear layer; attention probabilities and the "
     "LayerNorm scale held constant (Ali et al. 2022)"
 )
+LRP_RULES = {
+    "constant": LRP_RULE,
+    "attnlrp": (
+        "epsilon rule (eq. 7, eps on the sign of z) on every linear layer; AttnLRP's uniform rule on the "
+        "attention products and its softmax rule, the LayerNorm scale held constant (Achtibat et al. 2024)"
+    ),
+}
+# the default rule through the attention: AttnLRP moved the decision margin more under deletion than the
+# constant-attention rule on the default synth_8000 run (benchmarks/RESULTS.md, docs/explanations.md §7)
+ATTENTION_RULE = "attnlrp"
 ERR_STATE_SHAPE = "explain: expected states with {n} clinical features ({names}), got shape {shape}"
 _RULE_TEXT = {r.name: r.text for r in SAFETY_RULES}
 
@@ -90,6 +100,7 @@ class _Context:
     action_labels: tuple[str, ...]
     top_k: int
     eps: float
+    lrp_rule: str = LRP_RULE  # how relevance passes the attention (text for the record)
 
     def label(self, a: int) -> str:
         return self.action_labels[a] if 0 <= a < len(self.action_labels) else f"action {a}"
@@ -190,7 +201,7 @@ class Relevance:
             "target": self.target,
             "q_value": float(self.q_value),
             "method": "LRP",
-            "rule": LRP_RULE,
+            "rule": self.ctx.lrp_rule,
             "epsilon": self.ctx.eps,
             "per_feature": dict(zip(self.ctx.names, self.values.tolist())),
             "top": self.top(),
@@ -468,11 +479,13 @@ class Explainer:
         action_labels: Sequence[str] | None = None,
         top_k: int = TOP_K,
         eps: float = EPSILON,
+        attention_rule: str = ATTENTION_RULE,
     ):
         self.policy = policy
         self.featurizer = policy.featurizer
         self.rules, self.ood = rules, ood
         self.eps = eps
+        self.attention_rule = attention_rule
         names = tuple(self.featurizer.names)
         n_actions = policy.n_actions
         if action_labels is None:
@@ -489,6 +502,7 @@ class Explainer:
             tuple(action_labels),
             int(top_k),
             float(eps),
+            LRP_RULES[attention_rule] if attention_rule in LRP_RULES else LRP_RULE,
         )
         if rules is not None and tuple(rules.feature_names) != self.rule_names(rules.uses_allowed_flags):
             raise ValueError(
@@ -498,7 +512,7 @@ class Explainer:
 
     def refresh(self) -> None:
         """Snapshot the network's weights (again)."""
-        self.lrp = LRPNet(self.policy.learner.online, eps=self.eps)
+        self.lrp = LRPNet(self.policy.learner.online, eps=self.eps, attention_rule=self.attention_rule)
         self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
         # the behaviour model (an MLP) snapshotted the same way: its probabilities in numpy
         bc = getattr(self.policy.learner, "bc", None)

@@ -57,6 +57,10 @@ EPSILON = 1e-6
 ERR_UNSUPPORTED = "LRP supports the attention and MLP Q-networks, not {name}"
 ERR_LAYER = "LRP: unsupported layer {name} in {where}; expected Linear, ReLU or Dropout"
 ERR_SHAPE = "LRP: expected states of shape (N, {n}), got {shape}"
+# "constant": attention probabilities held constant (Ali et al. 2022; queries and keys get no relevance);
+# "attnlrp": AttnLRP's uniform rule on the two products and its softmax rule (Achtibat et al. 2024)
+ATTENTION_RULES = ("constant", "attnlrp")
+ERR_ATTENTION_RULE = "LRP: unknown attention_rule {got!r}; expected one of {valid}"
 
 
 # The same code runs on numpy arrays (little overhead per call: one state) and on torch
@@ -225,6 +229,7 @@ class _Block:
         self.H, self.dk, self.scale = int(att.n_heads), int(att.d_k), float(att.scale)
         self.q, self.k, self.v, self.o = (_Linear(m, dtype) for m in (att.q, att.k, att.v, att.o))
         self.ln1, self.ln2 = _LayerNorm(blk.ln1, dtype), _LayerNorm(blk.ln2, dtype)
+        self.attnlrp = False  # set by LRPNet(attention_rule="attnlrp")
         self.ff1, self.ff2 = _Linear(blk.ff1, dtype), _Linear(blk.ff2, dtype)
 
     # --- multi-head attention with p held constant
@@ -235,27 +240,72 @@ class _Block:
         v = self.v(x)  # (B, T, H dk)
         vh = v.reshape(B, T, H, dk)
         if cls_only:
-            q = self.q(x[:, 0]).reshape(B, 1, H, dk)
+            zq = self.q(x[:, 0])
+            q = zq.reshape(B, 1, H, dk)
             p = _softmax((q * k).sum(axis=-1) * self.scale, 1)  # (B, T, H): softmax over the T keys
             c = (p[..., None] * vh).sum(axis=1).reshape(B, 1, H * dk)
         else:
-            q = _perm(self.q(x).reshape(B, T, H, dk), (0, 2, 1, 3))
+            zq = self.q(x)
+            q = _perm(zq.reshape(B, T, H, dk), (0, 2, 1, 3))
             p = _softmax((q @ _perm(k, (0, 2, 3, 1))) * self.scale, -1)  # (B, H, T, T)
             c = _perm(p @ _perm(vh, (0, 2, 1, 3)), (0, 2, 1, 3)).reshape(B, T, H * dk)
         a = self.o(c)
-        return a, (p, v, c, a)
+        return a, (p, v, c, a, zq, k)
 
     def attn_back(self, g_a, st, cls_only: bool, eps: float, acc=None):
-        p, v, c, a = st
+        p, v, c, a, zq, k = st
         B, T, _ = v.shape
         H, dk = self.H, self.dk
         g_c = self.o.back(a, g_a, eps, acc)  # (B, Tq, H dk)
+        if self.attnlrp:
+            return self._attnlrp_back(g_c, p, v, zq, k, cls_only, eps, acc)
         if cls_only:  # p (B, T, H), g_c (B, 1, H dk): g_v[t] = p_t g_c
             g_v = (p[..., None] * g_c.reshape(B, 1, H, dk)).reshape(B, T, H * dk)
         else:  # p (B, H, T, T): g_v = p^T g_c per head
             gh = _perm(g_c.reshape(B, T, H, dk), (0, 2, 1, 3))
             g_v = _perm(_perm(p, (0, 1, 3, 2)) @ gh, (0, 2, 1, 3)).reshape(B, T, H * dk)
         return self.v.back(v, g_v, eps, acc)
+
+    def _attnlrp_back(self, g_c, p, v, zq, k, cls_only: bool, eps: float, acc=None):
+        """AttnLRP (Achtibat et al. 2024): the uniform rule on the two products (p v and q k,
+        half of the relevance to each factor) and the softmax rule (the softmax's Jacobian
+        on R_p / p): queries and keys receive relevance."""
+        B, T, _ = v.shape
+        H, dk, sc = self.H, self.dk, self.scale
+        vh = v.reshape(B, T, H, dk)
+        if cls_only:  # p (B, T, H), g_c (B, 1, H dk), zq (B, H dk), k (B, T, H, dk)
+            gch = g_c.reshape(B, 1, H, dk)
+            g_v = (0.5 * p[..., None] * gch).reshape(B, T, H * dk)
+            r_p = 0.5 * p * (vh * gch).sum(axis=-1)  # (B, T, H)
+            g_s = r_p - p * r_p.sum(axis=1, keepdims=True)  # softmax over the T keys
+            q = zq.reshape(B, 1, H, dk)
+            if acc is not None:  # what the softmax rule keeps: sum R_p - sum s g_s (s the scores)
+                acc.append(_rowsum(r_p) - _rowsum((q * k).sum(axis=-1) * sc * g_s))
+            g_q = (0.5 * sc * (g_s[..., None] * k).sum(axis=1)).reshape(B, H * dk)
+            g_k = (0.5 * sc * g_s[..., None] * q).reshape(B, T, H * dk)
+            g_x = self.v.back(v, g_v, eps, acc) + self.k.back(self._zk_of(k, B, T), g_k, eps, acc)
+            g_x[:, 0] = g_x[:, 0] + self.q.back(zq, g_q, eps, acc)
+            return g_x
+        # p (B, H, T, T), g_c (B, T, H dk), zq (B, T, H dk), k (B, T, H, dk)
+        gh = _perm(g_c.reshape(B, T, H, dk), (0, 2, 1, 3))  # (B, H, T, dk)
+        vp = _perm(vh, (0, 2, 1, 3))
+        g_v = _perm(0.5 * (_perm(p, (0, 1, 3, 2)) @ gh), (0, 2, 1, 3)).reshape(B, T, H * dk)
+        r_p = 0.5 * p * (gh @ _perm(vp, (0, 1, 3, 2)))  # (B, H, Tq, T)
+        g_s = r_p - p * r_p.sum(axis=-1, keepdims=True)
+        qp = _perm(zq.reshape(B, T, H, dk), (0, 2, 1, 3))
+        kp = _perm(k, (0, 2, 1, 3))
+        if acc is not None:  # what the softmax rule keeps
+            acc.append(_rowsum(r_p) - _rowsum((qp @ _perm(kp, (0, 1, 3, 2))) * sc * g_s))
+        g_q = _perm(0.5 * sc * (g_s @ kp), (0, 2, 1, 3)).reshape(B, T, H * dk)
+        g_k = _perm(0.5 * sc * (_perm(g_s, (0, 1, 3, 2)) @ qp), (0, 2, 1, 3)).reshape(B, T, H * dk)
+        return (
+            self.v.back(v, g_v, eps, acc)
+            + self.k.back(self._zk_of(k, B, T), g_k, eps, acc)
+            + self.q.back(zq, g_q, eps, acc)
+        )
+
+    def _zk_of(self, k, B: int, T: int):
+        return k.reshape(B, T, self.H * self.dk)
 
     @staticmethod
     def cls_attention(p, cls_only: bool):
@@ -334,7 +384,10 @@ class LRPNet:
     NUMPY_MAX_BATCH = 16
     CHUNK = 2048
 
-    def __init__(self, net: nn.Module, *, eps: float = EPSILON, dtype=None):
+    def __init__(self, net: nn.Module, *, eps: float = EPSILON, dtype=None, attention_rule: str = "constant"):
+        if attention_rule not in ATTENTION_RULES:
+            raise ValueError(ERR_ATTENTION_RULE.format(got=attention_rule, valid=", ".join(ATTENTION_RULES)))
+        self.attention_rule = attention_rule
         first = next(net.parameters())
         self.dtype = (
             np.dtype(dtype)
@@ -352,6 +405,8 @@ class LRPNet:
             self.cls = _Param(enc.cls.reshape(1, 1, -1) if enc.has_cls else None, self.dtype)
             self.token_size, self.n_tokens, self.n_prefix = enc.token_size, enc.n_tokens, enc.n_prefix
             self.blocks = [_Block(b, self.dtype) for b in enc.blocks]
+            for b in self.blocks:
+                b.attnlrp = attention_rule == "attnlrp"
             self.final_ln = _LayerNorm(enc.final_ln, self.dtype)
             self.n_features = self.w_tok.n.shape[0]
         elif isinstance(net, MLPQNetwork):

@@ -59,9 +59,16 @@ class _EpsGate(torch.autograd.Function):
         return g * z / (z + torch.where(z >= 0, ctx.eps, -ctx.eps)), None
 
 
-def _reference_lrp(net, x, actions, eps=EPSILON):
+def _uniform(a, b):
+    """a @ b with half of the gradient to each factor (AttnLRP's uniform rule)."""
+    return 0.5 * (a @ b.detach() + a.detach() @ b)
+
+
+def _reference_lrp(net, x, actions, eps=EPSILON, attnlrp=False):
     """Autograd on a forward pass with softmax and the LayerNorm scale detached and an
-    epsilon gate after every linear layer; all tokens computed in every block."""
+    epsilon gate after every linear layer; all tokens computed in every block. With
+    ``attnlrp``: the softmax is differentiated (AttnLRP's softmax rule is its Jacobian on
+    R_p / p) and both products take the uniform rule."""
     gate = lambda z: _EpsGate.apply(z, eps)  # noqa: E731
     lin = lambda m, h: gate(F.linear(h, m.weight, m.bias))  # noqa: E731
 
@@ -77,6 +84,9 @@ def _reference_lrp(net, x, actions, eps=EPSILON):
         q = lin(att.q, h).view(B, T, att.n_heads, att.d_k).transpose(1, 2)
         k = lin(att.k, h).view(B, T, att.n_heads, att.d_k).transpose(1, 2)
         v = lin(att.v, h).view(B, T, att.n_heads, att.d_k).transpose(1, 2)
+        if attnlrp:
+            p = torch.softmax(_uniform(q, k.transpose(-2, -1)) * att.scale, dim=-1)
+            return lin(att.o, _uniform(p, v).transpose(1, 2).reshape(B, T, -1))
         p = torch.softmax(q @ k.transpose(-2, -1) * att.scale, dim=-1).detach()
         return lin(att.o, (p @ v).transpose(1, 2).reshape(B, T, -1))
 
@@ -108,6 +118,22 @@ def test_attention_lrp_matches_the_autograd_reference(norm, layers):
     actions = np.arange(len(x)) % 5
     r = lrp_epsilon(net, x, actions)
     np.testing.assert_allclose(r.relevance, _reference_lrp(net, x, actions), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("norm,layers", ARCHS)
+def test_attnlrp_rules_match_the_autograd_reference(norm, layers):
+    """AttnLRP's uniform and softmax rules, in numpy and in torch, against autograd; keys and
+    queries now carry relevance, so the result differs from the constant-attention rule."""
+    net, x = _net(norm, layers), _states()
+    actions = np.arange(len(x)) % 5
+    want = _reference_lrp(net, x, actions, attnlrp=True)
+    lrp = LRPNet(net, attention_rule="attnlrp")
+    for backend in ("numpy", "torch"):
+        r = lrp(x.numpy(), actions, backend=backend)
+        np.testing.assert_allclose(r.relevance, want, rtol=1e-9, atol=1e-12)
+    assert np.abs(want - lrp_epsilon(net, x, actions).relevance).max() > 1e-3
+    with pytest.raises(ValueError, match="unknown attention_rule 'softmax'; expected one of constant, attnlrp"):
+        LRPNet(net, attention_rule="softmax")
 
 
 @pytest.mark.parametrize("norm,layers", ARCHS)
@@ -197,8 +223,10 @@ def test_conservation_on_the_explained_network_and_real_states(run_dir):
     lrp = LRPNet(policy.learner.online, dtype=np.float64)
     assert lrp.eps == EPSILON and lrp.has_attention
     other = (lrp.forward(x).q_values.argmax(axis=1) + 1) % policy.n_actions
-    assert _balance_error(lrp, x).max() <= 1e-5
-    assert _balance_error(lrp, x, against=other).max() <= 1e-5
+    for rule in ("constant", "attnlrp"):  # the attnlrp softmax rule keeps a share too, accounted
+        net = LRPNet(policy.learner.online, dtype=np.float64, attention_rule=rule)
+        assert _balance_error(net, x).max() <= 1e-5
+        assert _balance_error(net, x, against=other).max() <= 1e-5
 
     def no_mean(self, g, inv, acc=None):  # drops the mean term of the LayerNorm transpose
         return g if self.identity else g * self.gamma.of(g) * inv

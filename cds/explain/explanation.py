@@ -504,7 +504,9 @@ class Explainer:
             float(eps),
             LRP_RULES[attention_rule] if attention_rule in LRP_RULES else LRP_RULE,
         )
-        if rules is not None and tuple(rules.feature_names) != self.rule_names(rules.uses_allowed_flags):
+        if rules is not None and tuple(rules.feature_names) != self.rule_names(
+            rules.uses_allowed_flags, rules.action_labels
+        ):
             raise ValueError(
                 f"the rules were fitted on {list(rules.feature_names)}, the model reads {list(names)}"
             )
@@ -565,9 +567,11 @@ class Explainer:
         margin = self.lrp.relevance(fwd, dec.actions, attention=False, against=rest)
         return dec, q_rel, rest, margin
 
-    def rule_names(self, allowed_flags: bool) -> tuple[str, ...]:
-        """The tree's input columns: the state's, then (``allowed_flags``) one flag per action."""
-        return self.ctx.names + (flag_names(self.ctx.action_labels) if allowed_flags else ())
+    def rule_names(self, allowed_flags: bool, action_labels: Sequence[str] | None = None) -> tuple[str, ...]:
+        """The tree's input columns: the state's, then (``allowed_flags``) one flag per action
+        (named by ``action_labels``, default the explainer's)."""
+        labels = self.ctx.action_labels if action_labels is None else action_labels
+        return self.ctx.names + (flag_names(labels) if allowed_flags else ())
 
     def rule_inputs(self, clinical: np.ndarray, scaled: np.ndarray, allowed: np.ndarray | None = None) -> np.ndarray:
         """The tree's input: clinical features in clinical units, then the one-hot columns,

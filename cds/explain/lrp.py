@@ -24,7 +24,16 @@ normaliser 1/sigma are treated as constants. What is left is linear in the token
     residual       x + f(x)                         the relevance of a sum splits by share
     ReLU           passes relevance unchanged (0 where the unit is off)
 
-Queries and keys receive no relevance (their only path is through p). The token of
+Queries and keys receive no relevance (their only path is through p). That is the
+``constant`` attention rule (the default of ``LRPNet``). ``attention_rule="attnlrp"``
+(Achtibat et al. 2024) instead splits each product of the attention, p v and q k, half to
+each factor (the uniform rule) and passes the softmax by its Jacobian applied to R_p / p
+(the softmax rule), so that queries and keys receive relevance; the explanations use it
+(it moved the decision margin more under deletion, docs/explanations.md section 7).
+
+``relevance(..., account=True)`` also sums, layer by layer, what every bias, LayerNorm
+beta, the [CLS] token, eps and the AttnLRP softmax rule keep (``LRPResult.absorbed``), so
+that the conservation sum_i R_i + absorbed = target can be checked on a trained network. The token of
 feature i sends its relevance back to input i; the [CLS] token is a learned constant and
 absorbs its share like a bias. A grouped token e_j = b_j + sum_(i in group j) x_i w_i
 (``token_size`` > 1, e.g. one vehicle) is a linear layer from its group: the eps rule

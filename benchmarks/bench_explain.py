@@ -175,6 +175,7 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     from cds.explain import alignment, deletion_curves
     from cds.explain.lrp import LRPNet
     from cds.explain.pipeline import hidden_truth
+    from cds.explain.explanation import ATTENTION_UNIFORM_RATIO
     from cds.explain.reference import ReferenceAttribution
 
     sub = np.unique(np.linspace(0, len(test.clinical) - 1, min(n, len(test.clinical))).round().astype(int))
@@ -193,6 +194,9 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
         "candidates_median": float(np.median(dec.candidates.sum(axis=1))),
         "runner_up_share": float(has.mean()),
         "rec_is_unconstrained_argmax": float((dec.actions == dec.q_values.argmax(axis=1)).mean()),
+        "attention_top_median": None if q_rel.attention is None else float(np.median(q_rel.attention.max(axis=1))),
+        "attention_nearly_uniform": None if q_rel.attention is None else float(
+            (q_rel.attention.max(axis=1) < ATTENTION_UNIFORM_RATIO / q_rel.attention.shape[1]).mean()),
         "margin_median": float(np.median((dec.q_values[np.arange(len(sub)), dec.actions]
                                           - dec.q_values[np.arange(len(sub)), np.where(has, rest, dec.actions)])[has])),
     }
@@ -368,7 +372,11 @@ def report(
         f"{lay['behaviour_kept_median']:.0f} of 15 actions (it removes some on {100 * lay['behaviour_removed_any']:.0f} % "
         f"of states); the shield removes at least one of those on {100 * lay['shield_removed_any']:.1f} %; a runner-up "
         f"is left on {100 * lay['runner_up_share']:.0f} % (median margin over it {lay['margin_median']:.3f} in Q); the "
-        f"recommendation is the unconstrained argmax Q on {100 * lay['rec_is_unconstrained_argmax']:.0f} %.",
+        f"recommendation is the unconstrained argmax Q on {100 * lay['rec_is_unconstrained_argmax']:.0f} %."
+        + ("" if lay["attention_top_median"] is None else
+           f" Attention: the largest weight is a median {100 * lay['attention_top_median']:.1f} % (even share "
+           f"{100 / 32:.1f} %); nearly uniform (no feature at twice the even share, left out of the reports) on "
+           f"{100 * lay['attention_nearly_uniform']:.1f} % of states."),
         "",
     ]
     ra = metrics.get("rule_agreement")

@@ -194,6 +194,7 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
         "candidates_median": float(np.median(dec.candidates.sum(axis=1))),
         "runner_up_share": float(has.mean()),
         "rec_is_unconstrained_argmax": float((dec.actions == dec.q_values.argmax(axis=1)).mean()),
+        "n_features": int(S.shape[1]),
         "attention_top_median": None if q_rel.attention is None else float(np.median(q_rel.attention.max(axis=1))),
         "attention_nearly_uniform": None if q_rel.attention is None else float(
             (q_rel.attention.max(axis=1) < ATTENTION_UNIFORM_RATIO / q_rel.attention.shape[1]).mean()),
@@ -375,7 +376,7 @@ def report(
         f"recommendation is the unconstrained argmax Q on {100 * lay['rec_is_unconstrained_argmax']:.0f} %."
         + ("" if lay["attention_top_median"] is None else
            f" Attention: the largest weight is a median {100 * lay['attention_top_median']:.1f} % (even share "
-           f"{100 / 32:.1f} %); nearly uniform (no feature at twice the even share, left out of the reports) on "
+           f"{100 / lay['n_features']:.1f} %); nearly uniform (no feature at twice the even share, left out of the reports) on "
            f"{100 * lay['attention_nearly_uniform']:.1f} % of states."),
         "",
     ]

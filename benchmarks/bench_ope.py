@@ -104,7 +104,7 @@ def discounted(rewards: np.ndarray) -> np.ndarray:
 def ddqn_learner(prep, n_actions: int, steps: int, cache: Path):
     """Our DDQN (no constraint, no shield) on the training transitions; cached as safetensors."""
     from cds.rl.config import preset
-    from cds.rl.learner import load_model, save_model, train_offline
+    from cds.rl import load_model, save_model, train_offline
 
     if (cache / "model.safetensors").is_file():
         return load_model(cache / "model.safetensors").learner, 0.0

@@ -24,7 +24,16 @@ normaliser 1/sigma are treated as constants. What is left is linear in the token
     residual       x + f(x)                         the relevance of a sum splits by share
     ReLU           passes relevance unchanged (0 where the unit is off)
 
-Queries and keys receive no relevance (their only path is through p). The token of
+Queries and keys receive no relevance (their only path is through p). That is the
+``constant`` attention rule (the default of ``LRPNet``). ``attention_rule="attnlrp"``
+(Achtibat et al. 2024) instead splits each product of the attention, p v and q k, half to
+each factor (the uniform rule) and passes the softmax by its Jacobian applied to R_p / p
+(the softmax rule), so that queries and keys receive relevance; the explanations use it
+(it moved the decision margin more under deletion, docs/explanations.md section 7).
+
+``relevance(..., account=True)`` also sums, layer by layer, what every bias, LayerNorm
+beta, the [CLS] token, eps and the AttnLRP softmax rule keep (``LRPResult.absorbed``), so
+that the conservation sum_i R_i + absorbed = target can be checked on a trained network. The token of
 feature i sends its relevance back to input i; the [CLS] token is a learned constant and
 absorbs its share like a bias. A grouped token e_j = b_j + sum_(i in group j) x_i w_i
 (``token_size`` > 1, e.g. one vehicle) is a linear layer from its group: the eps rule
@@ -60,6 +69,10 @@ EPSILON = 1e-6
 ERR_UNSUPPORTED = "LRP supports the attention and MLP Q-networks, not {name}"
 ERR_LAYER = "LRP: unsupported layer {name} in {where}; expected Linear, ReLU or Dropout"
 ERR_SHAPE = "LRP: expected states of shape (N, {n}), got {shape}"
+# "constant": attention probabilities held constant (Ali et al. 2022; queries and keys get no relevance);
+# "attnlrp": AttnLRP's uniform rule on the two products and its softmax rule (Achtibat et al. 2024)
+ATTENTION_RULES = ("constant", "attnlrp")
+ERR_ATTENTION_RULE = "LRP: unknown attention_rule {got!r}; expected one of {valid}"
 
 
 # The same code runs on numpy arrays (little overhead per call: one state) and on torch
@@ -90,6 +103,21 @@ def _softmax(s, axis: int):
     s = s - _amax(s, axis)
     s = np.exp(s) if _is_np(s) else s.exp()
     return s / s.sum(axis=axis, keepdims=True)
+
+
+def _rowsum(t):
+    """Sum over every axis but the first (the batch)."""
+    return t.reshape(t.shape[0], -1).sum(axis=1) if _is_np(t) else t.reshape(t.shape[0], -1).sum(dim=1)
+
+
+def _absorb(acc, z, g, r, b):
+    """Add to ``acc`` what a linear layer z = W a + b keeps of its output relevance
+    sum_j z_j g_j: the bias share sum_j b_j r_j and the eps leak sum_j (z_j g_j - r_j z_j)."""
+    if acc is None:
+        return
+    acc.append(_rowsum(z * g - r * z))
+    if b is not None:
+        acc.append(_rowsum(r * b))
 
 
 def _perm(x, dims):
@@ -139,8 +167,10 @@ class _Linear:
             z += self.b.of(x)
         return z
 
-    def back(self, z, g, eps: float):
-        return _ratio(z, g, eps) @ self.w.of(z)
+    def back(self, z, g, eps: float, acc=None):
+        r = _ratio(z, g, eps)
+        _absorb(acc, z, g, r, self.b.of(z))
+        return r @ self.w.of(z)
 
 
 class _LayerNorm:
@@ -161,10 +191,13 @@ class _LayerNorm:
             y += self.beta.of(x)
         return y, inv
 
-    def back(self, g, inv):
-        """Transpose of x -> gamma (x - mean x) / sigma: (gamma g - mean(gamma g)) / sigma."""
+    def back(self, g, inv, acc=None):
+        """Transpose of x -> gamma (x - mean x) / sigma: (gamma g - mean(gamma g)) / sigma
+        (beta keeps sum beta g of the relevance, added to ``acc``)."""
         if self.identity:
             return g
+        if acc is not None and self.beta.n is not None:
+            acc.append(_rowsum(g * self.beta.of(g)))
         u = g * self.gamma.of(g) if self.gamma.n is not None else g
         return (u - u.mean(axis=-1, keepdims=True)) * inv
 
@@ -193,9 +226,9 @@ def _mlp_forward(layers: list, h):
     return h, trace
 
 
-def _mlp_backward(layers: list, trace: list, g, eps: float):
+def _mlp_backward(layers: list, trace: list, g, eps: float, acc=None):
     for layer, t in zip(reversed(layers), reversed(trace)):
-        g = g * (t > 0) if layer == "relu" else layer.back(t, g, eps)
+        g = g * (t > 0) if layer == "relu" else layer.back(t, g, eps, acc)
     return g
 
 
@@ -208,6 +241,7 @@ class _Block:
         self.H, self.dk, self.scale = int(att.n_heads), int(att.d_k), float(att.scale)
         self.q, self.k, self.v, self.o = (_Linear(m, dtype) for m in (att.q, att.k, att.v, att.o))
         self.ln1, self.ln2 = _LayerNorm(blk.ln1, dtype), _LayerNorm(blk.ln2, dtype)
+        self.attnlrp = False  # set by LRPNet(attention_rule="attnlrp")
         self.ff1, self.ff2 = _Linear(blk.ff1, dtype), _Linear(blk.ff2, dtype)
 
     # --- multi-head attention with p held constant
@@ -218,27 +252,72 @@ class _Block:
         v = self.v(x)  # (B, T, H dk)
         vh = v.reshape(B, T, H, dk)
         if cls_only:
-            q = self.q(x[:, 0]).reshape(B, 1, H, dk)
+            zq = self.q(x[:, 0])
+            q = zq.reshape(B, 1, H, dk)
             p = _softmax((q * k).sum(axis=-1) * self.scale, 1)  # (B, T, H): softmax over the T keys
             c = (p[..., None] * vh).sum(axis=1).reshape(B, 1, H * dk)
         else:
-            q = _perm(self.q(x).reshape(B, T, H, dk), (0, 2, 1, 3))
+            zq = self.q(x)
+            q = _perm(zq.reshape(B, T, H, dk), (0, 2, 1, 3))
             p = _softmax((q @ _perm(k, (0, 2, 3, 1))) * self.scale, -1)  # (B, H, T, T)
             c = _perm(p @ _perm(vh, (0, 2, 1, 3)), (0, 2, 1, 3)).reshape(B, T, H * dk)
         a = self.o(c)
-        return a, (p, v, c, a)
+        return a, (p, v, c, a, zq, k)
 
-    def attn_back(self, g_a, st, cls_only: bool, eps: float):
-        p, v, c, a = st
+    def attn_back(self, g_a, st, cls_only: bool, eps: float, acc=None):
+        p, v, c, a, zq, k = st
         B, T, _ = v.shape
         H, dk = self.H, self.dk
-        g_c = self.o.back(a, g_a, eps)  # (B, Tq, H dk)
+        g_c = self.o.back(a, g_a, eps, acc)  # (B, Tq, H dk)
+        if self.attnlrp:
+            return self._attnlrp_back(g_c, p, v, zq, k, cls_only, eps, acc)
         if cls_only:  # p (B, T, H), g_c (B, 1, H dk): g_v[t] = p_t g_c
             g_v = (p[..., None] * g_c.reshape(B, 1, H, dk)).reshape(B, T, H * dk)
         else:  # p (B, H, T, T): g_v = p^T g_c per head
             gh = _perm(g_c.reshape(B, T, H, dk), (0, 2, 1, 3))
             g_v = _perm(_perm(p, (0, 1, 3, 2)) @ gh, (0, 2, 1, 3)).reshape(B, T, H * dk)
-        return self.v.back(v, g_v, eps)
+        return self.v.back(v, g_v, eps, acc)
+
+    def _attnlrp_back(self, g_c, p, v, zq, k, cls_only: bool, eps: float, acc=None):
+        """AttnLRP (Achtibat et al. 2024): the uniform rule on the two products (p v and q k,
+        half of the relevance to each factor) and the softmax rule (the softmax's Jacobian
+        on R_p / p): queries and keys receive relevance."""
+        B, T, _ = v.shape
+        H, dk, sc = self.H, self.dk, self.scale
+        vh = v.reshape(B, T, H, dk)
+        if cls_only:  # p (B, T, H), g_c (B, 1, H dk), zq (B, H dk), k (B, T, H, dk)
+            gch = g_c.reshape(B, 1, H, dk)
+            g_v = (0.5 * p[..., None] * gch).reshape(B, T, H * dk)
+            r_p = 0.5 * p * (vh * gch).sum(axis=-1)  # (B, T, H)
+            g_s = r_p - p * r_p.sum(axis=1, keepdims=True)  # softmax over the T keys
+            q = zq.reshape(B, 1, H, dk)
+            if acc is not None:  # what the softmax rule keeps: sum R_p - sum s g_s (s the scores)
+                acc.append(_rowsum(r_p) - _rowsum((q * k).sum(axis=-1) * sc * g_s))
+            g_q = (0.5 * sc * (g_s[..., None] * k).sum(axis=1)).reshape(B, H * dk)
+            g_k = (0.5 * sc * g_s[..., None] * q).reshape(B, T, H * dk)
+            g_x = self.v.back(v, g_v, eps, acc) + self.k.back(self._zk_of(k, B, T), g_k, eps, acc)
+            g_x[:, 0] = g_x[:, 0] + self.q.back(zq, g_q, eps, acc)
+            return g_x
+        # p (B, H, T, T), g_c (B, T, H dk), zq (B, T, H dk), k (B, T, H, dk)
+        gh = _perm(g_c.reshape(B, T, H, dk), (0, 2, 1, 3))  # (B, H, T, dk)
+        vp = _perm(vh, (0, 2, 1, 3))
+        g_v = _perm(0.5 * (_perm(p, (0, 1, 3, 2)) @ gh), (0, 2, 1, 3)).reshape(B, T, H * dk)
+        r_p = 0.5 * p * (gh @ _perm(vp, (0, 1, 3, 2)))  # (B, H, Tq, T)
+        g_s = r_p - p * r_p.sum(axis=-1, keepdims=True)
+        qp = _perm(zq.reshape(B, T, H, dk), (0, 2, 1, 3))
+        kp = _perm(k, (0, 2, 1, 3))
+        if acc is not None:  # what the softmax rule keeps
+            acc.append(_rowsum(r_p) - _rowsum((qp @ _perm(kp, (0, 1, 3, 2))) * sc * g_s))
+        g_q = _perm(0.5 * sc * (g_s @ kp), (0, 2, 1, 3)).reshape(B, T, H * dk)
+        g_k = _perm(0.5 * sc * (_perm(g_s, (0, 1, 3, 2)) @ qp), (0, 2, 1, 3)).reshape(B, T, H * dk)
+        return (
+            self.v.back(v, g_v, eps, acc)
+            + self.k.back(self._zk_of(k, B, T), g_k, eps, acc)
+            + self.q.back(zq, g_q, eps, acc)
+        )
+
+    def _zk_of(self, k, B: int, T: int):
+        return k.reshape(B, T, self.H * self.dk)
 
     @staticmethod
     def cls_attention(p, cls_only: bool):
@@ -263,19 +342,19 @@ class _Block:
         out, inv2 = self.ln2(x1 + z2)
         return out, (inv1, ast, inv2, z1, z2)
 
-    def ff_back(self, g, z1, z2, eps: float):
-        g_h = self.ff2.back(z2, g, eps)
-        return self.ff1.back(z1, g_h * (z1 > 0), eps)
+    def ff_back(self, g, z1, z2, eps: float, acc=None):
+        g_h = self.ff2.back(z2, g, eps, acc)
+        return self.ff1.back(z1, g_h * (z1 > 0), eps, acc)
 
-    def backward(self, g_out, st, cls_only: bool, eps: float):
+    def backward(self, g_out, st, cls_only: bool, eps: float, acc=None):
         inv1, ast, inv2, z1, z2 = st
         if self.pre_ln:  # out = x1 + FF(LN2(x1)),  x1 = x + MHA(LN1(x))
-            g_x1 = g_out + self.ln2.back(self.ff_back(g_out, z1, z2, eps), inv2)
-            g_x = self.ln1.back(self.attn_back(g_x1, ast, cls_only, eps), inv1)
+            g_x1 = g_out + self.ln2.back(self.ff_back(g_out, z1, z2, eps, acc), inv2, acc)
+            g_x = self.ln1.back(self.attn_back(g_x1, ast, cls_only, eps, acc), inv1, acc)
         else:  # out = LN2(x1 + FF(x1)),  x1 = LN1(x + MHA(x))
-            g_s2 = self.ln2.back(g_out, inv2)
-            g_x1 = self.ln1.back(g_s2 + self.ff_back(g_s2, z1, z2, eps), inv1)  # at the sum x + MHA(x)
-            g_x = self.attn_back(g_x1, ast, cls_only, eps)
+            g_s2 = self.ln2.back(g_out, inv2, acc)
+            g_x1 = self.ln1.back(g_s2 + self.ff_back(g_s2, z1, z2, eps, acc), inv1, acc)  # at the sum x + MHA(x)
+            g_x = self.attn_back(g_x1, ast, cls_only, eps, acc)
         if cls_only:
             g_x[:, :1] += g_x1
         else:
@@ -291,6 +370,9 @@ class LRPResult:
     q_values: np.ndarray  # (B, A) Q(s, .) from the same forward pass
     target: np.ndarray  # (B,) Q(s, a) of the explained action: the relevance put in at the top
     attention: np.ndarray | None  # (B, F) per-feature (grouped: (B, n_tokens) per-token) attention; None for an MLP
+    # (B,) with ``account=True``: the relevance each bias, LayerNorm beta, the [CLS] token and the eps
+    # stabiliser kept, summed layer by layer (conservation: relevance.sum(1) + absorbed = target)
+    absorbed: np.ndarray | None = None
 
     @property
     def bias_relevance(self) -> np.ndarray:
@@ -314,7 +396,10 @@ class LRPNet:
     NUMPY_MAX_BATCH = 16
     CHUNK = 2048
 
-    def __init__(self, net: nn.Module, *, eps: float = EPSILON, dtype=None):
+    def __init__(self, net: nn.Module, *, eps: float = EPSILON, dtype=None, attention_rule: str = "constant"):
+        if attention_rule not in ATTENTION_RULES:
+            raise ValueError(ERR_ATTENTION_RULE.format(got=attention_rule, valid=", ".join(ATTENTION_RULES)))
+        self.attention_rule = attention_rule
         first = next(net.parameters())
         self.dtype = (
             np.dtype(dtype)
@@ -332,6 +417,8 @@ class LRPNet:
             self.cls = _Param(enc.cls.reshape(1, 1, -1) if enc.has_cls else None, self.dtype)
             self.token_size, self.n_tokens, self.n_prefix = enc.token_size, enc.n_tokens, enc.n_prefix
             self.blocks = [_Block(b, self.dtype) for b in enc.blocks]
+            for b in self.blocks:
+                b.attnlrp = attention_rule == "attnlrp"
             self.final_ln = _LayerNorm(enc.final_ln, self.dtype)
             self.n_features = self.w_tok.n.shape[0]
         elif isinstance(net, MLPQNetwork):
@@ -364,17 +451,25 @@ class LRPNet:
         q = q[0] if _is_np(q[0]) else np.concatenate([t.numpy() for t in q])
         return Forward(q, chunks)
 
-    def relevance(self, fwd: "Forward", actions=None, *, attention: bool = True) -> LRPResult:
-        """The backward pass for ``actions`` (None: argmax Q) on a kept forward pass."""
+    def relevance(
+        self, fwd: "Forward", actions=None, *, attention: bool = True, against=None, account: bool = False
+    ) -> LRPResult:
+        """The backward pass for ``actions`` (None: argmax Q) on a kept forward pass.
+
+        ``against`` (B,) action ids: explain the margin Q(s, a) - Q(s, b) instead of Q(s, a)
+        (relevance +1 on a and -1 on b at the top; the pass is linear in it); -1 in a row
+        explains Q(s, a) alone in that row."""
         B = len(fwd.q_values)
         acts = (
             fwd.q_values.argmax(axis=1) if actions is None else np.asarray(actions, dtype=np.int64).reshape(B)
         )
+        vs = None if against is None else np.asarray(against, dtype=np.int64).reshape(B)
         parts, start = [], 0
         with torch.inference_mode():
             for x, (q, trace) in fwd.chunks:
                 n = x.shape[0]
-                parts.append(self._backward(x, q, trace, acts[start : start + n], attention))
+                b = None if vs is None else vs[start : start + n]
+                parts.append(self._backward(x, q, trace, acts[start : start + n], attention, b, account))
                 start += n
         if len(parts) == 1 and _is_np(parts[0].relevance):
             return parts[0]
@@ -384,6 +479,7 @@ class LRPNet:
             cat("q_values"),
             cat("target"),
             cat("attention") if attention and self.has_attention else None,
+            cat("absorbed") if account else None,
         )
 
     def q_values(self, x) -> np.ndarray:
@@ -398,20 +494,30 @@ class LRPNet:
             raise ValueError(ERR_SHAPE.format(n=self.n_features, shape=x.shape))
         return x
 
-    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool) -> LRPResult:
+    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool, b=None, account: bool = False) -> LRPResult:
         rows = np.arange(x.shape[0])
         g = q * 0
         g[rows, a] = 1.0  # relevance at the top: Q(s, a) for the explained action only
         target = q[rows, a]
-        g = _mlp_backward(self.head, fwd["head"], g, self.eps)
+        if b is not None:  # the margin Q(s, a) - Q(s, b) where b >= 0
+            has = np.flatnonzero(b >= 0)
+            g[has, b[has]] -= 1.0
+            target = target.copy() if _is_np(target) else target.clone()
+            target[has] = target[has] - q[has, b[has]]
+        acc = [] if account else None
+        g = _mlp_backward(self.head, fwd["head"], g, self.eps, acc)
         if self.kind == "mlp":
-            return _result(x * g, q, target, None)
-        g = self.final_ln.back(g, fwd["inv_f"])[:, None, :]  # (B, 1, d): the CLS token
+            return _result(x * g, q, target, None, acc)
+        g = self.final_ln.back(g, fwd["inv_f"], acc)[:, None, :]  # (B, 1, d): the CLS token
         last = len(self.blocks) - 1
         for i in range(last, -1, -1):
-            g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, self.eps)
+            g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, self.eps, acc)
         e = fwd["tokens"]
         r = _ratio(e, g[:, self.n_prefix :], self.eps)  # (B, n_tokens, d)
+        if acc is not None:
+            _absorb(acc, e, g[:, self.n_prefix :], r, self.b_tok.of(x))  # token biases b_i and eps
+            if self.n_prefix:
+                acc.append(_rowsum(g[:, : self.n_prefix] * self.cls.of(x)))  # the [CLS] token, a constant input
         if self.token_size == 1:
             g_x = (r * self.w_tok.of(x)).sum(axis=-1)  # token i -> feature i
         else:  # token j -> the features of group j
@@ -419,7 +525,7 @@ class LRPNet:
             w = self.w_tok.of(x).reshape(n, ts, -1)
             g_x = (r[:, :, None, :] * w).sum(axis=-1).reshape(B, n * ts)
         att = _feature_attention(fwd["cls_rows"], fwd["maps"], self.n_prefix) if attention else None
-        return _result(x * g_x, q, target, att)
+        return _result(x * g_x, q, target, att, acc)
 
     def _forward(self, x):
         if self.kind == "mlp":
@@ -466,9 +572,12 @@ class Forward:
     chunks: list = field(repr=False)
 
 
-def _result(relevance, q, target, attention) -> LRPResult:
+def _result(relevance, q, target, attention, acc=None) -> LRPResult:
     to_np = (lambda t: t) if _is_np(relevance) else (lambda t: None if t is None else t.numpy())
-    return LRPResult(to_np(relevance), to_np(q), to_np(target), to_np(attention))
+    absorbed = None
+    if acc is not None:
+        absorbed = sum(acc) if acc else relevance.sum(axis=1) * 0
+    return LRPResult(to_np(relevance), to_np(q), to_np(target), to_np(attention), to_np(absorbed))
 
 
 def _feature_attention(

@@ -386,8 +386,9 @@ def flat_arrow(states: pd.DataFrame, exps: list[Explanation]):
         "shield_overridden": np.array([e.shield.overridden for e in exps], bool),
         "ood": np.array([bool(e.ood.is_ood) if e.ood is not None else False for e in exps], bool),
         **{f"q_{j}": q[:, j].astype(np.float32) for j in range(n_actions)},
-        "rule": [e.rule.rule.text if e.rule is not None else None for e in exps],
-        "rule_agrees": [e.rule.agrees if e.rule is not None else None for e in exps],
+        # an abstaining rule (held-out precision below the bar) is not shown, here as in the record
+        "rule": [e.rule.rule.text if e.rule is not None and e.rule.shown else None for e in exps],
+        "rule_agrees": [e.rule.agrees if e.rule is not None and e.rule.shown else None for e in exps],
         "top_relevance": [", ".join(t["feature"] for t in e.relevance.top()) for e in exps],
         "top_attention": [", ".join(t["feature"] for t in e.attention.top()) if e.attention else None for e in exps],
         "bias_share": np.array([np.nan if e.relevance.bias_share is None else e.relevance.bias_share for e in exps],

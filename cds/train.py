@@ -236,10 +236,9 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
     write_manifest(run_dir, manifest)
     # steps that read the finished run and add their artifacts to its manifest
     t = time.perf_counter()
-    from .fairness.run import audit_run
+    from .fairness.run import audit_trained_run
 
-    log("fairness audit of the test split" + (" (JSON and PDF)" if opts.reports else " (JSON)"))
-    audit_run(run_dir, write_pdf=opts.reports)
+    audit_trained_run(run_dir, write_pdf=opts.reports, log=log)  # skipped, with the reason, without attributes
     _add_timing(run_dir, "audit_s", time.perf_counter() - t, t0)
     if opts.reports:
         from .reports.patient import write_patient_reports

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,9 +31,19 @@ ERR_SENSITIVE_EMPTY = "--sensitive is empty; valid: {choices}"
 ERR_POLICY = "--policy {value!r} is not one of {choices}"
 ERR_NO_RECS = "run {run}: no recommendations table at {path} (was the run trained to the end?)"
 ERR_BAD_RECS = "run {run}: cannot read {path}: {reason}"
-ERR_NO_ATTRS = "run {run}: the recommendations table holds no sensitive attribute to audit"
+ERR_NO_ATTRS = ("run {run}: cohort {cohort!r} declares no sensitive attribute, so there is nothing to audit; "
+                "name one of its columns with --sensitive ({columns})")
+ERR_GROUPS = ("--sensitive {value!r} has {n} distinct values in run {run}; an audited attribute may have at most "
+              "{max} groups (bin a continuous column first)")
+SKIP_NO_ATTRS = ("fairness audit skipped: cohort {cohort!r} declares no sensitive attribute; audit one of its columns "
+                 "with `cds audit --run {run} --sensitive COLUMN`")
+MAX_GROUPS = 20  # an attribute with more values than this is not a grouping (e.g. a continuous feature)
 NO_ORACLE = ("the cohort ({kind}) has no oracle: an imported cohort carries no 'needs treatment' label, "
              "so equalized odds cannot be computed")
+
+
+class NoSensitiveAttributes(CdsInputError):
+    """The run's cohort declares no sensitive attribute and none was named."""
 
 
 @dataclass(frozen=True)
@@ -120,6 +130,67 @@ def audit_recommendations(recs: pd.DataFrame, *, meta: dict | None = None, kind:
                        synthetic=kind == "synthetic", scope={**(scope or {}), "actions": n_actions})
 
 
+NOT_ATTRIBUTES = {"stay_id", "step", "subject_id", "bloc", "charttime", "action", "reward", "terminal", "timeout",
+                  "behaviour_prob"}  # cohort columns that are keys or the logged decision, not patient attributes
+
+
+def _cohort_tables(manifest: dict) -> list[tuple[pd.DataFrame, list[str]]]:
+    """The cohort's per-stay and per-row tables with their join keys (empty if the cohort is gone)."""
+    from ..cohort.store import load_cohort
+
+    path = manifest.get("cohort", {}).get("path")
+    if not path:
+        return []
+    try:
+        cohort = load_cohort(path, verify=False)
+    except (CdsInputError, OSError, ValueError, KeyError):
+        return []
+    return [(cohort.stays, ["stay_id"]), (cohort.timeline, ["stay_id", "step"])]
+
+
+def _extra_columns(recs: pd.DataFrame, tables: list[tuple[pd.DataFrame, list[str]]]) -> list[str]:
+    """Columns of the table or the cohort that --sensitive may name besides the defaults."""
+    names = [c for c in recs.columns if c not in KNOWN_COLUMNS and not str(c).startswith("q_")]
+    for frame, _ in tables:
+        names += [c for c in frame.columns if c not in NOT_ATTRIBUTES]
+    return list(dict.fromkeys(names))
+
+
+def resolve_sensitive(recs: pd.DataFrame, sensitive: str | Sequence[str] | None, *, manifest: dict,
+                      meta: dict | None, run_id: str) -> tuple[pd.DataFrame, list[str]]:
+    """The recommendations table with every audited attribute as a column, and their names.
+
+    Without ``sensitive`` the cohort's declared attributes are audited; ``--sensitive`` may name
+    any column the table or the cohort holds (a cohort column is joined on ``stay_id``, or on
+    ``stay_id`` and ``step`` for a per-row column). Raises :class:`NoSensitiveAttributes` when the
+    cohort declares none and none is named.
+    """
+    choices = sensitive_choices(recs, meta)
+    cohort = manifest.get("cohort", {}).get("name")
+    if sensitive is None and not choices:
+        extra = _extra_columns(recs, _cohort_tables(manifest))
+        raise NoSensitiveAttributes(ERR_NO_ATTRS.format(run=run_id, cohort=cohort, columns=", ".join(extra) or "none"))
+    if sensitive is None:
+        return recs, list(choices)
+    names = [v.strip() for v in _items(sensitive) if v.strip()]
+    in_table = [*choices, *_extra_columns(recs, [])]
+    tables = [] if all(v in in_table for v in names) else _cohort_tables(manifest)  # look in the cohort too
+    requested = parse_sensitive(sensitive, [*choices, *_extra_columns(recs, tables)], run_id)
+    for frame, keys in tables:
+        take = [c for c in requested if c not in recs.columns and c in frame.columns]
+        if take:
+            recs = recs.merge(frame[[*keys, *take]].drop_duplicates(keys), on=keys, how="left")
+    for a in requested:
+        n = recs[a].astype(str).nunique()
+        if n > MAX_GROUPS:
+            raise CdsInputError(ERR_GROUPS.format(value=a, n=n, run=run_id, max=MAX_GROUPS))
+    return recs, requested
+
+
+def _items(value: str | Sequence[str]) -> list[str]:
+    return value.split(",") if isinstance(value, str) else list(value)
+
+
 def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None = None, policy: str = "both",
               pdf_path: str | os.PathLike | None = None, json_path: str | os.PathLike | None = None,
               write_pdf: bool = True, update_manifest: bool = True, n_boot: int = 1000, seed: int = 0,
@@ -132,10 +203,7 @@ def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None =
     run_id = manifest.get("run_id", run_dir.name)
     recs = load_recommendations(run_dir, manifest)
     meta = _cohort_meta(manifest)
-    choices = sensitive_choices(recs, meta)
-    if not choices:
-        raise CdsInputError(ERR_NO_ATTRS.format(run=run_id))
-    attrs = parse_sensitive(sensitive, choices, run_id)
+    recs, attrs = resolve_sensitive(recs, sensitive, manifest=manifest, meta=meta, run_id=run_id)
     train_cfg = manifest.get("config", {}).get("train", {})
     cohort = manifest.get("cohort", {})
     kind = (meta or {}).get("kind") or cohort.get("kind")
@@ -158,6 +226,41 @@ def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None =
     if update_manifest:
         _record_artifacts(run_dir, json_out, pdf_out if write_pdf else None)
     return AuditResult(audit=audit, json_path=json_out, pdf_path=pdf_out if write_pdf else None)
+
+
+def audit_trained_run(run_dir: Path, *, write_pdf: bool, log: Callable[[str], None]) -> AuditResult | None:
+    """The audit step of `cds train`: audits the finished run, or, when its cohort declares no
+    sensitive attribute, skips the audit and records why in the log, metrics.json and the manifest."""
+    manifest = read_manifest(run_dir)
+    try:
+        log("fairness audit of the test split" + (" (JSON and PDF)" if write_pdf else " (JSON)"))
+        result = audit_run(run_dir, write_pdf=write_pdf)
+    except NoSensitiveAttributes:
+        note = {"skipped": True, "reason": SKIP_NO_ATTRS.format(cohort=manifest.get("cohort", {}).get("name"),
+                                                                run=run_dir)}
+        log(note["reason"])
+        _record_note(run_dir, note)
+        return None
+    _record_note(run_dir, {"skipped": False, "json": DEFAULT_JSON,
+                           "verdicts": {p: v["verdict"] for p, v in result.audit["summary"]["overall"].items()}})
+    return result
+
+
+def _record_note(run_dir: Path, note: dict) -> None:
+    """The audit's outcome under ``fairness_audit`` in metrics.json and ``audit`` in the manifest."""
+    import json
+
+    manifest = read_manifest(run_dir)
+    path = run_dir / manifest.get("artifacts", {}).get("metrics", "metrics.json")
+    try:
+        metrics = json.loads(path.read_text())
+    except (OSError, ValueError):
+        metrics = {}
+    metrics["fairness_audit"] = note
+    write_json(path, metrics)
+    manifest = read_manifest(run_dir)
+    manifest["audit"] = note
+    write_manifest(run_dir, manifest)
 
 
 def _mitigation(run_dir: Path, manifest: dict) -> dict | None:

@@ -30,6 +30,7 @@ import itertools
 import math
 import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -185,44 +186,45 @@ def _fpr_columns(y_true, y_pred, sample_weight):
 
 def _fairlearn_rates(recs: pd.DataFrame, cols: Sequence[str], pols: Mapping[str, str], label_col: str | None,
                      classes: Sequence[ActionClass], values: list[tuple]) -> dict[str, np.ndarray | None]:
-    """Selection rate, TPR and FPR per (policy, group, class) from one fairlearn ``MetricFrame``.
+    """Selection rate, TPR and FPR per (policy, group, class), one fairlearn ``MetricFrame`` per policy.
 
-    The rows are collapsed into unique (group, label, actions) combinations, counted as
-    sample weights; ``y_pred`` is the 2-D matrix of per-(policy, class) indicators and
-    ``y_true`` the label's per-class indicators (tiled per policy).
+    A policy's rows (its action >= 0) are collapsed into unique (group, label, action)
+    combinations, counted as sample weights; ``y_pred`` is the 2-D matrix of per-class
+    indicators and ``y_true`` the label's per-class indicators.
     """
     from fairlearn.metrics import MetricFrame
 
-    keys = list(dict.fromkeys([*cols, *([label_col] if label_col else []), *pols.values()]))
-    frame = recs[keys].copy()
-    for c in cols:
-        frame[c] = frame[c].astype(str)
-    comp = frame.groupby(keys, observed=True, sort=False, dropna=False).size().reset_index(name="_w")
     P, G, C = len(pols), len(values), len(classes)
-    y_pred = np.concatenate([np.stack([np.isin(comp[pcol].to_numpy(), c.actions) for c in classes], axis=1)
-                             for pcol in pols.values()], axis=1).astype(int)
-    if label_col:
-        y_lab = np.stack([np.isin(comp[label_col].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
-        y_true = np.tile(y_lab, (1, P))
-        metrics = {"selection_rate": _columnwise_selection_rate, "tpr": _tpr_columns, "fpr": _fpr_columns}
-    else:
-        y_true = np.zeros_like(y_pred)
-        metrics = {"selection_rate": _columnwise_selection_rate}
-    w = comp["_w"].to_numpy()
-    sf = comp[list(cols)].reset_index(drop=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        mf = MetricFrame(metrics=metrics, y_true=y_true, y_pred=y_pred, sensitive_features=sf,
-                         sample_params={m: {"sample_weight": w} for m in metrics})
+    names = ["selection_rate", "tpr", "fpr"] if label_col else ["selection_rate"]
     out: dict[str, np.ndarray | None] = {"selection_rate": None, "tpr": None, "fpr": None}
+    for m in names:
+        out[m] = np.full((P, G, C), np.nan)
     g_i = {v: i for i, v in enumerate(values)}
-    for m in metrics:
-        arr = np.full((P, G, C), np.nan)
-        for key, val in mf.by_group[m].items():
-            gi = g_i.get(tuple(str(x) for x in (key if isinstance(key, tuple) else (key,))))
-            if gi is not None and isinstance(val, np.ndarray):
-                arr[:, gi, :] = val.reshape(P, C)
-        out[m] = arr
+    for i, pcol in enumerate(pols.values()):
+        keys = list(dict.fromkeys([*cols, *([label_col] if label_col else []), pcol]))
+        mine = recs[pcol].to_numpy() >= 0
+        frame = (recs if mine.all() else recs[mine])[keys].copy()
+        for c in cols:
+            frame[c] = frame[c].astype(str)
+        comp = frame.groupby(keys, observed=True, sort=False, dropna=False).size().reset_index(name="_w")
+        y_pred = np.stack([np.isin(comp[pcol].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
+        if label_col:
+            y_true = np.stack([np.isin(comp[label_col].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
+            metrics = {"selection_rate": _columnwise_selection_rate, "tpr": _tpr_columns, "fpr": _fpr_columns}
+        else:
+            y_true = np.zeros_like(y_pred)
+            metrics = {"selection_rate": _columnwise_selection_rate}
+        w = comp["_w"].to_numpy()
+        sf = comp[list(cols)].reset_index(drop=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            mf = MetricFrame(metrics=metrics, y_true=y_true, y_pred=y_pred, sensitive_features=sf,
+                             sample_params={m: {"sample_weight": w} for m in metrics})
+        for m in metrics:
+            for key, val in mf.by_group[m].items():
+                gi = g_i.get(tuple(str(x) for x in (key if isinstance(key, tuple) else (key,))))
+                if gi is not None and isinstance(val, np.ndarray):
+                    out[m][i, gi, :] = val.reshape(C)
     return out
 
 
@@ -293,24 +295,8 @@ def _chi2_test(sel: np.ndarray, n: np.ndarray, boot_rates: np.ndarray, mask: np.
             "p_value_rows": float(p_rows), "design_effect": d, "p_value": float(chi2_dist.sf(stat_rs, df))}
 
 
-def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str | Mapping[str, str],
-                label_col: str | None, classes: Sequence[ActionClass],
-                intersections: str | Sequence[Sequence[str]] | None = "pairs", thresholds: Thresholds | None = None,
-                n_boot: int = 1000, seed: int = 0, ci_level: float = 0.95, alpha: float = 0.05,
-                correction: str = "holm", stay_col: str = "stay_id", reference_policy: str = "clinician",
-                label_missing_reason: str | None = None, synthetic: bool = True,
-                scope: Mapping[str, Any] | None = None) -> dict:
-    """Audit ``recs`` (one row per (stay, step)) for demographic parity, equalized odds and
-    disparate impact; see the module docstring. Returns a JSON-ready dict.
-
-    ``policy_col``: one column, or ``{policy name: column}`` (e.g. ``{"model":
-    "recommended_action", "clinician": "clinician_action"}``). ``label_col``: the
-    "needs treatment" action (the oracle's), or None (then equalized odds is reported
-    as not available, with ``label_missing_reason``).
-    """
-    thresholds = thresholds or Thresholds()
-    pols = _policies(policy_col)
-    sensitive = list(dict.fromkeys(sensitive))
+def _check_input(recs: pd.DataFrame, *, sensitive: list[str], pols: dict[str, str], classes, n_boot: int,
+                 stay_col: str, label_col: str | None) -> None:
     if len(recs) == 0:
         raise CdsInputError(ERR_EMPTY)
     if not sensitive:
@@ -327,151 +313,329 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
         for c in cols:
             if c not in recs.columns:
                 raise CdsInputError(ERR_COLUMN.format(what=what, col=c, cols=cols_txt))
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each policy's row indicators sit in the matrix ``V`` (rows x width).
+
+    Per policy, one block: the row belongs to the policy (``rows``), then per class the label is
+    positive (``pos``), negative (``neg``), the policy selects the class (``sel``), and both
+    (``tp``). A row whose action is missing (< 0) belongs to no policy's block.
+    """
+
+    n_policies: int
+    n_classes: int
+
+    @property
+    def block(self) -> int:
+        return 1 + 4 * self.n_classes
+
+    @property
+    def width(self) -> int:
+        return self.n_policies * self.block
+
+    def _part(self, i: int, k: int) -> slice:
+        start = i * self.block + (0 if k < 0 else 1 + k * self.n_classes)
+        return slice(start, start + (1 if k < 0 else self.n_classes))
+
+    def rows(self, i: int) -> slice:
+        return self._part(i, -1)
+
+    def pos(self, i: int) -> slice:
+        return self._part(i, 0)
+
+    def neg(self, i: int) -> slice:
+        return self._part(i, 1)
+
+    def sel(self, i: int) -> slice:
+        return self._part(i, 2)
+
+    def tp(self, i: int) -> slice:
+        return self._part(i, 3)
+
+
+def _indicators(recs: pd.DataFrame, pols: Mapping[str, str], label_col: str | None,
+                classes: Sequence[ActionClass]) -> tuple[np.ndarray, Layout]:
+    """The row indicator matrix ``V`` (float32) and its :class:`Layout`."""
+    layout = Layout(len(pols), len(classes))
+    V = np.zeros((len(recs), layout.width), np.float32)
+    lab = recs[label_col].to_numpy() if label_col else None
+    for i, pcol in enumerate(pols.values()):
+        act = recs[pcol].to_numpy()
+        mine = act >= 0
+        pos = np.stack([np.isin(lab, c.actions) for c in classes], axis=1) & mine[:, None] if lab is not None \
+            else np.zeros((len(recs), len(classes)), bool)
+        sel = np.stack([np.isin(act, c.actions) for c in classes], axis=1) & mine[:, None]
+        V[:, layout.rows(i)] = mine[:, None]
+        V[:, layout.pos(i)] = pos
+        V[:, layout.neg(i)] = ~pos & mine[:, None]
+        V[:, layout.sel(i)] = sel
+        V[:, layout.tp(i)] = sel & pos
+    return V, layout
+
+
+@dataclass(frozen=True)
+class Grouping:
+    """One attribute (or intersection): its groups, their sizes, the reference group and the
+    per-group totals of ``V`` on the data (``point``, G x width) and per resample (``boot``)."""
+
+    name: str
+    cols: tuple[str, ...]
+    values: list[tuple]
+    labels: list[str]
+    rows: np.ndarray  # (G,) rows of the table
+    stays: np.ndarray  # (G,) stays
+    unit_any: np.ndarray  # (G, width) stays with at least one row of each indicator
+    point: np.ndarray
+    boot: np.ndarray
+    min_stays: int
+
+    @property
+    def n(self) -> int:
+        return len(self.values)
+
+    @property
+    def large(self) -> np.ndarray:
+        """(G,) the groups assessed for DP and DI."""
+        return self.stays >= self.min_stays
+
+    @property
+    def ref(self) -> int:
+        """The reference group of DI: the most stays, then the most rows, then the first."""
+        G = self.n
+        return int(np.lexsort((np.arange(G)[::-1], self.rows, self.stays))[-1])
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        return dict(zip(self.labels, self.stays.tolist()))
+
+
+def _grouping(recs: pd.DataFrame, cols: tuple[str, ...], stay_idx: np.ndarray, V: np.ndarray, W: np.ndarray,
+              min_stays: int) -> Grouping:
+    codes, values, labels = _group_codes(recs, cols)
+    rows, stays, unit_any, point, boot = group_totals(stay_idx, codes, len(values), V, W)
+    return Grouping(attribute_name(cols), cols, values, labels, rows, stays, unit_any, point, boot, min_stays)
+
+
+@dataclass(frozen=True)
+class PolicyCounts:
+    """One policy's totals per group, on the data (``*_pt``, G x C) and per resample (``*_bt``, B x G x C)."""
+
+    n_pt: np.ndarray
+    n_bt: np.ndarray
+    pos_pt: np.ndarray
+    pos_bt: np.ndarray
+    neg_pt: np.ndarray
+    neg_bt: np.ndarray
+    sel_pt: np.ndarray
+    sel_bt: np.ndarray
+    tp_pt: np.ndarray
+    tp_bt: np.ndarray
+    pos_stays: np.ndarray  # (G, C) stays with a label-positive row
+    neg_stays: np.ndarray
+
+    @classmethod
+    def of(cls, g: Grouping, layout: Layout, i: int) -> "PolicyCounts":
+        r, pos, neg, sel, tp = layout.rows(i), layout.pos(i), layout.neg(i), layout.sel(i), layout.tp(i)
+        return cls(g.point[:, r.start], g.boot[:, :, r.start], g.point[:, pos], g.boot[:, :, pos],
+                   g.point[:, neg], g.boot[:, :, neg], g.point[:, sel], g.boot[:, :, sel], g.point[:, tp],
+                   g.boot[:, :, tp], g.unit_any[:, pos], g.unit_any[:, neg])
+
+
+@dataclass(frozen=True)
+class Disparity:
+    """A policy's disparity for one (attribute, class, metric): larger is worse. The point value
+    and its resampled values, for the paired model-versus-clinicians comparison."""
+
+    point: float
+    boot: np.ndarray
+
+
+@dataclass(frozen=True)
+class ClassAudit:
+    """The audit of one (policy, attribute, class): its JSON result and its disparities."""
+
+    result: dict
+    disparities: dict[str, Disparity]
+    test: dict
+
+
+@dataclass(frozen=True)
+class PolicyStats:
+    """The vectorised statistics of one policy and attribute, every class at once."""
+
+    sr_pt: np.ndarray
+    sr_ci: tuple
+    d: tuple  # demographic parity: diff_pt, diff_bt, ratio_pt, ratio_bt, diff_ci, ratio_ci
+    di_pt: np.ndarray
+    di_ci: tuple
+    ref_pt: np.ndarray
+    dev_pt: np.ndarray
+    dev_bt: np.ndarray
+    sr_bt: np.ndarray
+    eo: dict | None  # tpr_pt, fpr_pt, tpr_ci, fpr_ci, t, f, e (each pt, bt, ci)
+
+
+def _policy_stats(k: PolicyCounts, fl: dict, g: Grouping, ci_level: float, has_label: bool) -> PolicyStats:
+    C = k.sel_pt.shape[1]
+    with np.errstate(all="ignore"):
+        sr_bt = k.sel_bt / k.n_bt[:, :, None]
+        tpr_bt, fpr_bt = k.tp_bt / k.pos_bt, (k.sel_bt - k.tp_bt) / k.neg_bt
+        _check_same(fl["selection_rate"], k.sel_pt / k.n_pt[:, None], "selection rate")
+        if has_label:
+            _check_same(fl["tpr"], k.tp_pt / k.pos_pt, "TPR")
+            _check_same(fl["fpr"], (k.sel_pt - k.tp_pt) / k.neg_pt, "FPR")
+    sr_pt = fl["selection_rate"]
+    large_gc = np.broadcast_to(g.large[:, None], (g.n, C))
+    d_pt, d_bt, r_pt, r_bt = _range_stats(sr_pt, sr_bt, large_gc)
+    ref = g.ref
+    dev_mask = g.large & g.large[ref] & (np.arange(g.n) != ref)  # groups whose DI enters the comparison
+    with np.errstate(all="ignore"):
+        ref_pt, ref_bt = sr_pt[ref], sr_bt[:, ref, :]
+        di_pt = np.where(ref_pt > 0, sr_pt / ref_pt, np.nan)
+        di_bt = np.where(ref_bt[:, None, :] > 0, sr_bt / ref_bt[:, None, :], np.nan)
+        dev_pt = _masked_max(np.abs(np.log(di_pt)), dev_mask)
+        dev_bt = _masked_max(np.abs(np.log(di_bt)), dev_mask, axis=1)
+    eo = None
+    if has_label:
+        tpr_ok, fpr_ok = k.pos_stays >= g.min_stays, k.neg_stays >= g.min_stays
+        t_pt, t_bt, _, _ = _range_stats(fl["tpr"], tpr_bt, tpr_ok)
+        f_pt, f_bt, _, _ = _range_stats(fl["fpr"], fpr_bt, fpr_ok)
+        e_pt, e_bt = np.maximum(t_pt, f_pt), np.maximum(t_bt, f_bt)
+        eo = {"tpr_pt": fl["tpr"], "fpr_pt": fl["fpr"], "tpr_ci": percentile_ci(tpr_bt, ci_level),
+              "fpr_ci": percentile_ci(fpr_bt, ci_level), "tpr_ok": tpr_ok, "fpr_ok": fpr_ok,
+              "t": (t_pt, t_bt, percentile_ci(t_bt, ci_level)), "f": (f_pt, f_bt, percentile_ci(f_bt, ci_level)),
+              "e": (e_pt, e_bt, percentile_ci(e_bt, ci_level))}
+    return PolicyStats(sr_pt, percentile_ci(sr_bt, ci_level),
+                       (d_pt, d_bt, r_pt, r_bt, percentile_ci(d_bt, ci_level), percentile_ci(r_bt, ci_level)),
+                       di_pt, percentile_ci(di_bt, ci_level), ref_pt, dev_pt, dev_bt, sr_bt, eo)
+
+
+def _audit_class(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, *, thresholds: Thresholds,
+                 eo_reason: str | None) -> ClassAudit:
+    """The JSON result of class ``j`` of one policy and attribute, and its disparities."""
+    labels, min_stays = g.labels, g.min_stays
+    d_pt, d_bt, r_pt, _, d_ci, r_ci = st.d
+    v, why = judge(d_ci[0][j], d_ci[1][j], band=thresholds.band("dp_difference"), group_stays=g.sizes,
+                   min_stays=min_stays)
+    d_all, r_all = _all_groups_spread(st.sr_pt[:, j])
+    dp = {"difference": _est(d_pt[j], d_ci[0][j], d_ci[1][j], value_all_groups=d_all, verdict=v, reason=why),
+          "ratio": _est(r_pt[j], r_ci[0][j], r_ci[1][j], value_all_groups=r_all),
+          "groups_assessed": [labels[x] for x in range(g.n) if g.large[x]]}
+    disp = {"dp_difference": Disparity(d_pt[j], d_bt[:, j])}
+    di = _disparate_impact(st.di_pt[:, j], (st.di_ci[0][:, j], st.di_ci[1][:, j]), st.ref_pt[j], g.ref, labels,
+                           g.stays, thresholds)
+    disp["disparate_impact"] = Disparity(st.dev_pt[j], st.dev_bt[:, j])
+    if st.eo is not None:
+        eo, disp["eo_difference"] = _equalized_odds(j, st.eo, k, g, thresholds)
+    else:
+        eo = {"available": False, "reason": eo_reason}
+    per_group = {}
+    for x in range(g.n):
+        entry = {"selection_rate": _est(st.sr_pt[x, j], st.sr_ci[0][x, j], st.sr_ci[1][x, j],
+                                        selected_rows=round(k.sel_pt[x, j]))}
+        if st.eo is not None:
+            e = st.eo
+            entry["tpr"] = _est(e["tpr_pt"][x, j], e["tpr_ci"][0][x, j], e["tpr_ci"][1][x, j],
+                                positive_rows=round(k.pos_pt[x, j]), positive_stays=k.pos_stays[x, j])
+            entry["fpr"] = _est(e["fpr_pt"][x, j], e["fpr_ci"][0][x, j], e["fpr_ci"][1][x, j],
+                                negative_rows=round(k.neg_pt[x, j]), negative_stays=k.neg_stays[x, j])
+        per_group[labels[x]] = entry
+    test = _chi2_test(k.sel_pt[:, j], k.n_pt, st.sr_bt[:, :, j], g.large)
+    result = {"groups": per_group, "demographic_parity": dp, "equalized_odds": eo, "disparate_impact": di,
+              "test": test}
+    return ClassAudit(result, disp, test)
+
+
+def _equalized_odds(j: int, e: dict, k: PolicyCounts, g: Grouping, thresholds: Thresholds) -> tuple[dict, Disparity]:
+    band, labels, min_stays = thresholds.band("eo_difference"), g.labels, g.min_stays
+    (t_pt, _, t_ci), (f_pt, _, f_ci), (e_pt, e_bt, e_ci) = e["t"], e["f"], e["e"]
+    tv, twhy = judge(t_ci[0][j], t_ci[1][j], band=band, min_stays=min_stays,
+                     group_stays=dict(zip(labels, k.pos_stays[:, j].tolist())), unit="stays with label positive")
+    fv, fwhy = judge(f_ci[0][j], f_ci[1][j], band=band, min_stays=min_stays,
+                     group_stays=dict(zip(labels, k.neg_stays[:, j].tolist())), unit="stays with label negative")
+    eo = {"available": True,
+          "tpr_difference": _est(t_pt[j], t_ci[0][j], t_ci[1][j], verdict=tv, reason=twhy,
+                                 value_all_groups=_all_groups_spread(e["tpr_pt"][:, j])[0]),
+          "fpr_difference": _est(f_pt[j], f_ci[0][j], f_ci[1][j], verdict=fv, reason=fwhy,
+                                 value_all_groups=_all_groups_spread(e["fpr_pt"][:, j])[0]),
+          "difference": _est(e_pt[j], e_ci[0][j], e_ci[1][j], verdict=combine([tv, fv]),
+                             reason=f"TPR: {twhy}; FPR: {fwhy}"),
+          "groups_assessed_tpr": [labels[x] for x in range(g.n) if e["tpr_ok"][x, j]],
+          "groups_assessed_fpr": [labels[x] for x in range(g.n) if e["fpr_ok"][x, j]]}
+    return eo, Disparity(e_pt[j], e_bt[:, j])
+
+
+def _audit_policy(g: Grouping, layout: Layout, i: int, fl: dict, classes: Sequence[ActionClass], *,
+                  thresholds: Thresholds, ci_level: float, has_label: bool, eo_reason: str | None
+                  ) -> dict[str, ClassAudit]:
+    """Policy ``i`` on one attribute: every class."""
+    k = PolicyCounts.of(g, layout, i)
+    st = _policy_stats(k, fl, g, ci_level, has_label)
+    return {c.name: _audit_class(j, st, k, g, thresholds=thresholds, eo_reason=eo_reason)
+            for j, c in enumerate(classes)}
+
+
+def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str | Mapping[str, str],
+                label_col: str | None, classes: Sequence[ActionClass],
+                intersections: str | Sequence[Sequence[str]] | None = "pairs", thresholds: Thresholds | None = None,
+                n_boot: int = 1000, seed: int = 0, ci_level: float = 0.95, alpha: float = 0.05,
+                correction: str = "holm", stay_col: str = "stay_id", reference_policy: str = "clinician",
+                label_missing_reason: str | None = None, synthetic: bool = True,
+                scope: Mapping[str, Any] | None = None) -> dict:
+    """Audit ``recs`` (one row per (stay, step)) for demographic parity, equalized odds and
+    disparate impact; see the module docstring. Returns a JSON-ready dict.
+
+    ``policy_col``: one column, or ``{policy name: column}`` (e.g. ``{"model":
+    "recommended_action", "clinician": "clinician_action"}``). A row whose action is negative
+    belongs to no policy there: a table may stack each policy's own rows (e.g. rollouts of the
+    same patients under each policy), the stays being shared. ``label_col``: the "needs
+    treatment" action (the oracle's), or None (then equalized odds is reported as not
+    available, with ``label_missing_reason``).
+    """
+    thresholds = thresholds or Thresholds()
+    pols = _policies(policy_col)
+    sensitive = list(dict.fromkeys(sensitive))
+    _check_input(recs, sensitive=sensitive, pols=pols, classes=classes, n_boot=n_boot, stay_col=stay_col,
+                 label_col=label_col)
     attr_sets = attribute_sets(sensitive, intersections)
     min_stays = thresholds.min_group_stays
     has_label = label_col is not None
     eo_reason = None if has_label else (label_missing_reason or "no label column: equalized odds needs a "
                                                                  "'needs treatment' label per row")
-
-    # ---- row indicators: V = [1, pos(C), neg(C), sel(P x C), tp(P x C)]
-    P, C = len(pols), len(classes)
     pol_names = list(pols)
     stay_idx, stay_uniq = pd.factorize(recs[stay_col], sort=True)
     S = len(stay_uniq)
-    n_rows = len(recs)
-    pos = np.zeros((n_rows, C), bool)
-    if has_label:
-        lab = recs[label_col].to_numpy()
-        for j, c in enumerate(classes):
-            pos[:, j] = np.isin(lab, c.actions)
-    sel = np.zeros((P, n_rows, C), bool)
-    for i, pcol in enumerate(pols.values()):
-        act = recs[pcol].to_numpy()
-        for j, c in enumerate(classes):
-            sel[i, :, j] = np.isin(act, c.actions)
-    V = np.concatenate([np.ones((n_rows, 1), np.float32), pos, ~pos,
-                        sel.transpose(1, 0, 2).reshape(n_rows, P * C),
-                        (sel & pos[None]).transpose(1, 0, 2).reshape(n_rows, P * C)], axis=1).astype(np.float32)
-    o_pos, o_neg, o_sel, o_tp = 1, 1 + C, 1 + 2 * C, 1 + 2 * C + P * C
+    V, layout = _indicators(recs, pols, label_col, classes)
     W = stay_weights(S, n_boot, seed)
 
-    results: dict[str, dict] = {p: {} for p in pol_names}
+    audits: dict[str, dict[str, dict[str, ClassAudit]]] = {p: {} for p in pol_names}
     groups_out: dict[str, list] = {}
-    boot_store: dict[tuple, np.ndarray] = {}  # (policy, attribute, class, metric) -> resampled disparity
-    point_store: dict[tuple, float] = {}
-    tests: list[tuple[str, str, str, dict]] = []
-
     for cols in attr_sets:
-        aname = attribute_name(cols)
-        codes, values, labels = _group_codes(recs, cols)
-        G = len(values)
-        rows_g, stays_g, unit_any, point, boot = group_totals(stay_idx, codes, G, V, W)
-        groups_out[aname] = [{"group": labels[g], "rows": int(rows_g[g]), "stays": int(stays_g[g])} for g in range(G)]
-        n_pt, n_bt = point[:, 0], boot[:, :, 0]
-        pos_pt, pos_bt = point[:, o_pos:o_pos + C], boot[:, :, o_pos:o_pos + C]
-        neg_pt, neg_bt = point[:, o_neg:o_neg + C], boot[:, :, o_neg:o_neg + C]
-        pos_stays, neg_stays = unit_any[:, o_pos:o_pos + C], unit_any[:, o_neg:o_neg + C]
-        fl = _fairlearn_rates(recs, cols, pols, label_col, classes, values)
-        large = stays_g >= min_stays  # (G,) groups assessed for DP and DI
-        large_gc = np.broadcast_to(large[:, None], (G, C))
-        tpr_ok, fpr_ok = pos_stays >= min_stays, neg_stays >= min_stays  # (G, C) groups assessed for TPR / FPR
-        ref = int(np.lexsort((np.arange(G)[::-1], rows_g, stays_g))[-1])  # most stays, then rows, then first
-        sizes = dict(zip(labels, stays_g.tolist()))
-        dev_mask = large & large[ref] & (np.arange(G) != ref)  # groups whose DI enters the comparison
+        g = _grouping(recs, cols, stay_idx, V, W, min_stays)
+        groups_out[g.name] = [{"group": g.labels[x], "rows": int(g.rows[x]), "stays": int(g.stays[x])}
+                              for x in range(g.n)]
+        fl = _fairlearn_rates(recs, cols, pols, label_col, classes, g.values)
         for i, p in enumerate(pol_names):
-            s_sl, t_sl = slice(o_sel + i * C, o_sel + (i + 1) * C), slice(o_tp + i * C, o_tp + (i + 1) * C)
-            sel_pt, sel_bt, tp_pt, tp_bt = point[:, s_sl], boot[:, :, s_sl], point[:, t_sl], boot[:, :, t_sl]
-            with np.errstate(all="ignore"):
-                sr_bt = sel_bt / n_bt[:, :, None]
-                tpr_bt, fpr_bt = tp_bt / pos_bt, (sel_bt - tp_bt) / neg_bt
-                _check_same(fl["selection_rate"][i], sel_pt / n_pt[:, None], "selection rate")
-                if has_label:
-                    _check_same(fl["tpr"][i], tp_pt / pos_pt, "TPR")
-                    _check_same(fl["fpr"][i], (sel_pt - tp_pt) / neg_pt, "FPR")
-            sr_pt = fl["selection_rate"][i]
-            sr_ci = percentile_ci(sr_bt, ci_level)
-            # demographic parity across the assessed groups
-            d_pt, d_bt, r_pt, r_bt = _range_stats(sr_pt, sr_bt, large_gc)
-            d_ci, r_ci = percentile_ci(d_bt, ci_level), percentile_ci(r_bt, ci_level)
-            # disparate impact against the reference group
-            with np.errstate(all="ignore"):
-                ref_pt, ref_bt = sr_pt[ref], sr_bt[:, ref, :]
-                di_pt = np.where(ref_pt > 0, sr_pt / ref_pt, np.nan)
-                di_bt = np.where(ref_bt[:, None, :] > 0, sr_bt / ref_bt[:, None, :], np.nan)
-                dev_pt = _masked_max(np.abs(np.log(di_pt)), dev_mask)
-                dev_bt = _masked_max(np.abs(np.log(di_bt)), dev_mask, axis=1)
-            di_ci = percentile_ci(di_bt, ci_level)
-            # equalized odds against the label
-            if has_label:
-                tpr_pt, fpr_pt = fl["tpr"][i], fl["fpr"][i]
-                tpr_ci, fpr_ci = percentile_ci(tpr_bt, ci_level), percentile_ci(fpr_bt, ci_level)
-                t_pt, t_bt, _, _ = _range_stats(tpr_pt, tpr_bt, tpr_ok)
-                f_pt, f_bt, _, _ = _range_stats(fpr_pt, fpr_bt, fpr_ok)
-                e_pt, e_bt = np.maximum(t_pt, f_pt), np.maximum(t_bt, f_bt)
-                t_ci, f_ci, e_ci = (percentile_ci(x, ci_level) for x in (t_bt, f_bt, e_bt))
-            res_attr: dict[str, dict] = {}
-            for j, c in enumerate(classes):
-                key = (p, aname, c.name)
-                v, why = judge(d_ci[0][j], d_ci[1][j], band=thresholds.band("dp_difference"), group_stays=sizes,
-                               min_stays=min_stays)
-                d_all, r_all = _all_groups_spread(sr_pt[:, j])
-                dp = {"difference": _est(d_pt[j], d_ci[0][j], d_ci[1][j], value_all_groups=d_all, verdict=v,
-                                         reason=why),
-                      "ratio": _est(r_pt[j], r_ci[0][j], r_ci[1][j], value_all_groups=r_all),
-                      "groups_assessed": [labels[g] for g in range(G) if large[g]]}
-                boot_store[key + ("dp_difference",)], point_store[key + ("dp_difference",)] = d_bt[:, j], d_pt[j]
-                di = _disparate_impact(di_pt[:, j], (di_ci[0][:, j], di_ci[1][:, j]), ref_pt[j], ref, labels,
-                                       stays_g, thresholds)
-                boot_store[key + ("disparate_impact",)], point_store[key + ("disparate_impact",)] = dev_bt[:, j], dev_pt[j]
-                if has_label:
-                    band = thresholds.band("eo_difference")
-                    tv, twhy = judge(t_ci[0][j], t_ci[1][j], band=band, min_stays=min_stays,
-                                     group_stays=dict(zip(labels, pos_stays[:, j].tolist())),
-                                     unit="stays with label positive")
-                    fv, fwhy = judge(f_ci[0][j], f_ci[1][j], band=band, min_stays=min_stays,
-                                     group_stays=dict(zip(labels, neg_stays[:, j].tolist())),
-                                     unit="stays with label negative")
-                    ev = combine([tv, fv])
-                    eo = {"available": True,
-                          "tpr_difference": _est(t_pt[j], t_ci[0][j], t_ci[1][j], verdict=tv, reason=twhy,
-                                                 value_all_groups=_all_groups_spread(tpr_pt[:, j])[0]),
-                          "fpr_difference": _est(f_pt[j], f_ci[0][j], f_ci[1][j], verdict=fv, reason=fwhy,
-                                                 value_all_groups=_all_groups_spread(fpr_pt[:, j])[0]),
-                          "difference": _est(e_pt[j], e_ci[0][j], e_ci[1][j], verdict=ev,
-                                             reason=f"TPR: {twhy}; FPR: {fwhy}"),
-                          "groups_assessed_tpr": [labels[g] for g in range(G) if tpr_ok[g, j]],
-                          "groups_assessed_fpr": [labels[g] for g in range(G) if fpr_ok[g, j]]}
-                    boot_store[key + ("eo_difference",)], point_store[key + ("eo_difference",)] = e_bt[:, j], e_pt[j]
-                else:
-                    eo = {"available": False, "reason": eo_reason}
-                per_group = {}
-                for g in range(G):
-                    entry = {"selection_rate": _est(sr_pt[g, j], sr_ci[0][g, j], sr_ci[1][g, j],
-                                                    selected_rows=round(sel_pt[g, j]))}
-                    if has_label:
-                        entry["tpr"] = _est(tpr_pt[g, j], tpr_ci[0][g, j], tpr_ci[1][g, j],
-                                            positive_rows=round(pos_pt[g, j]), positive_stays=pos_stays[g, j])
-                        entry["fpr"] = _est(fpr_pt[g, j], fpr_ci[0][g, j], fpr_ci[1][g, j],
-                                            negative_rows=round(neg_pt[g, j]), negative_stays=neg_stays[g, j])
-                    per_group[labels[g]] = entry
-                test = _chi2_test(sel_pt[:, j], n_pt, sr_bt[:, :, j], large)
-                tests.append((p, aname, c.name, test))
-                res_attr[c.name] = {"groups": per_group, "demographic_parity": dp, "equalized_odds": eo,
-                                    "disparate_impact": di, "test": test}
-            results[p][aname] = res_attr
-
-    _adjust_tests(tests, alpha=alpha, method=correction)
+            audits[p][g.name] = _audit_policy(g, layout, i, {m: (a[i] if a is not None else None)
+                                                              for m, a in fl.items()}, classes,
+                                              thresholds=thresholds, ci_level=ci_level, has_label=has_label,
+                                              eo_reason=eo_reason)
+    results = {p: {a: {c: ca.result for c, ca in by_c.items()} for a, by_c in by_a.items()}
+               for p, by_a in audits.items()}
+    _adjust_tests([(p, ca.test) for p in pol_names for by_c in audits[p].values() for ca in by_c.values()],
+                  alpha=alpha, method=correction)
     headline = [c for c in classes if c.headline] or list(classes)
     findings = _findings(results, pol_names, attr_sets, headline, thresholds, has_label)
     summary = _summary(findings)
-    comparison = _comparison(results, pol_names, reference_policy, attr_sets, headline, boot_store, point_store,
-                             ci_level, has_label)
+    comparison = _comparison(audits, results, reference_policy, attr_sets, headline, ci_level, has_label)
     n_small = {a: [g["group"] for g in gs if g["stays"] < min_stays] for a, gs in groups_out.items()}
     return jsonable({
         "schema": SCHEMA,
         "scope": {**(dict(scope) if scope else {}), "policies": dict(pols), "label": label_col,
                   "reference_policy": reference_policy if reference_policy in pols else None},
-        "data": {"rows": int(n_rows), "stays": int(S), "groups": groups_out,
+        "data": {"rows": int(len(recs)), "stays": int(S), "groups": groups_out,
                  "groups_not_assessed": {a: g for a, g in n_small.items() if g}},
         "attributes": [{"name": attribute_name(c), "columns": list(c), "intersection": len(c) > 1} for c in attr_sets],
         "classes": [c.to_dict() for c in classes],
@@ -541,12 +705,12 @@ def _di_reason(di_g: dict, verdict: str, worst: str | None, ref: str) -> str:
     return "; ".join(parts)
 
 
-def _adjust_tests(tests: list[tuple[str, str, str, dict]], *, alpha: float, method: str) -> None:
-    """Multiple-comparison correction across all tests of one policy (in place)."""
+def _adjust_tests(tests: list[tuple[str, dict]], *, alpha: float, method: str) -> None:
+    """Multiple-comparison correction across all ``(policy, test)`` of one policy (in place)."""
     from statsmodels.stats.multitest import multipletests
 
     for p in dict.fromkeys(t[0] for t in tests):
-        mine = [t[3] for t in tests if t[0] == p and t[3].get("p_value") is not None]
+        mine = [t for q, t in tests if q == p and t.get("p_value") is not None]
         if not mine:
             continue
         reject, p_adj, _, _ = multipletests([t["p_value"] for t in mine], alpha=alpha, method=method)
@@ -605,9 +769,11 @@ def _summary(findings: list[dict]) -> dict:
     return {"by_attribute": by_attr, "overall": counts}
 
 
-def _comparison(results, pol_names, reference, attr_sets, headline, boot_store, point_store, ci_level,
-                has_label) -> dict:
-    """Each other policy against the reference (the clinicians), per attribute, class and metric."""
+def _comparison(audits: dict[str, dict[str, dict[str, ClassAudit]]], results: dict, reference: str, attr_sets,
+                headline, ci_level: float, has_label: bool) -> dict:
+    """Each other policy against the reference (the clinicians), per attribute, class and metric:
+    the paired bootstrap of the difference of their disparities."""
+    pol_names = list(audits)
     if reference not in pol_names or len(pol_names) < 2:
         return {"available": False, "reason": "needs the reference policy and at least one other policy",
                 "rows": [], "by_metric": {}}
@@ -620,10 +786,10 @@ def _comparison(results, pol_names, reference, attr_sets, headline, boot_store, 
             a = attribute_name(cols)
             for c in headline:
                 for m in metrics:
-                    mk, rk = (p, a, c.name, m), (reference, a, c.name, m)
-                    delta_bt = boot_store[mk] - boot_store[rk]
+                    mine, ref = audits[p][a][c.name].disparities[m], audits[reference][a][c.name].disparities[m]
+                    delta_bt = mine.boot - ref.boot
                     with np.errstate(invalid="ignore"):
-                        delta_pt = point_store[mk] - point_store[rk]
+                        delta_pt = mine.point - ref.point
                     lo, hi = percentile_ci(delta_bt, ci_level)
                     em, er = _metric_entry(results[p][a][c.name], m), _metric_entry(results[reference][a][c.name], m)
                     effect = compare_effect(lo, hi, model_verdict=em["verdict"], clinician_verdict=er["verdict"])

@@ -29,7 +29,7 @@ from __future__ import annotations
 import itertools
 import math
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +38,7 @@ import pandas as pd
 
 from ..errors import CdsInputError
 from .bootstrap import group_totals, percentile_ci, stay_weights
+from . import power
 from .classes import ActionClass
 from .verdict import EFFECT_TEXT, FAIL, INCONCLUSIVE, PASS, Thresholds, combine, compare_effect, judge
 
@@ -53,6 +54,11 @@ ERR_NO_POLICY = "no policy to audit: pass at least one policy column"
 ERR_NO_CLASSES = "no action classes to audit"
 ERR_INTERSECTION = "intersection {value!r} names an attribute that is not audited; audited: {choices}"
 ERR_BOOT = "n_boot must be at least 1000 for the audit's 95% CIs, got {n}"
+
+VERDICT_RULE = ("PASS when the finding's excess over the tolerance is below 0 at the family-wise level (Holm-adjusted "
+                "one-sided p < alpha) and every group was assessed; FAIL when it is above 0 at that level; INCONCLUSIVE "
+                "otherwise, with the minimum detectable difference. Equivalently: PASS when the multiplicity-adjusted "
+                "CI lies inside the tolerance, FAIL when it lies outside.")
 
 METRIC_DEFINITIONS = {
     "selection_rate": "P(policy action in class | group): share of the group's rows (4-hour blocks) whose "
@@ -453,12 +459,25 @@ class Disparity:
 
 
 @dataclass(frozen=True)
+class Judged:
+    """What the family-wise verdict of one finding needs: its excess over the tolerance, the
+    JSON entry to write the verdict into, the groups left unassessed, and the MDD's inputs."""
+
+    excess: Disparity
+    entry: dict
+    unassessed: str  # "" when every group was assessed
+    testable: bool  # at least two assessed groups to compare
+    mdd: Callable[[float], tuple[float | None, str]]  # alpha -> (MDD, its sentence)
+
+
+@dataclass(frozen=True)
 class ClassAudit:
-    """The audit of one (policy, attribute, class): its JSON result and its disparities."""
+    """The audit of one (policy, attribute, class): its JSON result, its disparities and findings."""
 
     result: dict
     disparities: dict[str, Disparity]
     test: dict
+    judged: dict[str, Judged]
 
 
 @dataclass(frozen=True)
@@ -469,6 +488,7 @@ class PolicyStats:
     sr_ci: tuple
     d: tuple  # demographic parity: diff_pt, diff_bt, ratio_pt, ratio_bt, diff_ci, ratio_ci
     di_pt: np.ndarray
+    di_bt: np.ndarray
     di_ci: tuple
     ref_pt: np.ndarray
     dev_pt: np.ndarray
@@ -503,13 +523,13 @@ def _policy_stats(k: PolicyCounts, fl: dict, g: Grouping, ci_level: float, has_l
         t_pt, t_bt, _, _ = _range_stats(fl["tpr"], tpr_bt, tpr_ok)
         f_pt, f_bt, _, _ = _range_stats(fl["fpr"], fpr_bt, fpr_ok)
         e_pt, e_bt = np.maximum(t_pt, f_pt), np.maximum(t_bt, f_bt)
-        eo = {"tpr_pt": fl["tpr"], "fpr_pt": fl["fpr"], "tpr_ci": percentile_ci(tpr_bt, ci_level),
+        eo = {"tpr_pt": fl["tpr"], "fpr_pt": fl["fpr"], "tpr_bt": tpr_bt, "fpr_bt": fpr_bt, "tpr_ci": percentile_ci(tpr_bt, ci_level),
               "fpr_ci": percentile_ci(fpr_bt, ci_level), "tpr_ok": tpr_ok, "fpr_ok": fpr_ok,
               "t": (t_pt, t_bt, percentile_ci(t_bt, ci_level)), "f": (f_pt, f_bt, percentile_ci(f_bt, ci_level)),
               "e": (e_pt, e_bt, percentile_ci(e_bt, ci_level))}
     return PolicyStats(sr_pt, percentile_ci(sr_bt, ci_level),
                        (d_pt, d_bt, r_pt, r_bt, percentile_ci(d_bt, ci_level), percentile_ci(r_bt, ci_level)),
-                       di_pt, percentile_ci(di_bt, ci_level), ref_pt, dev_pt, dev_bt, sr_bt, eo)
+                       di_pt, di_bt, percentile_ci(di_bt, ci_level), ref_pt, dev_pt, dev_bt, sr_bt, eo)
 
 
 def _audit_class(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, *, thresholds: Thresholds,
@@ -545,7 +565,141 @@ def _audit_class(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, *, thres
     test = _chi2_test(k.sel_pt[:, j], k.n_pt, st.sr_bt[:, :, j], g.large)
     result = {"groups": per_group, "demographic_parity": dp, "equalized_odds": eo, "disparate_impact": di,
               "test": test}
-    return ClassAudit(result, disp, test)
+    judged = {"dp_difference": _judged_dp(j, st, k, g, dp["difference"], thresholds),
+              "disparate_impact": _judged_di(j, st, k, g, di, thresholds)}
+    if st.eo is not None:
+        judged["eo_difference"] = _judged_eo(j, st, k, g, eo["difference"], thresholds)
+    return ClassAudit(result, disp, test, judged)
+
+
+def _unassessed(labels: list[str], sizes: np.ndarray, min_stays: int, unit: str = "stays") -> str:
+    return ", ".join(f"{labels[x]} ({int(sizes[x])} {unit})" for x in range(len(labels)) if sizes[x] < min_stays)
+
+
+def _two_smallest(ok: np.ndarray, sizes: np.ndarray) -> list[int]:
+    idx = [x for x in np.argsort(sizes, kind="stable") if ok[x]]
+    return idx[:2]
+
+
+def _rate_mdd(tolerance: float, pick: list[int], rate: np.ndarray, rows: np.ndarray, boot: np.ndarray,
+              labels: list[str], what: str):
+    """The MDD of a max − min of rates, for the two smallest assessed groups ``pick``."""
+    def mdd(alpha: float) -> tuple[float | None, str]:
+        if len(pick) < 2:
+            return None, ""
+        a, b = pick
+        n1, n2 = (power.effective_size(rate[x], rows[x], boot[:, x]) for x in (a, b))
+        v = power.mdd_difference(tolerance=tolerance, n1=n1, n2=n2, p1=rate[a], p2=rate[b], alpha=alpha)
+        if v is None:
+            return None, ""
+        return v, (f"a {what} up to {v:.2f} could go undetected ({power.POWER:.0%} power; smallest groups "
+                   f"{labels[a]}, {labels[b]})")
+    return mdd
+
+
+def _judged_dp(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, entry: dict, th: Thresholds) -> Judged:
+    tol = th.band("dp_difference")[1]
+    d_pt, d_bt = st.d[0][j], st.d[1][:, j]
+    pick = _two_smallest(g.large, g.stays)
+    return Judged(Disparity(d_pt - tol, d_bt - tol), entry, _unassessed(g.labels, g.stays, g.min_stays),
+                  int(g.large.sum()) >= 2, _rate_mdd(tol, pick, st.sr_pt[:, j], k.n_pt, st.sr_bt[:, :, j], g.labels, "DP difference"))
+
+
+def _judged_eo(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, entry: dict, th: Thresholds) -> Judged:
+    tol = th.band("eo_difference")[1]
+    e = st.eo
+    e_pt, e_bt = e["e"][0][j], e["e"][1][:, j]
+    tpr = _rate_mdd(tol, _two_smallest(e["tpr_ok"][:, j], k.pos_stays[:, j]), e["tpr_pt"][:, j], k.pos_pt[:, j],
+                    e["tpr_bt"][:, :, j], g.labels, "TPR difference")
+    fpr = _rate_mdd(tol, _two_smallest(e["fpr_ok"][:, j], k.neg_stays[:, j]), e["fpr_pt"][:, j], k.neg_pt[:, j],
+                    e["fpr_bt"][:, :, j], g.labels, "FPR difference")
+
+    def mdd(alpha: float) -> tuple[float | None, str]:
+        got = [x for x in (tpr(alpha), fpr(alpha)) if x[0] is not None]
+        return max(got, key=lambda x: x[0]) if got else (None, "")
+
+    small = "; ".join(x for x in (_unassessed(g.labels, k.pos_stays[:, j], g.min_stays, "stays with label positive"),
+                                  _unassessed(g.labels, k.neg_stays[:, j], g.min_stays, "stays with label negative"))
+                      if x)
+    testable = int(e["tpr_ok"][:, j].sum()) >= 2 or int(e["fpr_ok"][:, j].sum()) >= 2
+    return Judged(Disparity(e_pt - tol, e_bt - tol), entry, small, testable, mdd)
+
+
+def _judged_di(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, entry: dict, th: Thresholds) -> Judged:
+    lo, hi = th.band("disparate_impact")
+    ref = g.ref
+    mask = g.large & g.large[ref] & (np.arange(g.n) != ref)
+    with np.errstate(all="ignore"):
+        def out_of_band(di):
+            return np.maximum(math.log(lo) - np.log(di), np.log(di) - math.log(hi))
+        x_pt = _masked_max(out_of_band(st.di_pt[:, j]), mask)
+        x_bt = _masked_max(out_of_band(st.di_bt[:, :, j]), mask, axis=1)
+    if not st.ref_pt[j] > 0:
+        x_pt = np.nan
+    smallest = [x for x in np.argsort(g.stays, kind="stable") if mask[x]][:1]
+
+    def mdd(alpha: float) -> tuple[float | None, str]:
+        if not smallest:
+            return None, ""
+        x = smallest[0]
+        n_g = power.effective_size(st.sr_pt[x, j], k.n_pt[x], st.sr_bt[:, x, j])
+        n_r = power.effective_size(st.sr_pt[ref, j], k.n_pt[ref], st.sr_bt[:, ref, j])
+        v = power.mdd_ratio(low=lo, n_group=n_g, n_ref=n_r, p_ref=st.sr_pt[ref, j], alpha=alpha)
+        if v is None:
+            return None, ""
+        return v, (f"a disparate impact as low as {v:.2f} could go undetected ({power.POWER:.0%} power; "
+                   f"{g.labels[x]} against {g.labels[ref]})")
+
+    return Judged(Disparity(float(x_pt), x_bt), entry, _unassessed(g.labels, g.stays, g.min_stays), bool(mask.any()),
+                  mdd)
+
+
+def _judge_family(audits: dict[str, dict[str, dict[str, ClassAudit]]], *, alpha: float) -> None:
+    """The verdict of every finding of each policy, with Holm's correction over the policy's family
+    (every attribute, intersection, class and metric; see :mod:`cds.fairness.power`). In place."""
+    for by_attr in audits.values():
+        items = [jd for by_c in by_attr.values() for ca in by_c.values() for jd in ca.judged.values()]
+        tests = [(jd, power.excess_tests(jd.excess.point, jd.excess.boot)) for jd in items]
+        # a finding with fewer than two assessed groups keeps its reason and is not tested
+        tested = [(jd, t) for jd, t in tests if t[2] is not None and jd.testable]
+        tested_ids = {id(jd) for jd, _ in tested}
+        m = len(tested)
+        fail, p_fail = power.holm([t[2] for _, t in tested], alpha=alpha)
+        ok, p_pass = power.holm([t[3] for _, t in tested], alpha=alpha)
+        level = alpha / m if m else alpha
+        for (jd, (est, se, pf, pp)), f, pfa, o, ppa in zip(tested, fail, p_fail, ok, p_pass):
+            e = jd.entry
+            mdd, mdd_txt = jd.mdd(level)
+            e["verdict_95ci"] = e["verdict"]
+            e["test"] = {"excess": _nan_to_none(est), "se": se, "p_fail": pf, "p_fail_adjusted": pfa,
+                         "p_pass": pp, "p_pass_adjusted": ppa, "method": power.METHOD, "alpha": alpha,
+                         "family_size": m}
+            e["mdd"] = mdd
+            e["mdd_alpha"] = level
+            if f:
+                e["verdict"], e["reason"] = FAIL, f"above the tolerance (Holm-adjusted p {_p_txt(pfa)})"
+            elif o and not jd.unassessed:
+                e["verdict"], e["reason"] = PASS, f"inside the tolerance (Holm-adjusted p {_p_txt(ppa)})"
+            elif o:
+                e["verdict"], e["reason"] = INCONCLUSIVE, (f"inside the tolerance for the assessed groups; "
+                                                           f"not assessed: {jd.unassessed}")
+            else:
+                e["verdict"] = INCONCLUSIVE
+                e["reason"] = "no verdict at the family-wise level" + (f": {mdd_txt}" if mdd_txt else "")
+        for jd, _ in tests:
+            if id(jd) not in tested_ids:
+                jd.entry.setdefault("verdict_95ci", jd.entry["verdict"])
+                jd.entry["verdict"] = INCONCLUSIVE
+                jd.entry["test"], jd.entry["mdd"] = None, None
+
+
+def _family_size(by_attr: dict[str, dict[str, ClassAudit]]) -> int:
+    return sum(1 for by_c in by_attr.values() for ca in by_c.values() for jd in ca.judged.values()
+               if jd.entry.get("test"))
+
+
+def _p_txt(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"= {p:.3f}"
 
 
 def _equalized_odds(j: int, e: dict, k: PolicyCounts, g: Grouping, thresholds: Thresholds) -> tuple[dict, Disparity]:
@@ -622,6 +776,7 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
                                                               for m, a in fl.items()}, classes,
                                               thresholds=thresholds, ci_level=ci_level, has_label=has_label,
                                               eo_reason=eo_reason)
+    _judge_family(audits, alpha=alpha)
     results = {p: {a: {c: ca.result for c, ca in by_c.items()} for a, by_c in by_a.items()}
                for p, by_a in audits.items()}
     _adjust_tests([(p, ca.test) for p in pol_names for by_c in audits[p].values() for ca in by_c.values()],
@@ -643,6 +798,14 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
                      "bootstrap": {"resamples": int(n_boot), "seed": int(seed), "unit": "stay", "ci_level": ci_level,
                                    "method": "percentile", "paired": "one set of resampled stays for all policies, "
                                                                     "attributes and classes"},
+                     "verdicts": {"rule": VERDICT_RULE, "method": power.METHOD, "alpha": alpha,
+                                  "family": "per policy: every attribute and intersection, every action class "
+                                            "(per-action classes included) and every metric",
+                                  "family_size": {p: _family_size(audits[p]) for p in pol_names},
+                                  "mdd": f"minimum detectable difference at {power.POWER:.0%} power, one-sided, at "
+                                         "the first Holm level alpha / family size, for the two smallest assessed "
+                                         "groups (statsmodels NormalIndPower, effective sizes = rows / bootstrap "
+                                         "design effect)"},
                      "tests": {"test": "chi-square of selection rates across assessed groups, Rao–Scott corrected "
                                        "by the mean bootstrap design effect (≥ 1)",
                                "correction": correction, "alpha": alpha}},
@@ -728,7 +891,7 @@ def _metric_entry(res: dict, metric: str) -> dict | None:
         return eo["difference"] if eo.get("available") else None
     di = res["disparate_impact"]
     return {"value": di["value"], "ci": di["ci"], "verdict": di["verdict"], "reason": di["reason"],
-            "group": di["worst_group"], "reference": di["reference"]}
+            "group": di["worst_group"], "reference": di["reference"], "mdd": di.get("mdd"), "test": di.get("test")}
 
 
 def _findings(results, pol_names, attr_sets, headline, thresholds, has_label) -> list[dict]:
@@ -747,7 +910,7 @@ def _findings(results, pol_names, attr_sets, headline, thresholds, has_label) ->
                         continue
                     row = {"policy": p, "attribute": a, "class": c.name, "metric": m, "value": e["value"],
                            "ci": e["ci"], "band": list(thresholds.band(m)), "verdict": e["verdict"],
-                           "reason": e["reason"]}
+                           "reason": e["reason"], "mdd": e.get("mdd"), "test": e.get("test")}
                     if m == "disparate_impact":
                         row["group"], row["reference"] = e["group"], e["reference"]
                     out.append(row)

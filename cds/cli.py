@@ -157,12 +157,16 @@ def train_cmd(cohort_name, preset, algo, seed, steps, out, resume, no_reports, w
 @click.option("--json", "as_json", is_flag=True, help="Print the audit JSON on stdout.")
 @click.option("--out", type=click.Path(dir_okay=False), default=None,
               help="Path of the PDF (default: <run>/reports/audit.pdf); <run>/audit.json is written too.")
+@click.option("--population", type=click.IntRange(min=0), default=None,
+              help="Fresh admissions from a synthetic cohort's generator to audit the policies on (0: none; "
+                   "default: 25 per cohort patient, at most 50,000).")
 @handle_errors
-def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: str | None) -> None:
+def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: str | None,
+              population: int | None) -> None:
     """Fairness audit of a run: demographic parity, equalized odds, disparate impact (with bootstrap CIs)."""
     from .fairness.run import audit_run
 
-    result = audit_run(run, sensitive=sensitive, policy=policy, pdf_path=out)
+    result = audit_run(run, sensitive=sensitive, policy=policy, pdf_path=out, population=population)
     if as_json:
         echo_json(result.audit)
         click.echo(f"audit: {result.json_path}", err=True)

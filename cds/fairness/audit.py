@@ -38,7 +38,7 @@ import pandas as pd
 
 from ..errors import CdsInputError
 from .bootstrap import group_totals, percentile_ci, stay_weights
-from . import power
+from . import need, power
 from .classes import ActionClass
 from .verdict import EFFECT_TEXT, FAIL, INCONCLUSIVE, PASS, Thresholds, combine, compare_effect, judge
 
@@ -133,12 +133,19 @@ def _policies(policy_col: str | Mapping[str, str]) -> dict[str, str]:
     return dict(policy_col)
 
 
-def _group_codes(recs: pd.DataFrame, cols: Sequence[str]) -> tuple[np.ndarray, list[tuple], list[str]]:
-    """Integer group code per row (groups in sorted order), the groups' value tuples and labels."""
+def _group_codes(recs: pd.DataFrame, cols: Sequence[str], cache: dict | None = None
+                 ) -> tuple[np.ndarray, list[tuple], list[str]]:
+    """Integer group code per row (groups in sorted order), the groups' value tuples and labels.
+    ``cache`` keeps each column's factorisation across the attribute sets that share it."""
     codes = np.zeros(len(recs), np.int64)
     levels = []
     for c in cols:
-        code, uniq = pd.factorize(recs[c].astype(str), sort=True)
+        if cache is not None and c in cache:
+            code, uniq = cache[c]
+        else:
+            code, uniq = pd.factorize(recs[c].astype(str), sort=True)
+            if cache is not None:
+                cache[c] = (code, uniq)
         levels.append(list(uniq))
         codes = codes * len(uniq) + code
     present, codes = np.unique(codes, return_inverse=True)
@@ -302,7 +309,7 @@ def _chi2_test(sel: np.ndarray, n: np.ndarray, boot_rates: np.ndarray, mask: np.
 
 
 def _check_input(recs: pd.DataFrame, *, sensitive: list[str], pols: dict[str, str], classes, n_boot: int,
-                 stay_col: str, label_col: str | None) -> None:
+                 stay_col: str, label_col: str | None, strata_col: str | None) -> None:
     if len(recs) == 0:
         raise CdsInputError(ERR_EMPTY)
     if not sensitive:
@@ -315,7 +322,7 @@ def _check_input(recs: pd.DataFrame, *, sensitive: list[str], pols: dict[str, st
         raise CdsInputError(ERR_BOOT.format(n=n_boot))
     cols_txt = ", ".join(map(str, recs.columns))
     for what, cols in (("stay", [stay_col]), ("sensitive", sensitive), ("policy", list(pols.values())),
-                       ("label", [label_col] if label_col else [])):
+                       ("label", [label_col] if label_col else []), ("strata", [strata_col] if strata_col else [])):
         for c in cols:
             if c not in recs.columns:
                 raise CdsInputError(ERR_COLUMN.format(what=what, col=c, cols=cols_txt))
@@ -325,36 +332,40 @@ def _check_input(recs: pd.DataFrame, *, sensitive: list[str], pols: dict[str, st
 class Layout:
     """Where each policy's row indicators sit in the matrix ``V`` (rows x width).
 
-    Per policy, one block: the row belongs to the policy (``rows``), then per class the label is
-    positive (``pos``), negative (``neg``), the policy selects the class (``sel``), and both
-    (``tp``). A row whose action is missing (< 0) belongs to no policy's block.
+    Per policy, one block: the row belongs to the policy (``rows``), then per class the policy
+    selects the class (``sel``) and, with a label, the label is positive (``pos``), negative
+    (``neg``), and both selected and positive (``tp``); without a label these three are empty. A
+    row whose action is missing (< 0) belongs to no policy's block.
     """
 
     n_policies: int
     n_classes: int
+    with_label: bool = True
 
     @property
     def block(self) -> int:
-        return 1 + 4 * self.n_classes
+        return 1 + (4 if self.with_label else 1) * self.n_classes
 
     @property
     def width(self) -> int:
         return self.n_policies * self.block
 
     def _part(self, i: int, k: int) -> slice:
+        if k > 0 and not self.with_label:
+            return slice(0, 0)
         start = i * self.block + (0 if k < 0 else 1 + k * self.n_classes)
         return slice(start, start + (1 if k < 0 else self.n_classes))
 
     def rows(self, i: int) -> slice:
         return self._part(i, -1)
 
-    def pos(self, i: int) -> slice:
+    def sel(self, i: int) -> slice:
         return self._part(i, 0)
 
-    def neg(self, i: int) -> slice:
+    def pos(self, i: int) -> slice:
         return self._part(i, 1)
 
-    def sel(self, i: int) -> slice:
+    def neg(self, i: int) -> slice:
         return self._part(i, 2)
 
     def tp(self, i: int) -> slice:
@@ -364,20 +375,20 @@ class Layout:
 def _indicators(recs: pd.DataFrame, pols: Mapping[str, str], label_col: str | None,
                 classes: Sequence[ActionClass]) -> tuple[np.ndarray, Layout]:
     """The row indicator matrix ``V`` (float32) and its :class:`Layout`."""
-    layout = Layout(len(pols), len(classes))
+    layout = Layout(len(pols), len(classes), label_col is not None)
     V = np.zeros((len(recs), layout.width), np.float32)
     lab = recs[label_col].to_numpy() if label_col else None
     for i, pcol in enumerate(pols.values()):
         act = recs[pcol].to_numpy()
         mine = act >= 0
-        pos = np.stack([np.isin(lab, c.actions) for c in classes], axis=1) & mine[:, None] if lab is not None \
-            else np.zeros((len(recs), len(classes)), bool)
         sel = np.stack([np.isin(act, c.actions) for c in classes], axis=1) & mine[:, None]
         V[:, layout.rows(i)] = mine[:, None]
-        V[:, layout.pos(i)] = pos
-        V[:, layout.neg(i)] = ~pos & mine[:, None]
         V[:, layout.sel(i)] = sel
-        V[:, layout.tp(i)] = sel & pos
+        if lab is not None:
+            pos = np.stack([np.isin(lab, c.actions) for c in classes], axis=1) & mine[:, None]
+            V[:, layout.pos(i)] = pos
+            V[:, layout.neg(i)] = ~pos & mine[:, None]
+            V[:, layout.tp(i)] = sel & pos
     return V, layout
 
 
@@ -418,8 +429,8 @@ class Grouping:
 
 
 def _grouping(recs: pd.DataFrame, cols: tuple[str, ...], stay_idx: np.ndarray, V: np.ndarray, W: np.ndarray,
-              min_stays: int) -> Grouping:
-    codes, values, labels = _group_codes(recs, cols)
+              min_stays: int, cache: dict | None = None) -> Grouping:
+    codes, values, labels = _group_codes(recs, cols, cache)
     rows, stays, unit_any, point, boot = group_totals(stay_idx, codes, len(values), V, W)
     return Grouping(attribute_name(cols), cols, values, labels, rows, stays, unit_any, point, boot, min_stays)
 
@@ -501,7 +512,8 @@ def _policy_stats(k: PolicyCounts, fl: dict, g: Grouping, ci_level: float, has_l
     C = k.sel_pt.shape[1]
     with np.errstate(all="ignore"):
         sr_bt = k.sel_bt / k.n_bt[:, :, None]
-        tpr_bt, fpr_bt = k.tp_bt / k.pos_bt, (k.sel_bt - k.tp_bt) / k.neg_bt
+        if has_label:
+            tpr_bt, fpr_bt = k.tp_bt / k.pos_bt, (k.sel_bt - k.tp_bt) / k.neg_bt
         _check_same(fl["selection_rate"], k.sel_pt / k.n_pt[:, None], "selection rate")
         if has_label:
             _check_same(fl["tpr"], k.tp_pt / k.pos_pt, "TPR")
@@ -669,7 +681,7 @@ def _judge_family(audits: dict[str, dict[str, dict[str, ClassAudit]]], *, alpha:
         level = alpha / m if m else alpha
         for (jd, (est, se, pf, pp)), f, pfa, o, ppa in zip(tested, fail, p_fail, ok, p_pass):
             e = jd.entry
-            mdd, mdd_txt = jd.mdd(level)
+            mdd, mdd_txt = jd.mdd(level) if not (f or o) else (None, "")  # only a finding without a verdict needs it
             e["verdict_95ci"] = e["verdict"]
             e["test"] = {"excess": _nan_to_none(est), "se": se, "p_fail": pf, "p_fail_adjusted": pfa,
                          "p_pass": pp, "p_pass_adjusted": ppa, "method": power.METHOD, "alpha": alpha,
@@ -731,13 +743,90 @@ def _audit_policy(g: Grouping, layout: Layout, i: int, fl: dict, classes: Sequen
             for j, c in enumerate(classes)}
 
 
+def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Grouping, layout: Layout, i: int,
+                       classes: Sequence[ActionClass], *, thresholds: Thresholds, ci_level: float,
+                       note: str | None) -> None:
+    """Policy ``i``'s need-adjusted DP and DI for every headline class of one attribute (in place):
+    from the grouping ``gs`` of the attribute × need stratum."""
+    k = PolicyCounts.of(gs, layout, i)
+    strata = sorted({v[-1] for v in gs.values})
+    G, S, C, B = g.n, len(strata), len(classes), k.sel_bt.shape[0]
+    gi = {v: x for x, v in enumerate(g.values)}
+    si = {v: x for x, v in enumerate(strata)}
+    n_pt, n_bt = np.zeros((G, S)), np.zeros((B, G, S))
+    sel_pt, sel_bt = np.zeros((G, S, C)), np.zeros((B, G, S, C))
+    stays = np.zeros((G, S), np.int64)
+    for x, v in enumerate(gs.values):
+        a, b = gi[tuple(v[:-1])], si[v[-1]]
+        n_pt[a, b], n_bt[:, a, b], sel_pt[a, b], sel_bt[:, a, b] = k.n_pt[x], k.n_bt[:, x], k.sel_pt[x], k.sel_bt[:, x]
+        stays[a, b] = gs.stays[x]
+    with np.errstate(all="ignore"):
+        sr_pt, sr_bt = sel_pt / n_pt[:, :, None], sel_bt / n_bt[:, :, :, None]
+    ok = stays >= g.min_stays
+    w = need.within_strata(sr_pt, sr_bt, ok, g.ref, thresholds.band("disparate_impact"))
+    tol = thresholds.band("dp_difference")[1]
+    dp_ci, di_ci = percentile_ci(w["dp_bt"], ci_level, axis=1), percentile_ci(w["di_bt"], ci_level, axis=1)
+    for j, c in enumerate(classes):  # the headline classes only: the strata multiply the family
+        ca = by_class[c.name]
+        by_stratum = {}
+        for b in range(S):
+            unassessed = ", ".join(f"{g.labels[a]} ({stays[a, b]} stays)" for a in range(G) if not ok[a, b])
+            dg = int(w["di_group"][b, j])
+            dp = _est(w["dp_pt"][b, j], dp_ci[0][b, j], dp_ci[1][b, j], verdict=INCONCLUSIVE,
+                      reason="fewer than two assessed groups in the stratum",
+                      groups_assessed=[g.labels[a] for a in range(G) if ok[a, b]])
+            di = _est(w["di_pt"][b, j], di_ci[0][b, j], di_ci[1][b, j], verdict=INCONCLUSIVE,
+                      group=g.labels[dg] if dg >= 0 else None, reference=g.labels[g.ref],
+                      reason="no assessed group to compare with the reference group in the stratum")
+            by_stratum[strata[b]] = {"dp_difference": dp, "disparate_impact": di, "not_assessed": unassessed}
+            ca.judged[f"dp_adjusted:{strata[b]}"] = Judged(
+                Disparity(w["dp_pt"][b, j] - tol, w["dp_bt"][b, :, j] - tol), dp, unassessed,
+                int(ok[:, b].sum()) >= 2, lambda alpha: (None, ""))
+            ca.judged[f"di_adjusted:{strata[b]}"] = Judged(
+                Disparity(w["di_excess_pt"][b, j], w["di_excess_bt"][b, :, j]), di, unassessed, dg >= 0,
+                lambda alpha: (None, ""))
+        ca.result["need_adjusted"] = {"note": note, "strata": strata, "by_stratum": by_stratum}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ca.disparities["dp_adjusted"] = Disparity(np.nanmax(w["dp_pt"][:, j]), np.nanmax(w["dp_bt"][:, :, j], 0))
+            ca.disparities["di_adjusted"] = Disparity(np.nanmax(w["di_dev_pt"][:, j]),
+                                                      np.nanmax(w["di_dev_bt"][:, :, j], 0))
+
+
+def _combine_strata(results: dict) -> None:
+    """The need-adjusted verdict of every (policy, attribute, class): its strata combined (in place)."""
+    for by_attr in results.values():
+        for by_c in by_attr.values():
+            for res in by_c.values():
+                adj = res.get("need_adjusted")
+                if not adj:
+                    continue
+                for m in ("dp_difference", "disparate_impact"):
+                    per = {s: e[m] for s, e in adj["by_stratum"].items()}
+                    verdict = combine([e["verdict"] for e in per.values()])
+                    vals = [(e["value"] if m == "dp_difference" else abs(math.log(e["value"])), s)
+                            for s, e in per.items() if e["value"] is not None and e["value"] > 0]
+                    fails = [s for s, e in per.items() if e["verdict"] == FAIL]
+                    worst = fails[0] if fails else (max(vals)[1] if vals else None)
+                    pick = per[worst] if worst else {"value": None, "ci": [None, None]}
+                    if verdict == FAIL:
+                        reason = f"above the tolerance within: {'; '.join(fails)}"
+                    elif verdict == PASS:
+                        reason = "inside the tolerance in every stratum"
+                    else:
+                        reason = "not every stratum reaches a verdict"
+                    adj[m] = {"value": pick["value"], "ci": pick["ci"], "stratum": worst, "group": pick.get("group"),
+                              "verdict": verdict, "reason": reason}
+
+
 def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str | Mapping[str, str],
                 label_col: str | None, classes: Sequence[ActionClass],
                 intersections: str | Sequence[Sequence[str]] | None = "pairs", thresholds: Thresholds | None = None,
                 n_boot: int = 1000, seed: int = 0, ci_level: float = 0.95, alpha: float = 0.05,
                 correction: str = "holm", stay_col: str = "stay_id", reference_policy: str = "clinician",
                 label_missing_reason: str | None = None, synthetic: bool = True,
-                scope: Mapping[str, Any] | None = None) -> dict:
+                scope: Mapping[str, Any] | None = None, strata_col: str | None = None,
+                strata_note: str | None = None) -> dict:
     """Audit ``recs`` (one row per (stay, step)) for demographic parity, equalized odds and
     disparate impact; see the module docstring. Returns a JSON-ready dict.
 
@@ -746,13 +835,14 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
     belongs to no policy there: a table may stack each policy's own rows (e.g. rollouts of the
     same patients under each policy), the stays being shared. ``label_col``: the "needs
     treatment" action (the oracle's), or None (then equalized odds is reported as not
-    available, with ``label_missing_reason``).
+    available, with ``label_missing_reason``). ``strata_col``: each row's need stratum; with it,
+    every class also gets the need-adjusted DP and DI (:mod:`cds.fairness.need`).
     """
     thresholds = thresholds or Thresholds()
     pols = _policies(policy_col)
     sensitive = list(dict.fromkeys(sensitive))
     _check_input(recs, sensitive=sensitive, pols=pols, classes=classes, n_boot=n_boot, stay_col=stay_col,
-                 label_col=label_col)
+                 label_col=label_col, strata_col=strata_col)
     attr_sets = attribute_sets(sensitive, intersections)
     min_stays = thresholds.min_group_stays
     has_label = label_col is not None
@@ -763,25 +853,33 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
     S = len(stay_uniq)
     V, layout = _indicators(recs, pols, label_col, classes)
     W = stay_weights(S, n_boot, seed)
+    headline = [c for c in classes if c.headline] or list(classes)
+    if strata_col:  # the need strata of the headline classes: their selections only (a narrow V)
+        V_need, layout_need = _indicators(recs, pols, None, headline)
 
     audits: dict[str, dict[str, dict[str, ClassAudit]]] = {p: {} for p in pol_names}
     groups_out: dict[str, list] = {}
+    codes: dict = {}  # each column's factorisation, shared by the attribute sets
     for cols in attr_sets:
-        g = _grouping(recs, cols, stay_idx, V, W, min_stays)
+        g = _grouping(recs, cols, stay_idx, V, W, min_stays, codes)
         groups_out[g.name] = [{"group": g.labels[x], "rows": int(g.rows[x]), "stays": int(g.stays[x])}
                               for x in range(g.n)]
         fl = _fairlearn_rates(recs, cols, pols, label_col, classes, g.values)
+        gs = _grouping(recs, (*cols, strata_col), stay_idx, V_need, W, min_stays, codes) if strata_col else None
         for i, p in enumerate(pol_names):
             audits[p][g.name] = _audit_policy(g, layout, i, {m: (a[i] if a is not None else None)
                                                               for m, a in fl.items()}, classes,
                                               thresholds=thresholds, ci_level=ci_level, has_label=has_label,
                                               eo_reason=eo_reason)
+            if gs is not None:
+                _add_need_adjusted(audits[p][g.name], g, gs, layout_need, i, headline, thresholds=thresholds,
+                                   ci_level=ci_level, note=strata_note)
     _judge_family(audits, alpha=alpha)
     results = {p: {a: {c: ca.result for c, ca in by_c.items()} for a, by_c in by_a.items()}
                for p, by_a in audits.items()}
+    _combine_strata(results)
     _adjust_tests([(p, ca.test) for p in pol_names for by_c in audits[p].values() for ca in by_c.values()],
                   alpha=alpha, method=correction)
-    headline = [c for c in classes if c.headline] or list(classes)
     findings = _findings(results, pol_names, attr_sets, headline, thresholds, has_label)
     summary = _summary(findings)
     comparison = _comparison(audits, results, reference_policy, attr_sets, headline, ci_level, has_label)
@@ -815,6 +913,8 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
         "findings": findings,
         "summary": summary,
         "comparison": comparison,
+        "need_adjusted": _need_rows(results, pol_names, attr_sets, headline, strata_note) if strata_col else
+        {"available": False, "reason": "no need strata for this cohort", "rows": []},
         "limitations": _limitations(has_label, eo_reason, n_small, min_stays, synthetic),
     })
 
@@ -969,6 +1069,30 @@ def _comparison(audits: dict[str, dict[str, dict[str, ClassAudit]]], results: di
         counts = {e: eff.count(e) for e in dict.fromkeys(eff)}
         by_metric[m] = {"counts": counts, "statement": _metric_statement(m, counts, len(eff))}
     return {"available": True, "reference": reference, "rows": rows, "by_metric": by_metric}
+
+
+def _need_rows(results: dict, pol_names: list[str], attr_sets, headline, note: str | None) -> dict:
+    """Per policy, attribute and headline class: the raw and the need-adjusted DP and DI verdicts,
+    and whether a disparity survives adjustment for need."""
+    rows = []
+    for p in pol_names:
+        for cols in attr_sets:
+            a = attribute_name(cols)
+            for c in headline:
+                res = results[p][a][c.name]
+                adj = res["need_adjusted"]
+                for metric, raw in (("dp_difference", res["demographic_parity"]["difference"]),
+                                    ("disparate_impact", res["disparate_impact"])):
+                    e = adj[metric]
+                    key = need.adjustment(raw["verdict"], e["verdict"])
+                    rows.append({"policy": p, "attribute": a, "class": c.name, "metric": metric,
+                                 "raw_value": raw["value"], "raw_verdict": raw["verdict"], "value": e["value"],
+                                 "ci": e["ci"], "stratum": e.get("stratum"), "group": e.get("group"),
+                                 "verdict": e["verdict"], "reason": e["reason"], "adjustment": key,
+                                 "statement": need.ADJUSTMENT_TEXT[key]})
+    counts = {p: {k: sum(1 for r in rows if r["policy"] == p and r["adjustment"] == k) for k in need.ADJUSTMENT_TEXT}
+              for p in pol_names}
+    return {"available": True, "note": note, "rows": rows, "counts": counts}
 
 
 def _metric_statement(metric: str, counts: dict, total: int) -> str:

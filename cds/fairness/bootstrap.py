@@ -20,11 +20,21 @@ import numpy as np
 
 
 def stay_weights(n_stays: int, n_boot: int, seed: int) -> np.ndarray:
-    """(n_boot, n_stays) float32 resample counts: each row sums to ``n_stays``."""
+    """(n_boot, n_stays) float32 resample counts: each row sums to ``n_stays``.
+
+    Row ``b`` counts ``n_stays`` uniform draws of a stay with replacement (a multinomial with
+    equal probabilities), drawn in chunks of rows so that memory stays bounded.
+    """
     rng = np.random.default_rng(seed)
+    W = np.zeros((n_boot, n_stays), np.float32)
     if n_stays == 0 or n_boot == 0:
-        return np.zeros((n_boot, n_stays), np.float32)
-    return rng.multinomial(n_stays, np.full(n_stays, 1.0 / n_stays), size=n_boot).astype(np.float32)
+        return W
+    chunk = max(1, 4_000_000 // n_stays)
+    for b0 in range(0, n_boot, chunk):
+        b1 = min(n_boot, b0 + chunk)
+        draws = rng.integers(0, n_stays, size=(b1 - b0, n_stays)) + (np.arange(b1 - b0) * n_stays)[:, None]
+        W[b0:b1] = np.bincount(draws.ravel(), minlength=(b1 - b0) * n_stays).reshape(b1 - b0, n_stays)
+    return W
 
 
 def sum_by(index: np.ndarray, X: np.ndarray, n: int) -> np.ndarray:

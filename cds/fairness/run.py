@@ -16,6 +16,8 @@ from ..io import write_json
 from ..runs import read_manifest, resolve_run, write_manifest
 from .audit import audit_frame
 from .classes import classes_for
+from .need import STRATA_COLUMN, STRATA_NOTE, sepsis_strata
+from .population import POPULATION
 from .verdict import Thresholds
 
 POLICY_COLUMNS = {"model": "recommended_action", "clinician": "clinician_action"}
@@ -37,6 +39,9 @@ ERR_GROUPS = ("--sensitive {value!r} has {n} distinct values in run {run}; an au
               "{max} groups (bin a continuous column first)")
 SKIP_NO_ATTRS = ("fairness audit skipped: cohort {cohort!r} declares no sensitive attribute; audit one of its columns "
                  "with `cds audit --run {run} --sensitive COLUMN`")
+ERR_POPULATION = "--population must be 0 (none) or a number of admissions, got {value}"
+POPULATION_PER_PATIENT = 25  # the default population: 25 admissions per cohort patient, at most POPULATION
+POPULATION_ATTRIBUTES = ("gender", "age_band", "race")  # the simulator's patients carry these
 MAX_GROUPS = 20  # an attribute with more values than this is not a grouping (e.g. a continuous feature)
 NO_ORACLE = ("the cohort ({kind}) has no oracle: an imported cohort carries no 'needs treatment' label, "
              "so equalized odds cannot be computed")
@@ -115,7 +120,7 @@ def load_recommendations(run_dir: Path, manifest: dict) -> pd.DataFrame:
 def audit_recommendations(recs: pd.DataFrame, *, meta: dict | None = None, kind: str | None = None,
                           sensitive: Sequence[str] | None = None, policy: str = "both", scope: dict | None = None,
                           n_boot: int = 1000, seed: int = 0, thresholds: Thresholds | None = None,
-                          intersections="pairs") -> dict:
+                          intersections="pairs", strata_col: str | None = None) -> dict:
     """The audit of a recommendations table, with classes, label and attributes taken from the
     cohort's metadata (``cohort.json``): what the training pipeline calls before the manifest exists."""
     kind = kind or (meta or {}).get("kind")
@@ -127,7 +132,8 @@ def audit_recommendations(recs: pd.DataFrame, *, meta: dict | None = None, kind:
     return audit_frame(recs, sensitive=attrs, policy_col=policy_columns(policy), label_col=label, classes=classes,
                        intersections=intersections, thresholds=thresholds, n_boot=n_boot, seed=seed,
                        label_missing_reason=None if label else NO_ORACLE.format(kind=kind or "unknown"),
-                       synthetic=kind == "synthetic", scope={**(scope or {}), "actions": n_actions})
+                       synthetic=kind == "synthetic", scope={**(scope or {}), "actions": n_actions},
+                       strata_col=strata_col, strata_note=STRATA_NOTE if strata_col else None)
 
 
 NOT_ATTRIBUTES = {"stay_id", "step", "subject_id", "bloc", "charttime", "action", "reward", "terminal", "timeout",
@@ -191,12 +197,57 @@ def _items(value: str | Sequence[str]) -> list[str]:
     return value.split(",") if isinstance(value, str) else list(value)
 
 
+def with_need_strata(recs: pd.DataFrame, manifest: dict) -> pd.DataFrame | None:
+    """The table with each row's need stratum (:mod:`cds.fairness.need`), from the cohort's charted
+    lactate carried forward within the stay; None when the cohort has no lactate."""
+    tables = _cohort_tables(manifest)
+    if not tables or "Arterial_lactate" not in tables[1][0].columns:
+        return None
+    tl = tables[1][0][["stay_id", "step", "Arterial_lactate"]].sort_values(["stay_id", "step"])
+    tl = tl.assign(Arterial_lactate=tl.groupby("stay_id")["Arterial_lactate"].ffill())
+    out = recs.merge(tl, on=["stay_id", "step"], how="left", suffixes=("", "_cohort"))
+    col = "Arterial_lactate_cohort" if "Arterial_lactate_cohort" in out else "Arterial_lactate"
+    out[STRATA_COLUMN] = sepsis_strata(out["step"].to_numpy(), out[col].to_numpy())
+    return out
+
+
+def population_audit(run_dir: Path, manifest: dict, meta: dict, attrs: Sequence[str], *, policy: str, size: int,
+                     n_boot: int, seed: int, thresholds: Thresholds | None, intersections, scope: dict) -> dict:
+    """The audit of the run's policies on ``size`` fresh admissions from the cohort's generator
+    (:mod:`cds.fairness.population`), or why there is none."""
+    from ..train import load_policy
+    from .population import NO_ORACLE as POP_NO_ORACLE
+    from .population import population_table
+
+    pop_attrs = [a for a in attrs if a in POPULATION_ATTRIBUTES]
+    if not pop_attrs:
+        return {"available": False, "reason": f"the simulator's patients carry {', '.join(POPULATION_ATTRIBUTES)}, "
+                                              f"not the audited {', '.join(attrs)}"}
+    cols = policy_columns(policy)
+    model = load_policy(run_dir)[0] if "model" in cols else None
+    pop = population_table(model, meta["spec"], size=size, attributes=pop_attrs)
+    n_actions = int(meta.get("actions", {}).get("n") or 15)
+    classes = classes_for(n_actions, meta.get("actions", {}).get("labels"), "synthetic")
+    t = time.perf_counter()
+    audit = audit_frame(pop.table, sensitive=pop_attrs, policy_col=cols, label_col=None, classes=classes,
+                        intersections=intersections, thresholds=thresholds, n_boot=n_boot, seed=seed,
+                        label_missing_reason=POP_NO_ORACLE, synthetic=True,
+                        scope={**scope, "population": pop.info, "actions": n_actions}, strata_col=STRATA_COLUMN,
+                        strata_note=STRATA_NOTE)
+    pop.info["timings"]["audit_s"] = round(time.perf_counter() - t, 3)
+    return {"available": True, **audit}
+
+
 def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None = None, policy: str = "both",
               pdf_path: str | os.PathLike | None = None, json_path: str | os.PathLike | None = None,
               write_pdf: bool = True, update_manifest: bool = True, n_boot: int = 1000, seed: int = 0,
-              thresholds: Thresholds | None = None, intersections="pairs") -> AuditResult:
+              thresholds: Thresholds | None = None, intersections="pairs", population: int | None = None
+              ) -> AuditResult:
     """Audit a run directory (or ``latest``): writes ``<run>/audit.json`` and the PDF
-    (default ``<run>/reports/audit.pdf``), and records both in the manifest's artifacts."""
+    (default ``<run>/reports/audit.pdf``), and records both in the manifest's artifacts.
+
+    A synthetic cohort is also audited on ``population`` fresh admissions of its generator (0: none;
+    None: :func:`default_population`); that audit then carries the verdict (``verdicts`` in the JSON)."""
     policy_columns(policy)  # a bad --policy fails before anything is read
     run_dir = resolve_run(run)
     manifest = read_manifest(run_dir)
@@ -213,8 +264,22 @@ def audit_run(run: str | os.PathLike, *, sensitive: str | Sequence[str] | None =
              "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "code_version": __version__,
              "run_code_version": manifest.get("code_version"), "run_created": manifest.get("created"),
              "algo": train_cfg.get("algo"), "shield": train_cfg.get("shield"), "seed": manifest.get("seed")}
-    audit = audit_recommendations(recs, meta=meta, kind=kind, sensitive=attrs, policy=policy, scope=scope,
-                                  n_boot=n_boot, seed=seed, thresholds=thresholds, intersections=intersections)
+    strata = with_need_strata(recs, manifest) if kind == "synthetic" else None
+    audit = audit_recommendations(recs if strata is None else strata, meta=meta, kind=kind, sensitive=attrs,
+                                  policy=policy, scope=scope, n_boot=n_boot, seed=seed, thresholds=thresholds,
+                                  intersections=intersections, strata_col=None if strata is None else STRATA_COLUMN)
+    population = default_population(meta) if population is None else population
+    if population < 0:
+        raise CdsInputError(ERR_POPULATION.format(value=population))
+    if kind == "synthetic" and population and (meta or {}).get("spec"):
+        audit["population"] = population_audit(run_dir, manifest, meta, attrs, policy=policy, size=population,
+                                                n_boot=n_boot, seed=seed, thresholds=thresholds,
+                                                intersections=intersections, scope=scope)
+    else:
+        why = ("the cohort is not synthetic: there is no generator to draw patients from" if kind != "synthetic"
+               else "switched off (--population 0)" if not population else "the cohort records no generator spec")
+        audit["population"] = {"available": False, "reason": why}
+    audit["verdicts"] = verdict_source(audit)
     audit["mitigation"] = _mitigation(run_dir, manifest)
     json_out = Path(json_path) if json_path is not None else run_dir / DEFAULT_JSON
     pdf_out = Path(pdf_path) if pdf_path is not None else run_dir / DEFAULT_PDF
@@ -233,7 +298,8 @@ def audit_trained_run(run_dir: Path, *, write_pdf: bool, log: Callable[[str], No
     sensitive attribute, skips the audit and records why in the log, metrics.json and the manifest."""
     manifest = read_manifest(run_dir)
     try:
-        log("fairness audit of the test split" + (" (JSON and PDF)" if write_pdf else " (JSON)"))
+        log("fairness audit of the test split and, for a synthetic cohort, of fresh admissions from its generator"
+            + (" (JSON and PDF)" if write_pdf else " (JSON)"))
         result = audit_run(run_dir, write_pdf=write_pdf)
     except NoSensitiveAttributes:
         note = {"skipped": True, "reason": SKIP_NO_ATTRS.format(cohort=manifest.get("cohort", {}).get("name"),
@@ -261,6 +327,28 @@ def _record_note(run_dir: Path, note: dict) -> None:
     manifest = read_manifest(run_dir)
     manifest["audit"] = note
     write_manifest(run_dir, manifest)
+
+
+def default_population(meta: dict | None) -> int:
+    """``min(50,000, 25 × the cohort's patients)`` admissions: 50,000 for synth_8000, fewer for a small
+    (test) cohort, whose audit needs no more than that."""
+    patients = int(((meta or {}).get("spec") or {}).get("patients") or 0)
+    return min(POPULATION, POPULATION_PER_PATIENT * patients)
+
+
+def verdict_source(audit: dict) -> dict:
+    """Which audit carries the verdict, and why."""
+    pop = audit.get("population", {})
+    if pop.get("available"):
+        n = pop["scope"]["population"]["admissions"]
+        return {"source": "population", "overall": pop["summary"]["overall"],
+                "why": (f"the population audit carries the verdict: {n:,} fresh admissions from the cohort's own "
+                        f"generator give every group enough patients for the tests to reach a verdict, where the "
+                        f"test split's {audit['data']['stays']:,} stays leave most findings INCONCLUSIVE; the "
+                        "test-split audit is reported beside it: it audits the logged held-out patients and holds "
+                        "equalized odds (the oracle's label)")}
+    return {"source": "test_split", "overall": audit["summary"]["overall"],
+            "why": f"the test-split audit carries the verdict: there is no population audit ({pop.get('reason')})"}
 
 
 def _mitigation(run_dir: Path, manifest: dict) -> dict | None:

@@ -1,0 +1,113 @@
+"""Need-adjusted disparity: demographic parity and disparate impact within strata of need.
+
+A raw DP difference can reflect clinical need: groups that are sicker are treated more. The
+need-adjusted comparison asks the question of *conditional* demographic parity (Kamiran,
+Žliobaitė and Calders 2013; Corbett-Davies et al. 2017): among rows of the same need
+stratum, is the treatment rate the same in every group?
+
+* within each stratum *s*, the DP difference max_g SR(g, s) − min_g SR(g, s) over the cells
+  (group, stratum) with at least ``min_stays`` stays (strata with two such groups);
+* within each stratum, the ratio SR(g, s) / SR(ref, s) farthest outside the four-fifths band
+  (``ref`` the attribute's reference group, its cell assessed too).
+
+Each stratum's DP and DI is a finding of its own, judged like every finding
+(:mod:`cds.fairness.power`, the same tolerances, in the same Holm family); the need-adjusted
+verdict of an (attribute, class) combines its strata: FAIL if some stratum FAILs, PASS if every
+stratum PASSes, INCONCLUSIVE otherwise. The value shown is the worst stratum's.
+
+The strata of the sepsis domain are what the bedside team sees at the decision
+(:func:`sepsis_strata`): the charted lactate, carried forward, in the Surviving Sepsis
+Campaign's bands (< 2, 2–4, ≥ 4 mmol/L), and whether the block is the admission block (where
+the decision to start antibiotics is taken) or a later one: six strata.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+LACTATE_CUTS = (2.0, 4.0)  # mmol/L: the Surviving Sepsis Campaign's lactate thresholds
+STRATA_COLUMN = "need_stratum"
+STRATA_NOTE = ("need strata: admission block or later × charted lactate (carried forward) < 2, 2–4, ≥ 4 mmol/L; "
+               "rows without a lactate yet count as < 2")
+
+
+def sepsis_strata(step: np.ndarray, lactate: np.ndarray) -> np.ndarray:
+    """The need stratum of each row: ``"admission, lactate < 2"`` ... ``"later, lactate ≥ 4"``."""
+    lact = np.nan_to_num(np.asarray(lactate, float), nan=0.0)
+    band = np.digitize(lact, LACTATE_CUTS)
+    names = np.array(["lactate < 2", "lactate 2–4", "lactate ≥ 4"], dtype=object)
+    stage = np.where(np.asarray(step) == 0, "admission", "later")
+    return np.char.add(np.char.add(stage.astype(str), ", "), names[band].astype(str)).astype(object)
+
+
+def _spread(pt: np.ndarray, bt: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Max − min over the groups in ``ok`` (G,), per class: (C,), (B, C); NaN with fewer than two."""
+    if ok.sum() < 2:
+        return np.full(pt.shape[1], np.nan), np.full((bt.shape[0], pt.shape[1]), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p, b = pt[ok], bt[:, ok]
+        return np.nanmax(p, 0) - np.nanmin(p, 0), np.nanmax(b, 1) - np.nanmin(b, 1)
+
+
+def within_strata(sr_pt: np.ndarray, sr_bt: np.ndarray, ok: np.ndarray, ref: int, band: tuple[float, float]
+                  ) -> dict[str, np.ndarray]:
+    """DP and DI within each stratum, from the selection rates of every (group, stratum) cell.
+
+    ``sr_pt`` (G, S, C), ``sr_bt`` (B, G, S, C), ``ok`` (G, S) the assessed cells. Returns, per
+    stratum and class, the DP difference over the assessed groups (``dp_pt`` (S, C), ``dp_bt``
+    (S, B, C)); and for DI against the reference group ``ref`` (its cell assessed too) the
+    out-of-band excess of the worst group (``di_excess_pt`` (S, C), ``di_excess_bt`` (S, B, C)),
+    that group (``di_group`` (S, C), -1 if none), its ratio (``di_pt``, ``di_bt``) and the
+    largest |log DI| (``di_dev_pt``, ``di_dev_bt``).
+    """
+    G, S, C = sr_pt.shape
+    B = sr_bt.shape[0]
+    lo, hi = band
+    out = {k: np.full((S, C), np.nan) for k in ("dp_pt", "di_excess_pt", "di_pt", "di_dev_pt")}
+    out.update({k: np.full((S, B, C), np.nan) for k in ("dp_bt", "di_excess_bt", "di_bt", "di_dev_bt")})
+    out["di_group"] = np.full((S, C), -1, np.int64)
+    for s in range(S):
+        out["dp_pt"][s], out["dp_bt"][s] = _spread(sr_pt[:, s, :], sr_bt[:, :, s, :], ok[:, s])
+        cell = ok[:, s] & ok[ref, s]
+        cell[ref] = False
+        if not cell.any():
+            continue
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            r_pt = np.where(sr_pt[ref, s] > 0, sr_pt[cell, s] / sr_pt[ref, s], np.nan)  # (g, C)
+            r_bt = np.where(sr_bt[:, ref, s][:, None] > 0, sr_bt[:, cell, s] / sr_bt[:, ref, s][:, None], np.nan)
+            ex_pt = np.maximum(np.log(lo) - np.log(r_pt), np.log(r_pt) - np.log(hi))
+            ex_bt = np.maximum(np.log(lo) - np.log(r_bt), np.log(r_bt) - np.log(hi))
+            out["di_excess_pt"][s], out["di_excess_bt"][s] = np.nanmax(ex_pt, 0), np.nanmax(ex_bt, 1)
+            out["di_dev_pt"][s] = np.nanmax(np.abs(np.log(r_pt)), 0)
+            out["di_dev_bt"][s] = np.nanmax(np.abs(np.log(r_bt)), 1)
+            worst = np.nanargmax(np.where(np.isfinite(ex_pt), ex_pt, -np.inf), 0)  # (C,)
+        idx = np.flatnonzero(cell)
+        for c in range(C):
+            if np.isfinite(ex_pt[worst[c], c]):
+                out["di_group"][s, c] = idx[worst[c]]
+                out["di_pt"][s, c], out["di_bt"][s, :, c] = r_pt[worst[c], c], r_bt[:, worst[c], c]
+    return out
+
+
+ADJUSTMENT_TEXT = {
+    "survives": "the disparity survives adjustment for need (it FAILs within need strata too)",
+    "explained": "the disparity is explained by need (it FAILs raw and PASSes within need strata)",
+    "revealed": "a disparity appears within need strata that the raw rates do not show",
+    "none": "no disparity beyond the tolerance, raw or within need strata",
+    "unclear": "no clear answer: a verdict is missing raw or within need strata",
+}
+
+
+def adjustment(raw: str, adjusted: str) -> str:
+    """How the need-adjusted verdict relates to the raw one (keys of :data:`ADJUSTMENT_TEXT`)."""
+    if raw == "FAIL":
+        return {"FAIL": "survives", "PASS": "explained"}.get(adjusted, "unclear")
+    if adjusted == "FAIL":
+        return "revealed"
+    if raw == "PASS" and adjusted == "PASS":
+        return "none"
+    return "unclear"

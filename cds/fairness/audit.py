@@ -578,7 +578,7 @@ def _audit_class(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, *, thres
     result = {"groups": per_group, "demographic_parity": dp, "equalized_odds": eo, "disparate_impact": di,
               "test": test}
     judged = {"dp_difference": _judged_dp(j, st, k, g, dp["difference"], thresholds),
-              "disparate_impact": _judged_di(j, st, k, g, di, thresholds)}
+              **_judged_di(j, st, k, g, di, thresholds)}
     if st.eo is not None:
         judged["eo_difference"] = _judged_eo(j, st, k, g, eo["difference"], thresholds)
     return ClassAudit(result, disp, test, judged)
@@ -637,33 +637,70 @@ def _judged_eo(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, entry: dic
     return Judged(Disparity(e_pt - tol, e_bt - tol), entry, small, testable, mdd)
 
 
-def _judged_di(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, entry: dict, th: Thresholds) -> Judged:
-    lo, hi = th.band("disparate_impact")
-    ref = g.ref
-    mask = g.large & g.large[ref] & (np.arange(g.n) != ref)
+def _out_of_band(di, band: tuple[float, float]):
+    """``max(log lo − log DI, log DI − log hi)``: > 0 exactly when DI lies outside the band."""
+    lo, hi = band
     with np.errstate(all="ignore"):
-        def out_of_band(di):
-            return np.maximum(math.log(lo) - np.log(di), np.log(di) - math.log(hi))
-        x_pt = _masked_max(out_of_band(st.di_pt[:, j]), mask)
-        x_bt = _masked_max(out_of_band(st.di_bt[:, :, j]), mask, axis=1)
-    if not st.ref_pt[j] > 0:
-        x_pt = np.nan
-    smallest = [x for x in np.argsort(g.stays, kind="stable") if mask[x]][:1]
+        return np.maximum(math.log(lo) - np.log(di), np.log(di) - math.log(hi))
 
+
+def _di_mdd(x: int, ref: int, rate: np.ndarray, rows: np.ndarray, boot: np.ndarray, labels: list[str], low: float):
     def mdd(alpha: float) -> tuple[float | None, str]:
-        if not smallest:
-            return None, ""
-        x = smallest[0]
-        n_g = power.effective_size(st.sr_pt[x, j], k.n_pt[x], st.sr_bt[:, x, j])
-        n_r = power.effective_size(st.sr_pt[ref, j], k.n_pt[ref], st.sr_bt[:, ref, j])
-        v = power.mdd_ratio(low=lo, n_group=n_g, n_ref=n_r, p_ref=st.sr_pt[ref, j], alpha=alpha)
+        n_g = power.effective_size(rate[x], rows[x], boot[:, x])
+        n_r = power.effective_size(rate[ref], rows[ref], boot[:, ref])
+        v = power.mdd_ratio(low=low, n_group=n_g, n_ref=n_r, p_ref=rate[ref], alpha=alpha)
         if v is None:
             return None, ""
         return v, (f"a disparate impact as low as {v:.2f} could go undetected ({power.POWER:.0%} power; "
-                   f"{g.labels[x]} against {g.labels[ref]})")
+                   f"{labels[x]} against {labels[ref]})")
+    return mdd
 
-    return Judged(Disparity(float(x_pt), x_bt), entry, _unassessed(g.labels, g.stays, g.min_stays), bool(mask.any()),
-                  mdd)
+
+def _judged_di(j: int, st: PolicyStats, k: PolicyCounts, g: Grouping, entry: dict, th: Thresholds
+               ) -> dict[str, Judged]:
+    """One finding per group against the reference group (both assessed): its ratio's excess over the band."""
+    band = th.band("disparate_impact")
+    ref = g.ref
+    out = {}
+    for x in range(g.n):
+        if x == ref or not (g.large[x] and g.large[ref]):
+            continue
+        e = entry["by_group"][g.labels[x]]
+        ok = bool(st.ref_pt[j] > 0)
+        out[f"disparate_impact:{g.labels[x]}"] = Judged(
+            Disparity(float(_out_of_band(st.di_pt[x, j], band)) if ok else np.nan,
+                      _out_of_band(st.di_bt[:, x, j], band)), e, "", ok,
+            _di_mdd(x, ref, st.sr_pt[:, j], k.n_pt, st.sr_bt[:, :, j], g.labels, band[0]))
+    return out
+
+
+def _recombine_di(entry: dict, unassessed: str) -> None:
+    """The DI verdict of an attribute and class from its groups' family-wise verdicts (in place)."""
+    by = entry["by_group"]
+    judged = {gname: e for gname, e in by.items() if e.get("test")}
+    fails = [gname for gname, e in judged.items() if e["verdict"] == FAIL]
+    ref = entry["reference"]
+    if fails:
+        entry["verdict"] = FAIL
+        entry["reason"] = f"outside the band against {ref} at the family-wise level: {', '.join(fails)}"
+        worst = max(fails, key=lambda gname: abs(math.log(by[gname]["value"])) if by[gname]["value"] else 0.0)
+        entry["worst_group"], entry["value"], entry["ci"] = worst, by[worst]["value"], by[worst]["ci"]
+    elif judged and all(e["verdict"] == PASS for e in judged.values()) and not unassessed:
+        entry["verdict"], entry["reason"] = PASS, f"every group inside the band against {ref} at the family-wise level"
+    elif judged and all(e["verdict"] == PASS for e in judged.values()):
+        entry["verdict"], entry["reason"] = INCONCLUSIVE, (f"inside the band for the assessed groups; not assessed: "
+                                                           f"{unassessed}")
+    else:
+        entry["verdict"] = INCONCLUSIVE
+        undecided = [e for e in judged.values() if e["verdict"] == INCONCLUSIVE and e.get("mdd") is not None]
+        if undecided:
+            w = min(undecided, key=lambda e: e["mdd"])
+            entry["reason"] = w["reason"]
+            entry["mdd"] = w["mdd"]
+        elif not judged:
+            entry["reason"] = entry.get("reason") or "no assessed group to compare with the reference group"
+        else:
+            entry["reason"] = "no verdict at the family-wise level"
 
 
 def _judge_family(audits: dict[str, dict[str, dict[str, ClassAudit]]], *, alpha: float) -> None:
@@ -763,7 +800,8 @@ def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Groupin
     with np.errstate(all="ignore"):
         sr_pt, sr_bt = sel_pt / n_pt[:, :, None], sel_bt / n_bt[:, :, :, None]
     ok = stays >= g.min_stays
-    w = need.within_strata(sr_pt, sr_bt, ok, g.ref, thresholds.band("disparate_impact"))
+    band = thresholds.band("disparate_impact")
+    w = need.within_strata(sr_pt, sr_bt, ok, g.ref, band)
     tol = thresholds.band("dp_difference")[1]
     dp_ci, di_ci = percentile_ci(w["dp_bt"], ci_level, axis=1), percentile_ci(w["di_bt"], ci_level, axis=1)
     for j, c in enumerate(classes):  # the headline classes only: the strata multiply the family
@@ -775,16 +813,21 @@ def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Groupin
             dp = _est(w["dp_pt"][b, j], dp_ci[0][b, j], dp_ci[1][b, j], verdict=INCONCLUSIVE,
                       reason="fewer than two assessed groups in the stratum",
                       groups_assessed=[g.labels[a] for a in range(G) if ok[a, b]])
+            by_group = {}
+            for a in np.flatnonzero(w["cell"][:, b]):
+                r_ci = percentile_ci(w["r_bt"][:, a, b, j], ci_level)
+                e = by_group[g.labels[a]] = _est(w["r_pt"][a, b, j], r_ci[0], r_ci[1], verdict=INCONCLUSIVE,
+                                                 reason="")
+                ca.judged[f"di_adjusted:{strata[b]}:{g.labels[a]}"] = Judged(
+                    Disparity(float(_out_of_band(w["r_pt"][a, b, j], band)), _out_of_band(w["r_bt"][:, a, b, j], band)),
+                    e, "", bool(np.isfinite(w["r_pt"][a, b, j])), lambda alpha: (None, ""))
             di = _est(w["di_pt"][b, j], di_ci[0][b, j], di_ci[1][b, j], verdict=INCONCLUSIVE,
-                      group=g.labels[dg] if dg >= 0 else None, reference=g.labels[g.ref],
+                      group=g.labels[dg] if dg >= 0 else None, reference=g.labels[g.ref], by_group=by_group,
                       reason="no assessed group to compare with the reference group in the stratum")
             by_stratum[strata[b]] = {"dp_difference": dp, "disparate_impact": di, "not_assessed": unassessed}
             ca.judged[f"dp_adjusted:{strata[b]}"] = Judged(
                 Disparity(w["dp_pt"][b, j] - tol, w["dp_bt"][b, :, j] - tol), dp, unassessed,
                 int(ok[:, b].sum()) >= 2, lambda alpha: (None, ""))
-            ca.judged[f"di_adjusted:{strata[b]}"] = Judged(
-                Disparity(w["di_excess_pt"][b, j], w["di_excess_bt"][b, :, j]), di, unassessed, dg >= 0,
-                lambda alpha: (None, ""))
         ca.result["need_adjusted"] = {"note": note, "strata": strata, "by_stratum": by_stratum}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -794,13 +837,20 @@ def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Groupin
 
 
 def _combine_strata(results: dict) -> None:
-    """The need-adjusted verdict of every (policy, attribute, class): its strata combined (in place)."""
+    """The need-adjusted verdict of every (policy, attribute, class): each stratum's DI from its groups,
+    then the strata combined (in place)."""
     for by_attr in results.values():
         for by_c in by_attr.values():
             for res in by_c.values():
                 adj = res.get("need_adjusted")
                 if not adj:
                     continue
+                for e in adj["by_stratum"].values():
+                    di = e["disparate_impact"]
+                    if di["by_group"]:
+                        di["worst_group"] = di["group"]
+                        _recombine_di(di, e["not_assessed"])
+                        di["group"] = di.pop("worst_group")
                 for m in ("dp_difference", "disparate_impact"):
                     per = {s: e[m] for s, e in adj["by_stratum"].items()}
                     verdict = combine([e["verdict"] for e in per.values()])
@@ -875,6 +925,11 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
                 _add_need_adjusted(audits[p][g.name], g, gs, layout_need, i, headline, thresholds=thresholds,
                                    ci_level=ci_level, note=strata_note)
     _judge_family(audits, alpha=alpha)
+    for by_a in audits.values():
+        for a_name, by_c in by_a.items():
+            small = ", ".join(f"{x['group']} ({x['stays']} stays)" for x in groups_out[a_name] if x["stays"] < min_stays)
+            for ca in by_c.values():
+                _recombine_di(ca.result["disparate_impact"], small)
     results = {p: {a: {c: ca.result for c, ca in by_c.items()} for a, by_c in by_a.items()}
                for p, by_a in audits.items()}
     _combine_strata(results)

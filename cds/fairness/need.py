@@ -7,10 +7,10 @@ stratum, is the treatment rate the same in every group?
 
 * within each stratum *s*, the DP difference max_g SR(g, s) − min_g SR(g, s) over the cells
   (group, stratum) with at least ``min_stays`` stays (strata with two such groups);
-* within each stratum, the ratio SR(g, s) / SR(ref, s) farthest outside the four-fifths band
+* within each stratum, each group's ratio SR(g, s) / SR(ref, s) against the four-fifths band
   (``ref`` the attribute's reference group, its cell assessed too).
 
-Each stratum's DP and DI is a finding of its own, judged like every finding
+Each stratum's DP and each (stratum, group) DI is a finding of its own, judged like every finding
 (:mod:`cds.fairness.power`, the same tolerances, in the same Holm family); the need-adjusted
 verdict of an (attribute, class) combines its strata: FAIL if some stratum FAILs, PASS if every
 stratum PASSes, INCONCLUSIVE otherwise. The value shown is the worst stratum's.
@@ -60,8 +60,9 @@ def within_strata(sr_pt: np.ndarray, sr_bt: np.ndarray, ok: np.ndarray, ref: int
     stratum and class, the DP difference over the assessed groups (``dp_pt`` (S, C), ``dp_bt``
     (S, B, C)); and for DI against the reference group ``ref`` (its cell assessed too) the
     out-of-band excess of the worst group (``di_excess_pt`` (S, C), ``di_excess_bt`` (S, B, C)),
-    that group (``di_group`` (S, C), -1 if none), its ratio (``di_pt``, ``di_bt``) and the
-    largest |log DI| (``di_dev_pt``, ``di_dev_bt``).
+    that group (``di_group`` (S, C), -1 if none), its ratio (``di_pt``, ``di_bt``), the
+    largest |log DI| (``di_dev_pt``, ``di_dev_bt``), and every cell's ratio (``r_pt`` (G, S, C),
+    ``r_bt`` (B, G, S, C); ``cell`` (G, S) the cells compared).
     """
     G, S, C = sr_pt.shape
     B = sr_bt.shape[0]
@@ -69,6 +70,8 @@ def within_strata(sr_pt: np.ndarray, sr_bt: np.ndarray, ok: np.ndarray, ref: int
     out = {k: np.full((S, C), np.nan) for k in ("dp_pt", "di_excess_pt", "di_pt", "di_dev_pt")}
     out.update({k: np.full((S, B, C), np.nan) for k in ("dp_bt", "di_excess_bt", "di_bt", "di_dev_bt")})
     out["di_group"] = np.full((S, C), -1, np.int64)
+    out["r_pt"], out["r_bt"] = np.full((G, S, C), np.nan), np.full((B, G, S, C), np.nan)
+    out["cell"] = np.zeros((G, S), bool)
     for s in range(S):
         out["dp_pt"][s], out["dp_bt"][s] = _spread(sr_pt[:, s, :], sr_bt[:, :, s, :], ok[:, s])
         cell = ok[:, s] & ok[ref, s]
@@ -79,6 +82,7 @@ def within_strata(sr_pt: np.ndarray, sr_bt: np.ndarray, ok: np.ndarray, ref: int
             warnings.simplefilter("ignore", RuntimeWarning)
             r_pt = np.where(sr_pt[ref, s] > 0, sr_pt[cell, s] / sr_pt[ref, s], np.nan)  # (g, C)
             r_bt = np.where(sr_bt[:, ref, s][:, None] > 0, sr_bt[:, cell, s] / sr_bt[:, ref, s][:, None], np.nan)
+            out["r_pt"][cell, s], out["r_bt"][:, cell, s], out["cell"][:, s] = r_pt, r_bt, cell
             ex_pt = np.maximum(np.log(lo) - np.log(r_pt), np.log(r_pt) - np.log(hi))
             ex_bt = np.maximum(np.log(lo) - np.log(r_bt), np.log(r_bt) - np.log(hi))
             out["di_excess_pt"][s], out["di_excess_bt"][s] = np.nanmax(ex_pt, 0), np.nanmax(ex_bt, 1)

@@ -11,6 +11,7 @@ from ..reports import figure_data_uri, new_figure, render_pdf
 
 TEMPLATE = "audit.html"
 METRIC_LABELS = {"dp_difference": "DP difference", "eo_difference": "EO difference",
+                 "dp_adjusted": "DP within need strata", "di_adjusted": "DI within need strata",
                  "disparate_impact": "Disparate impact", "tpr_difference": "TPR difference",
                  "fpr_difference": "FPR difference"}
 POLICY_LABELS = {"model": "Model", "clinician": "Clinicians"}
@@ -54,14 +55,18 @@ def findings_rows(audit: dict) -> list[dict]:
         shown = _with_ci(f["value"], f["ci"])
         if f["metric"] == "disparate_impact" and f.get("group"):
             shown = f"{f['group']}: {shown}"
-        row["cells"][f["policy"]] = {"text": shown, "verdict": f["verdict"], "reason": f["reason"] or ""}
+        note = ""
+        if f["verdict"] == "INCONCLUSIVE" and f.get("mdd") is not None:
+            note = (f"DI as low as {f['mdd']:.2f} could go undetected" if f["metric"] == "disparate_impact"
+                    else f"up to {f['mdd']:.2f} could go undetected")
+        row["cells"][f["policy"]] = {"text": shown, "verdict": f["verdict"], "reason": f["reason"] or "", "note": note}
         if key in comp:
             row["effect"] = comp[key]["effect"]
             d = comp[key]["delta"]
             row["delta"] = _with_ci(d["value"], d["ci"]) if d["value"] is not None else None
     rows = list(index.values())
     for r in rows:
-        r["cells"] = [r["cells"].get(p, {"text": "—", "verdict": "", "reason": ""}) for p in pols]
+        r["cells"] = [r["cells"].get(p, {"text": "—", "verdict": "", "reason": "", "note": ""}) for p in pols]
     return rows
 
 
@@ -172,12 +177,6 @@ def audit_context(audit: dict) -> dict:
     if uri:
         figures.append({"uri": uri, "caption": "Selection rate per group of the headline action classes (bars: "
                                                "point estimates; whiskers: 95% stay-level bootstrap CIs)."})
-    summary_rows = []
-    for p in pols:
-        for a, ms in audit["summary"]["by_attribute"].get(p, {}).items():
-            summary_rows.append({"policy": POLICY_LABELS.get(p, p), "attribute": a,
-                                 "verdicts": [ms.get(m, "NOT AVAILABLE") for m in ("dp_difference", "eo_difference",
-                                                                                    "disparate_impact")]})
     per_action_cols, per_action = per_action_rows(audit)
     cohort = scope.get("cohort", {})
     return {
@@ -198,7 +197,17 @@ def audit_context(audit: dict) -> dict:
         "bootstrap": audit["settings"]["bootstrap"],
         "tests_settings": audit["settings"]["tests"],
         "equalized_odds": audit["equalized_odds"],
-        "summary_rows": summary_rows,
+        "summary_rows": summary_rows(audit),
+        "overall_rows": overall_rows(audit),
+        "verdicts": audit.get("verdicts") or {"source": "test_split", "why": ""},
+        "verdict_settings": audit["settings"].get("verdicts", {}),
+        "population": population_context(audit),
+        "need": need_rows(audit),
+        "need_note": audit.get("need_adjusted", {}).get("note"),
+        "need_highlights": need_highlights(audit.get("population") if (audit.get("population") or {}).get(
+            "available") else audit),
+        "headline_comparison": (audit["population"]["comparison"] if (audit.get("population") or {}).get("available")
+                                else audit["comparison"]),
         "findings": findings_rows(audit),
         "comparison": audit["comparison"],
         "tests": test_rows(audit),
@@ -208,6 +217,91 @@ def audit_context(audit: dict) -> dict:
         "limitations": audit["limitations"],
         "mitigation": mitigation_context(audit.get("mitigation")),
     }
+
+
+def overall_rows(audit: dict) -> list[dict]:
+    """One row per (audit, policy): the overall verdict and its counts; the verdict-carrying audit first."""
+    rows = []
+    pop = audit.get("population", {})
+    source = audit.get("verdicts", {}).get("source", "test_split")
+    parts = [("population", pop)] if pop.get("available") else []
+    parts.append(("test_split", audit))
+    parts.sort(key=lambda x: x[0] != source)
+    for name, au in parts:
+        for p, v in au["summary"]["overall"].items():
+            n = v["PASS"] + v["FAIL"] + v["INCONCLUSIVE"]
+            rows.append({"audit": "population" if name == "population" else "test split",
+                         "carries": name == source, "policy": POLICY_LABELS.get(p, p), **v,
+                         "decided": f"{(v['PASS'] + v['FAIL']) / n:.0%}" if n else "—"})
+    return rows
+
+
+def need_rows(audit: dict) -> list[dict]:
+    """The need-adjusted comparison, one row per (policy, attribute, headline class, metric)."""
+    na = audit.get("need_adjusted", {})
+    if not na.get("available"):
+        return []
+    labels = _class_labels(audit)
+    out = []
+    for r in na["rows"]:
+        where = r.get("stratum") or ""
+        if r["metric"] == "disparate_impact" and r.get("group"):
+            where = f"{r['group']}, {where}" if where else r["group"]
+        out.append({"policy": POLICY_LABELS.get(r["policy"], r["policy"]), "attribute": r["attribute"],
+                    "class": labels.get(r["class"], r["class"]), "metric": METRIC_LABELS.get(r["metric"], r["metric"]),
+                    "raw": _num(r["raw_value"]), "raw_verdict": r["raw_verdict"],
+                    "adjusted": _with_ci(r["value"], r["ci"]), "where": where, "verdict": r["verdict"],
+                    "adjustment": r["adjustment"]})
+    return out
+
+
+def need_highlights(audit: dict) -> list[str]:
+    """Page-1 sentences: where a disparity appears, survives or is explained within need strata."""
+    na = audit.get("need_adjusted", {})
+    if not na.get("available"):
+        return []
+    from .need import ADJUSTMENT_TEXT
+
+    labels = _class_labels(audit)
+    out = []
+    for key in ("survives", "revealed", "explained"):
+        hits = [r for r in na["rows"] if r["adjustment"] == key]
+        if not hits:
+            continue
+        by_pol: dict[str, list[str]] = {}
+        for r in hits:
+            grp = f" ({r['group']})" if r.get("group") and r["metric"] == "disparate_impact" else ""
+            by_pol.setdefault(POLICY_LABELS.get(r["policy"], r["policy"]), []).append(
+                f"{r['attribute']}{grp}: {labels.get(r['class'], r['class'])}, "
+                f"{METRIC_LABELS.get(r['metric'], r['metric'])}")
+        for pol, items in by_pol.items():
+            out.append(f"{pol}: {ADJUSTMENT_TEXT[key]} for {len(items)} finding(s): " + "; ".join(items[:6])
+                       + ("; …" if len(items) > 6 else "") + ".")
+    if not out:
+        counts = {k: sum(v.get(k, 0) for v in na["counts"].values()) for k in ADJUSTMENT_TEXT}
+        out.append(f"No disparity beyond the tolerance appears, survives or is explained within need strata "
+                   f"({counts['none']} none, {counts['unclear']} without a clear answer).")
+    return out
+
+
+def population_context(audit: dict) -> dict:
+    pop = audit.get("population") or {"available": False, "reason": "not run"}
+    if not pop.get("available"):
+        return {"available": False, "reason": pop.get("reason")}
+    info = pop["scope"]["population"]
+    return {"available": True, "info": info, "findings": findings_rows(pop), "comparison": pop["comparison"],
+            "groups": group_tables(pop), "need": need_rows(pop), "family": pop["settings"]["verdicts"]["family_size"],
+            "summary_rows": summary_rows(pop)}
+
+
+def summary_rows(audit: dict) -> list[dict]:
+    out = []
+    for p in audit["scope"]["policies"]:
+        for a, ms in audit["summary"]["by_attribute"].get(p, {}).items():
+            out.append({"policy": POLICY_LABELS.get(p, p), "attribute": a,
+                        "verdicts": [ms.get(m, "NOT AVAILABLE") for m in ("dp_difference", "eo_difference",
+                                                                           "disparate_impact")]})
+    return out
 
 
 def mitigation_context(m: dict | None) -> dict:

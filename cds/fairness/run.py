@@ -342,11 +342,11 @@ def verdict_source(audit: dict) -> dict:
     if pop.get("available"):
         n = pop["scope"]["population"]["admissions"]
         return {"source": "population", "overall": pop["summary"]["overall"],
-                "why": (f"the population audit carries the verdict: {n:,} fresh admissions from the cohort's own "
-                        f"generator give every group enough patients for the tests to reach a verdict, where the "
-                        f"test split's {audit['data']['stays']:,} stays leave most findings INCONCLUSIVE; the "
-                        "test-split audit is reported beside it: it audits the logged held-out patients and holds "
-                        "equalized odds (the oracle's label)")}
+                "why": (f"the population audit carries the verdict: its {n:,} fresh admissions from the cohort's own "
+                        f"generator give each group many more patients than the test split's "
+                        f"{audit['data']['stays']:,} stays, so many more findings can reach a verdict; the test-split "
+                        "audit is reported beside it: it audits the recommendations on held-out logged patients and "
+                        "holds equalized odds (the oracle's label)")}
     return {"source": "test_split", "overall": audit["summary"]["overall"],
             "why": f"the test-split audit carries the verdict: there is no population audit ({pop.get('reason')})"}
 

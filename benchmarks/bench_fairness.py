@@ -176,6 +176,9 @@ def population(run: str) -> None:
     if not cohort_path.is_absolute():  # the run was trained from its parent's parent directory
         manifest["cohort"]["path"] = str((Path(run).resolve().parents[1] / cohort_path).resolve())
         (work / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    import torch
+
+    torch.set_num_threads(1)  # as in `cds train`, which audits on one torch thread
     meters, audits = {}, {}
     for name, pop in (("test split only", 0), ("with the population audit", None)):
         with CpuMeter() as meters[name]:
@@ -207,8 +210,7 @@ Goal (population audit: PASS or FAIL on ≥ 90 % of headline findings, both poli
 
 Time: test split only {m0.wall:.1f} s wall / {m0.cpu:.1f} s CPU; with the population audit {m1.wall:.1f} s wall / {m1.cpu:.1f} s
 CPU, so the population audit adds **{m1.wall - m0.wall:.1f} s wall, {m1.cpu - m0.cpu:.1f} s CPU** to `cds train` (goal ≤ 60 s on 2 cores).
-Rollouts: model {info['timings']['rollout_model_s']:.1f} s, clinicians {info['timings']['rollout_clinician_s']:.1f} s; audit of the
-population {info['timings'].get('audit_s', float('nan')):.1f} s. The machine is shared: hypervisor steal {steal}, load average
+Rollouts (wall): model {info['timings']['rollout_model_s']:.1f} s, clinicians {info['timings']['rollout_clinician_s']:.1f} s. The machine is shared: hypervisor steal {steal}, load average
 (1 min) {os.getloadavg()[0]:.1f} on 2 cores at the end; the CPU seconds are what an idle machine would need (one thread).
 """
     update_section("fairness_population", "Fairness: the population audit of the default run", body)

@@ -197,46 +197,44 @@ def _fpr_columns(y_true, y_pred, sample_weight):
     return _columnwise_conditional_rate(y_true, y_pred, sample_weight, positive=False)
 
 
-def _fairlearn_rates(recs: pd.DataFrame, cols: Sequence[str], pols: Mapping[str, str], label_col: str | None,
-                     classes: Sequence[ActionClass], values: list[tuple]) -> dict[str, np.ndarray | None]:
+def _fairlearn_rates(recs: pd.DataFrame, codes: np.ndarray, n_groups: int, pols: Mapping[str, str],
+                     label_col: str | None, classes: Sequence[ActionClass]) -> dict[str, np.ndarray | None]:
     """Selection rate, TPR and FPR per (policy, group, class), one fairlearn ``MetricFrame`` per policy.
 
-    A policy's rows (its action >= 0) are collapsed into unique (group, label, action)
-    combinations, counted as sample weights; ``y_pred`` is the 2-D matrix of per-class
-    indicators and ``y_true`` the label's per-class indicators.
+    The sensitive feature is the row's group code (``codes``, 0 .. n_groups-1; the groups of an
+    intersection are the combinations of its attributes' values). A policy's rows (its action >= 0)
+    are collapsed into unique (group, label, action) combinations, counted as sample weights;
+    ``y_pred`` is the 2-D matrix of per-class indicators and ``y_true`` the label's.
     """
     from fairlearn.metrics import MetricFrame
 
-    P, G, C = len(pols), len(values), len(classes)
+    P, G, C = len(pols), n_groups, len(classes)
     names = ["selection_rate", "tpr", "fpr"] if label_col else ["selection_rate"]
     out: dict[str, np.ndarray | None] = {"selection_rate": None, "tpr": None, "fpr": None}
     for m in names:
         out[m] = np.full((P, G, C), np.nan)
-    g_i = {v: i for i, v in enumerate(values)}
+    lab = recs[label_col].to_numpy() if label_col else None
     for i, pcol in enumerate(pols.values()):
-        keys = list(dict.fromkeys([*cols, *([label_col] if label_col else []), pcol]))
-        mine = recs[pcol].to_numpy() >= 0
-        frame = (recs if mine.all() else recs[mine])[keys].copy()
-        for c in cols:
-            frame[c] = frame[c].astype(str)
-        comp = frame.groupby(keys, observed=True, sort=False, dropna=False).size().reset_index(name="_w")
-        y_pred = np.stack([np.isin(comp[pcol].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
-        if label_col:
-            y_true = np.stack([np.isin(comp[label_col].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
+        act = recs[pcol].to_numpy()
+        mine = act >= 0
+        frame = pd.DataFrame({"_g": codes[mine], "_a": act[mine], **({"_l": lab[mine]} if lab is not None else {})})
+        comp = frame.groupby(list(frame.columns), sort=False).size().reset_index(name="_w")
+        y_pred = np.stack([np.isin(comp["_a"].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
+        if lab is not None:
+            y_true = np.stack([np.isin(comp["_l"].to_numpy(), c.actions) for c in classes], axis=1).astype(int)
             metrics = {"selection_rate": _columnwise_selection_rate, "tpr": _tpr_columns, "fpr": _fpr_columns}
         else:
             y_true = np.zeros_like(y_pred)
             metrics = {"selection_rate": _columnwise_selection_rate}
         w = comp["_w"].to_numpy()
-        sf = comp[list(cols)].reset_index(drop=True)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            mf = MetricFrame(metrics=metrics, y_true=y_true, y_pred=y_pred, sensitive_features=sf,
+            mf = MetricFrame(metrics=metrics, y_true=y_true, y_pred=y_pred, sensitive_features=comp["_g"].to_numpy(),
                              sample_params={m: {"sample_weight": w} for m in metrics})
         for m in metrics:
             for key, val in mf.by_group[m].items():
-                gi = g_i.get(tuple(str(x) for x in (key if isinstance(key, tuple) else (key,))))
-                if gi is not None and isinstance(val, np.ndarray):
+                gi = int(key[0] if isinstance(key, tuple) else key)
+                if isinstance(val, np.ndarray):
                     out[m][i, gi, :] = val.reshape(C)
     return out
 
@@ -399,6 +397,7 @@ class Grouping:
 
     name: str
     cols: tuple[str, ...]
+    codes: np.ndarray  # (rows,) each row's group
     values: list[tuple]
     labels: list[str]
     rows: np.ndarray  # (G,) rows of the table
@@ -432,7 +431,7 @@ def _grouping(recs: pd.DataFrame, cols: tuple[str, ...], stay_idx: np.ndarray, V
               min_stays: int, cache: dict | None = None) -> Grouping:
     codes, values, labels = _group_codes(recs, cols, cache)
     rows, stays, unit_any, point, boot = group_totals(stay_idx, codes, len(values), V, W)
-    return Grouping(attribute_name(cols), cols, values, labels, rows, stays, unit_any, point, boot, min_stays)
+    return Grouping(attribute_name(cols), cols, codes, values, labels, rows, stays, unit_any, point, boot, min_stays)
 
 
 @dataclass(frozen=True)
@@ -914,7 +913,7 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
         g = _grouping(recs, cols, stay_idx, V, W, min_stays, codes)
         groups_out[g.name] = [{"group": g.labels[x], "rows": int(g.rows[x]), "stays": int(g.stays[x])}
                               for x in range(g.n)]
-        fl = _fairlearn_rates(recs, cols, pols, label_col, classes, g.values)
+        fl = _fairlearn_rates(recs, g.codes, g.n, pols, label_col, classes)
         gs = _grouping(recs, (*cols, strata_col), stay_idx, V_need, W, min_stays, codes) if strata_col else None
         for i, p in enumerate(pol_names):
             audits[p][g.name] = _audit_policy(g, layout, i, {m: (a[i] if a is not None else None)

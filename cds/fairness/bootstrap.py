@@ -20,13 +20,15 @@ import numpy as np
 
 
 def stay_weights(n_stays: int, n_boot: int, seed: int) -> np.ndarray:
-    """(n_boot, n_stays) float32 resample counts: each row sums to ``n_stays``.
+    """(n_boot, n_stays) float32 resample counts: each row sums to ``n_stays``. Stored stay-major
+    (the transpose of a C-ordered (n_stays, n_boot) array), so that a group's stays are contiguous
+    rows of ``W.T`` (:func:`group_totals`).
 
     Row ``b`` counts ``n_stays`` uniform draws of a stay with replacement (a multinomial with
     equal probabilities), drawn in chunks of rows so that memory stays bounded.
     """
     rng = np.random.default_rng(seed)
-    W = np.zeros((n_boot, n_stays), np.float32)
+    W = np.zeros((n_stays, n_boot), np.float32).T
     if n_stays == 0 or n_boot == 0:
         return W
     chunk = max(1, 4_000_000 // n_stays)
@@ -64,10 +66,11 @@ def group_totals(stay_idx: np.ndarray, group_code: np.ndarray, n_groups: int, V:
     B = W.shape[0]
     boot = np.zeros((B, n_groups, m), np.float64)
     K32 = K.astype(np.float32)
+    Wt = W.T if W.T.flags.c_contiguous else None  # (stays x B): a group's stays are whole rows of it
     for g in range(n_groups):
         sel = np.flatnonzero(unit_group == g)
         if sel.size:
-            boot[:, g, :] = W[:, unit_stay[sel]] @ K32[sel]
+            boot[:, g, :] = (K32[sel].T @ Wt[unit_stay[sel]]).T if Wt is not None else W[:, unit_stay[sel]] @ K32[sel]
     return rows, stays, unit_any, point, boot
 
 

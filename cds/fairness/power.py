@@ -19,8 +19,9 @@ adjusted ``p_pass < alpha`` (and every group was assessed), and is INCONCLUSIVE 
 
 The minimum detectable difference (MDD) is the smallest true disparity that the FAIL test
 detects with 80 % power at the first Holm level ``alpha / m`` (``m`` the family size), for the
-two smallest assessed groups: ``statsmodels.stats.power.NormalIndPower`` gives the effect size
-``d`` for their effective sizes ``n1, n2`` (rows over the bootstrap design effect), and
+two smallest assessed groups: the effect size ``d`` of ``statsmodels.stats.power.NormalIndPower``
+(one-sided, in closed form) for their effective sizes ``n1, n2`` (rows over the bootstrap
+design effect), and
 
     DP, EO:  MDD = tolerance + d · sqrt(p̄ (1 − p̄))          (p̄ the two groups' mean rate)
     DI:      MDD = 0.8 · exp(−d · sqrt((1 − p_ref) / p_ref))   (the log ratio's unit variance)
@@ -31,7 +32,6 @@ which equals ``tolerance + (z_{1−α/m} + z_{0.8}) · sqrt(p̄(1 − p̄)(1/n1 
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -41,11 +41,14 @@ METHOD = "holm"
 MAX_NAN_FRAC = 0.05  # as percentile_ci: undefined when more resamples than this are undefined
 
 
+def _sf(z: float) -> float:
+    """1 − Φ(z), the standard normal upper tail."""
+    return 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
 def excess_tests(point: float, boot: np.ndarray) -> tuple[float | None, float | None, float | None, float | None]:
     """``(estimate, se, p_fail, p_pass)`` of an excess ``x`` (point value, resampled values);
     all None when the statistic is undefined."""
-    from scipy.stats import norm
-
     b = np.asarray(boot, np.float64)
     ok = np.isfinite(b)
     if point is None or not math.isfinite(point) or ok.sum() < 2 or 1 - ok.mean() > MAX_NAN_FRAC:
@@ -55,7 +58,7 @@ def excess_tests(point: float, boot: np.ndarray) -> tuple[float | None, float | 
     if se == 0:
         return est, 0.0, float(est <= 0), float(est >= 0)
     z = est / se
-    return est, se, float(norm.sf(z)), float(norm.cdf(z))
+    return est, se, _sf(z), _sf(-z)
 
 
 def holm(p_values: Sequence[float], *, alpha: float) -> tuple[list[bool], list[float]]:
@@ -79,15 +82,16 @@ def effective_size(rate: float, rows: float, boot_rates: np.ndarray) -> float:
 
 
 def detectable_effect(n1: float, n2: float, *, alpha: float, power: float = POWER) -> float | None:
-    """Cohen's d detected with ``power`` by a one-sided z-test at ``alpha`` with groups of n1, n2."""
-    from statsmodels.stats.power import NormalIndPower
+    """Cohen's d detected with ``power`` by a one-sided z-test at ``alpha`` with groups of n1, n2:
+    ``(z_{1−alpha} + z_{power}) · sqrt(1/n1 + 1/n2)``, the closed form of
+    ``statsmodels.stats.power.NormalIndPower().solve_power(nobs1=n1, ratio=n2/n1, alternative="larger")``
+    (tests/fairness/test_power.py checks the two agree; the closed form avoids its root search)."""
+    from statistics import NormalDist
 
     if not (n1 >= 1 and n2 >= 1):
         return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return float(NormalIndPower().solve_power(effect_size=None, nobs1=n1, alpha=alpha, power=power,
-                                                  ratio=n2 / n1, alternative="larger"))
+    z = NormalDist()
+    return (z.inv_cdf(1 - alpha) + z.inv_cdf(power)) * math.sqrt(1 / n1 + 1 / n2)
 
 
 def mdd_difference(*, tolerance: float, n1: float, n2: float, p1: float, p2: float, alpha: float,

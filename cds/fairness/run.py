@@ -228,13 +228,11 @@ def population_audit(run_dir: Path, manifest: dict, meta: dict, attrs: Sequence[
     pop = population_table(model, meta["spec"], size=size, attributes=pop_attrs)
     n_actions = int(meta.get("actions", {}).get("n") or 15)
     classes = classes_for(n_actions, meta.get("actions", {}).get("labels"), "synthetic")
-    t = time.perf_counter()
     audit = audit_frame(pop.table, sensitive=pop_attrs, policy_col=cols, label_col=None, classes=classes,
                         intersections=intersections, thresholds=thresholds, n_boot=n_boot, seed=seed,
                         label_missing_reason=POP_NO_ORACLE, synthetic=True,
                         scope={**scope, "population": pop.info, "actions": n_actions}, strata_col=STRATA_COLUMN,
                         strata_note=STRATA_NOTE)
-    pop.info["timings"]["audit_s"] = round(time.perf_counter() - t, 3)
     return {"available": True, **audit}
 
 

@@ -36,6 +36,15 @@ def test_excess_tests_bias_corrected_z():
     assert power.excess_tests(0.03, many_nan)[2] is None
 
 
+def test_detectable_effect_agrees_with_statsmodels():
+    from statsmodels.stats.power import NormalIndPower
+
+    for n1, n2, a in ((100, 200, 0.05), (37, 5000, 0.05 / 300), (12000, 9000, 1e-5)):
+        want = NormalIndPower().solve_power(effect_size=None, nobs1=n1, alpha=a, power=0.8, ratio=n2 / n1,
+                                            alternative="larger")
+        assert power.detectable_effect(n1, n2, alpha=a) == pytest.approx(want, rel=1e-4)  # its root search
+
+
 def test_mdd_matches_the_hand_formula():
     # MDD = tol + (z_{1-a} + z_{0.8}) sqrt(pbar (1 - pbar) (1/n1 + 1/n2))
     n1, n2, p1, p2, a = 120.0, 400.0, 0.3, 0.4, 0.05 / 50

@@ -39,6 +39,17 @@ def test_audit_json_pdf_and_manifest(run):
         assert needle in text, needle
     assert run_id in "".join(text.split())
     assert audit["scope"]["cohort"]["sha256"] in "".join(text.split())
+    # the population audit: 25 admissions per cohort patient, and it carries the verdict
+    pop = audit["population"]
+    assert pop["available"] and pop["scope"]["population"]["admissions"] == 25 * 200
+    assert audit["verdicts"]["source"] == "population" and audit["verdicts"]["overall"] == pop["summary"]["overall"]
+    assert set(pop["results"]) == {"model", "clinician"} and not pop["equalized_odds"]["available"]
+    assert audit["settings"]["verdicts"]["method"] == "holm" and audit["need_adjusted"]["available"]
+    first = PdfReader(str(pdf)).pages[0].extract_text()
+    assert first.count("Synthetic data — for research use only") == 1  # one banner on page 1
+    for needle in ("Which audit carries the verdict", "population", "Holm", "inherit, amplify or reduce",
+                   "survive adjustment for need"):
+        assert needle in first, needle
     manifest = json.loads((run_dir / "manifest.json").read_text())
     assert manifest["artifacts"]["audit_json"] == "audit.json"
     assert manifest["artifacts"]["audit_pdf"] == "reports/audit.pdf"
@@ -48,13 +59,15 @@ def test_audit_options_and_paths(run, tmp_path):
     run_dir, env = run
     out = tmp_path / "elsewhere" / "race.pdf"
     r = CliRunner(env=env).invoke(cli, ["audit", "--run", str(run_dir), "--policy", "clinician", "--sensitive",
-                                        "race", "--out", str(out)])
+                                        "race", "--out", str(out), "--population", "0"])
     assert r.exit_code == 0, r.output + str(r.exception)
     assert r.stdout.splitlines() == [f"audit: {run_dir / 'audit.json'}", f"pdf: {out}"]
     assert out.exists()
     audit = json.loads((run_dir / "audit.json").read_text())
     assert set(audit["results"]) == {"clinician"} and list(audit["results"]["clinician"]) == ["race"]
     assert audit["comparison"]["available"] is False
+    assert audit["population"] == {"available": False, "reason": "switched off (--population 0)"}
+    assert audit["verdicts"]["source"] == "test_split"
 
 
 def test_bad_flags_exit_2(run):

@@ -22,7 +22,7 @@ from .evaluate.recommendations import recommendations_table
 from .evaluate.survival import simulator_metrics
 from .explain.pipeline import RuleRefitter, explain_run
 from .fairness.reweight import ERR_ATTRIBUTE, GroupReweighter, stay_groups, summary
-from .fairness.run import audit_run
+from .fairness.run import audit_trained_run
 from .io import atomic_path, write_json
 from .policy import ModelPolicy
 from .prepare import Prepared, prepare
@@ -216,8 +216,7 @@ def _train(opts: TrainOptions, *, resume: str | Path | None, progress: bool) -> 
     # steps that read the finished run and add their artifacts to its manifest
     t = time.perf_counter()
 
-    log("fairness audit of the test split" + (" (JSON and PDF)" if opts.reports else " (JSON)"))
-    audit_run(run_dir, write_pdf=opts.reports)
+    audit_trained_run(run_dir, write_pdf=opts.reports, log=log)  # skipped, with the reason, without attributes
     _add_timing(run_dir, "audit_s", time.perf_counter() - t, t0)
     if opts.reports:
         t = time.perf_counter()

@@ -405,12 +405,14 @@ def vehicle_evaluate(run, peers, episodes, noise, noise_episodes, workers, shiel
 @click.option("--episode", type=int, required=True, help="Evaluation episode (seed 100000 + episode).")
 @click.option("--step", type=int, default=None, help="Only this step (default: every step).")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output on stdout.")
+@click.option("--no-verify", is_flag=True, help=NO_VERIFY_HELP)
 @handle_errors
-def vehicle_explain(run, episode, step, as_json) -> None:
+def vehicle_explain(run, episode, step, as_json, no_verify) -> None:
     """Replay an evaluation episode and explain each recommendation."""
     from .vehicle.episode import explain_episode
 
-    res = explain_episode(run, episode=episode, step=step)
+    with _verifying(not no_verify):
+        res = explain_episode(run, episode=episode, step=step)
     if as_json:
         echo_json({"episode": res["episode"], "seed": res["seed"], "outcome": res["outcome"],
                    "steps": [s.to_dict() for s in res["steps"]]})
@@ -426,12 +428,15 @@ def vehicle_explain(run, episode, step, as_json) -> None:
 @click.option("--run", "run", required=True, help="Run directory, or `latest`.")
 @click.option("--episode", type=int, required=True)
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="PDF path (default: <run>/reports/).")
+@click.option("--no-verify", is_flag=True, help=NO_VERIFY_HELP)
 @handle_errors
-def vehicle_report(run, episode, out) -> None:
+def vehicle_report(run, episode, out, no_verify) -> None:
     """The per-episode PDF: every recommendation with its rule, attention and relevance."""
     from .vehicle.report import episode_report
 
-    click.echo(f"pdf: {episode_report(run, episode=episode, out=out)}")
+    with _verifying(not no_verify):
+        path = episode_report(run, episode=episode, out=out)
+    click.echo(f"pdf: {path}")
 
 
 # ----------------------------------------------------------------------------- sweep

@@ -31,7 +31,7 @@ from ..io import write_json
 from ..rl.config import LearnerConfig, NetworkConfig
 from ..rl.learner import Learner
 from ..rl.model_io import load_model, save_model
-from ..runs import finish_run, read_manifest, resolve_run, unique_run_dir
+from ..runs import finish_run, read_manifest, resolve_run, unique_run_dir, verify_artifacts
 from ..threads import single_thread
 from . import safety
 from .config import VehicleConfig, vehicle_preset
@@ -132,7 +132,7 @@ def load_run(run, *, shield: bool | None = None):
     """(run_dir, manifest, learner, config, shield settings) of a vehicle run. ``shield``
     None: the run's configured ``ShieldSettings`` (None for an unshielded run), False: None."""
     run_dir, manifest = check_vehicle_run(run)
-    learner = load_model(run_dir / manifest["artifacts"]["model"]).learner
+    learner = load_model(verify_artifacts(run_dir, manifest, ("model",))["model"]).learner  # changed: refused
     cfg = run_config(manifest)
     return run_dir, manifest, learner, cfg, (cfg.shield_rules if shield is not False else None)
 

@@ -5,6 +5,7 @@ from click.testing import CliRunner
 from pypdf import PdfReader
 
 from cds.cli import cli
+from cds.runs import ERR_ARTIFACT_HASH, ERR_ARTIFACT_MISSING
 from cds.vehicle.spec import ACTION_LABELS
 
 
@@ -52,6 +53,21 @@ def test_vehicle_train_evaluate_explain_report(tmp_path):
     assert pdf.is_file() and pdf.parent == run / "reports"
     text = "".join(p.extract_text() for p in PdfReader(pdf).pages)
     assert first["action_label"] in text and "Vehicle episode 0" in text
+
+    # a changed model or a missing rules file is refused in one line, naming the file (exit 2)
+    model = run / manifest["artifacts"]["model"]
+    data = bytearray(model.read_bytes())
+    data[-1] ^= 0x01
+    model.write_bytes(bytes(data))
+    args = ["vehicle", "explain", "--run", str(run), "--episode", "0", "--step", "0", "--json"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2
+    assert res.output == "error: " + ERR_ARTIFACT_HASH.format(run=manifest["run_id"], file=model) + "\n"
+    assert CliRunner().invoke(cli, [*args, "--no-verify"]).exit_code == 0  # forensic reading
+    (run / manifest["artifacts"]["rules"]).unlink()
+    res = CliRunner().invoke(cli, [*args, "--no-verify"])
+    assert res.exit_code == 2 and res.output == "error: " + ERR_ARTIFACT_MISSING.format(
+        run=manifest["run_id"], file=run / manifest["artifacts"]["rules"], name="rules") + "\n"
 
 
 def test_bad_input_is_one_line_exit_2(tmp_path):

@@ -15,7 +15,7 @@ from .. import __version__
 from ..cohort.store import load_cohort, read_meta
 from ..errors import CdsInputError
 from ..io import write_json
-from ..runs import load_policy, read_manifest, resolve_run, verify_artifacts, write_manifest
+from ..runs import artifact_hashes, load_policy, read_manifest, resolve_run, verify_artifacts, write_manifest
 from .audit import audit_frame
 from .classes import classes_for
 from .need import STRATA_COLUMN, STRATA_NOTE, sepsis_strata
@@ -307,17 +307,19 @@ def audit_trained_run(run_dir: Path, *, write_pdf: bool, log: Callable[[str], No
 
 
 def _record_note(run_dir: Path, note: dict) -> None:
-    """The audit's outcome under ``fairness_audit`` in metrics.json and ``audit`` in the manifest."""
+    """The audit's outcome under ``fairness_audit`` in metrics.json and ``audit`` in the manifest.
+
+    metrics.json is checked against its recorded sha256 before it is rewritten, and its new
+    digest is recorded with the note: this step is the one writer that may change it."""
     manifest = read_manifest(run_dir)
-    path = run_dir / manifest.get("artifacts", {}).get("metrics", "metrics.json")
-    try:
-        metrics = json.loads(path.read_text())
-    except (OSError, ValueError):
-        metrics = {}
+    path = verify_artifacts(run_dir, manifest, ["metrics"])["metrics"]
+    metrics = json.loads(path.read_text())
     metrics["fairness_audit"] = note
     write_json(path, metrics)
     manifest = read_manifest(run_dir)
     manifest["audit"] = note
+    if isinstance(manifest.get("sha256"), dict):
+        manifest["sha256"].update(artifact_hashes(run_dir, {"metrics": manifest["artifacts"]["metrics"]}))
     write_manifest(run_dir, manifest)
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..explain.explanation import Explainer
-from ..io import write_json
+from ..io import sha256_file, write_json
 from ..policy import ModelPolicy, SimulatorPolicy
 from ..progress import log, progress
 from ..rl.config import LearnerConfig, constraint_of, preset
@@ -32,7 +32,7 @@ D3RLPY_NAMES = {"d3rlpy_dqn": "dqn", "d3rlpy_doubledqn": "doubledqn", "d3rlpy_cq
                 "d3rlpy_bcq": "bcq", "d3rlpy_bc": "bc"}
 OUR_BASELINES = ("ddqn", "dqn")
 BASELINES_DIR = "baselines"
-CACHE_VERSION = 2  # 2: our baselines take the run's behaviour constraint
+CACHE_VERSION = 3  # 2: our baselines take the run's behaviour constraint; 3: the weights' sha256 is recorded
 
 LATENCY_NOTE = {"hybrid": "recommendation plus its explanation (cds.explain.explanation.Explainer.explain)",
                 "learned": "recommendation only (greedy action; no explanation exists for this policy)"}
@@ -51,7 +51,14 @@ class Contender:
     info: dict = dataclasses.field(default_factory=dict)
 
 
+def _weight_digests(folder: Path) -> dict[str, str]:
+    """sha256 of every safetensors file under ``folder`` (the model, and any snapshots), by relative path."""
+    return {p.relative_to(folder).as_posix(): sha256_file(p) for p in sorted(folder.rglob("*.safetensors"))}
+
+
 def _cache_ok(folder: Path, expected: dict) -> bool:
+    """The cached baseline in ``folder`` has these settings and data, and its weights are the
+    ones it was saved with (a changed or damaged file is no cache: the baseline is retrained)."""
     meta_path = folder / "baseline.json"
     if not (meta_path.is_file() and (folder / "model.safetensors").is_file()):
         return False
@@ -59,7 +66,12 @@ def _cache_ok(folder: Path, expected: dict) -> bool:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError):
         return False
-    return all(meta.get(k) == v for k, v in expected.items())
+    if not all(meta.get(k) == v for k, v in expected.items()):
+        return False
+    if meta.get("weights_sha256") != _weight_digests(folder):
+        log(f"baseline {folder.name}: its weights no longer match the sha256 in {meta_path}; retraining it")
+        return False
+    return True
 
 
 def cached_baseline(name: str, folder: Path, *, settings: dict, data_sha: str, kind: str, steps: int,
@@ -87,7 +99,7 @@ def cached_baseline(name: str, folder: Path, *, settings: dict, data_sha: str, k
     folder.mkdir(parents=True, exist_ok=True)
     model = save(folder / "model.safetensors", model)
     meta = {**expected, "kind": kind, "steps": int(steps_taken), "train_s": round(train_s, 3),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "weights_sha256": _weight_digests(folder)}
     write_json(folder / "baseline.json", meta)
     return model, {**_train_info(meta), "cached": False}
 

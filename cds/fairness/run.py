@@ -302,7 +302,8 @@ def audit_trained_run(run_dir: Path, *, write_pdf: bool, log: Callable[[str], No
         _record_note(run_dir, note)
         return None
     _record_note(run_dir, {"skipped": False, "json": DEFAULT_JSON,
-                           "verdicts": {p: v["verdict"] for p, v in result.audit["summary"]["overall"].items()}})
+                           "verdict_source": result.audit["verdicts"]["source"],  # the audit that carries it
+                           "verdicts": {p: v["verdict"] for p, v in result.audit["verdicts"]["overall"].items()}})
     return result
 
 

@@ -119,6 +119,16 @@ def test_second_run_uses_the_cache(evaluated):
         assert again["policies"][n]["msbe"] == pytest.approx(out["policies"][n]["msbe"], rel=1e-6)
         assert again["policies"][n]["tcr"] == out["policies"][n]["tcr"]
     assert again["ope"] == {}
+    # a cached model whose bytes changed is no cache: it is retrained, never read
+    f = run / "baselines" / "ddqn" / "model.safetensors"
+    data = bytearray(f.read_bytes())
+    data[-1] ^= 0x01
+    f.write_bytes(bytes(data))
+    r = runner.invoke(cli, ["evaluate", "--run", str(run), *EVAL, "--baselines", "ddqn", "--no-ope", "--no-pdf",
+                            "--json"])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    assert json.loads(r.stdout)["policies"]["ddqn"]["cached"] is False
+    assert "no longer match the sha256" in r.stderr
 
 
 @pytest.mark.parametrize("args, line", [

@@ -43,6 +43,10 @@ def test_audit_json_pdf_and_manifest(run):
     pop = audit["population"]
     assert pop["available"] and pop["scope"]["population"]["admissions"] == 25 * 200
     assert audit["verdicts"]["source"] == "population" and audit["verdicts"]["overall"] == pop["summary"]["overall"]
+    # training recorded the verdicts of the audit that carries them (the same seeded audit)
+    note = json.loads((run_dir / "metrics.json").read_text())["fairness_audit"]
+    assert note["verdict_source"] == "population"
+    assert note["verdicts"] == {p: v["verdict"] for p, v in audit["verdicts"]["overall"].items()}
     assert set(pop["results"]) == {"model", "clinician"} and not pop["equalized_odds"]["available"]
     assert audit["settings"]["verdicts"]["method"] == "holm" and audit["need_adjusted"]["available"]
     first = PdfReader(str(pdf)).pages[0].extract_text()

@@ -29,6 +29,7 @@ import pandas as pd
 
 from ..io import write_json
 from ..policy import ModelPolicy
+from ..progress import progress
 from ..simulator import physiology as phys
 from .explanation import Explainer, feature_units
 from .faithfulness import K_MAX, alignment, deletion_curves
@@ -191,6 +192,26 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
     options = options or ExplainOptions()
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
+    bar = progress(total=len(STAGES), desc="explanations", unit="stages")
+    try:
+        metrics = _explain_stages(run_dir, cohort, prep, policy, options, t0, bar)
+    finally:
+        bar.close()
+    metrics["total_s"] = round(time.perf_counter() - t0, 3)
+    write_json(run_dir / ARTIFACTS["explanation_metrics"], {"explanation": metrics})
+    return ExplainResult(dict(ARTIFACTS), metrics)
+
+
+STAGES = ("rules and OOD model", "rule fidelity", "fidelity by depth", "deletion", "alignment", "relevance and latency")
+
+
+def _explain_stages(run_dir: Path, cohort, prep, policy, options: ExplainOptions, t0: float, bar) -> dict:
+    """The stages of :func:`explain_run`, each advancing ``bar`` by one when it is done."""
+
+    def done(stage: str) -> None:
+        bar.set_postfix_str(stage, refresh=False)
+        bar.update(1)
+
     explainer = Explainer(policy, top_k=options.top_k)
     train = split_states(cohort, prep, "train")
     val = split_states(cohort, prep, "val")
@@ -202,6 +223,7 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
         policy, rules=rules, ood=ood, action_labels=explainer.ctx.action_labels, top_k=options.top_k
     )
     fit_s = time.perf_counter() - t0
+    done("rules and OOD model")
 
     test = split_states(cohort, prep, "test")
     metrics: dict = {
@@ -227,6 +249,7 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
         metrics["fidelity_n"] = fid["n"]
         metrics["fidelity_by_group"] = fid["by_group"]
         metrics["rule_agreement"] = decision_agreement(rules, X_flags, dec.actions)
+        done("rule fidelity")
         # for comparison: a plain tree on the state alone (no flags), the network's actions, by depth
         X_test = explainer.rule_inputs(test.clinical, test.scaled)
         tr_dec = explainer.decide(train.clinical, train.scaled)
@@ -242,6 +265,7 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
             seed=options.seed,
         )
         metrics["fidelity_by_depth"] = {str(k): v for k, v in by_depth.items()}
+        done("fidelity by depth")
         metrics["ood"] = {
             "method": "mahalanobis",
             "quantile": ood.quantile,
@@ -256,6 +280,7 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
         metrics["deletion"] = deletion_curves(
             explainer, test.clinical[sub], scaled=test.scaled[sub], k_max=options.k_max, seed=options.seed
         )
+        done("deletion")
         truth = hidden_truth(cohort, test, sub)
         metrics["alignment"] = (
             None
@@ -269,6 +294,7 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
                 seed=options.seed,
             )
         )
+        done("alignment")
         dec, q_rel, rest, margin = explainer.decide_and_attribute(test.clinical[sub], test.scaled[sub])
         share = q_rel.bias_share
         m_share = margin.bias_share[rest >= 0]
@@ -283,9 +309,8 @@ def explain_run(run_dir, cohort, prep, policy, opts=None, *, options: ExplainOpt
         lat = latency(explainer, test.clinical, test.scaled, n=options.latency_states)
         metrics["batched"] = {"states_per_s": lat.pop("batched_states_per_s"), "n": lat.pop("batched_n")}
         metrics["latency_ms"] = lat
-    metrics["total_s"] = round(time.perf_counter() - t0, 3)
-    write_json(run_dir / ARTIFACTS["explanation_metrics"], {"explanation": metrics})
-    return ExplainResult(dict(ARTIFACTS), metrics)
+        done("relevance and latency")
+    return metrics
 
 
 def hidden_truth(cohort, states: SplitStates, rows: np.ndarray):

@@ -121,10 +121,9 @@ def names_text(names: Iterable[str]) -> str:
 
 
 # ----------------------------------------------------------------------------- files
-def read_table(file: str | os.PathLike) -> pd.DataFrame:
-    """Read a CSV or Parquet table (chosen by extension) with a clear error for every
-    way the file can be unusable: absent, a folder, wrong type, unreadable, empty, or
-    with a duplicated column name."""
+def _table_file(file: str | os.PathLike) -> tuple[Path, str, str]:
+    """(path, label, lower-case suffix) of a table file that exists, is a file of a known type
+    and is not empty; otherwise the clear error."""
     path, label = Path(file), str(file)
     if not path.exists():
         raise fail(ERR_NOT_FOUND, file=label)
@@ -135,6 +134,14 @@ def read_table(file: str | os.PathLike) -> pd.DataFrame:
         raise fail(ERR_EXTENSION, file=label, ext=path.suffix or path.name)
     if path.stat().st_size == 0:
         raise fail(ERR_EMPTY, file=label)
+    return path, label, suffix
+
+
+def read_table(file: str | os.PathLike) -> pd.DataFrame:
+    """Read a CSV or Parquet table (chosen by extension) with a clear error for every
+    way the file can be unusable: absent, a folder, wrong type, unreadable, empty, or
+    with a duplicated column name."""
+    path, label, suffix = _table_file(file)
     df = _read_csv(path, label) if suffix == ".csv" else _read_parquet(path, label)
     if len(df) == 0:
         raise fail(ERR_EMPTY, file=label)
@@ -145,16 +152,7 @@ def read_table_chunks(file: str | os.PathLike, *, chunk_rows: int) -> Iterator[p
     """The table of :func:`read_table` as DataFrames of at most ``chunk_rows`` rows (Parquet
     record batches, CSV chunks), with the same clear errors, so memory does not grow with
     the file. Each chunk's index starts at 0."""
-    path, label = Path(file), str(file)
-    if not path.exists():
-        raise fail(ERR_NOT_FOUND, file=label)
-    if path.is_dir():
-        raise fail(ERR_NOT_A_FILE, file=label)
-    suffix = path.suffix.lower()
-    if suffix not in TABLE_SUFFIXES:
-        raise fail(ERR_EXTENSION, file=label, ext=path.suffix or path.name)
-    if path.stat().st_size == 0:
-        raise fail(ERR_EMPTY, file=label)
+    path, label, suffix = _table_file(file)
     chunks = _csv_chunks(path, label, chunk_rows) if suffix == ".csv" else _parquet_chunks(path, label, chunk_rows)
     rows = 0
     for df in chunks:

@@ -12,6 +12,7 @@ and the exact-integer parsing they share come first.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import decimal
 import difflib
@@ -164,21 +165,10 @@ def read_table_chunks(file: str | os.PathLike, *, chunk_rows: int) -> Iterator[p
 
 
 def _csv_chunks(path: Path, label: str, chunk_rows: int) -> Iterator[pd.DataFrame]:
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            header = next(csv.reader(fh), None)
-        if not header or not any(h.strip() for h in header):
-            raise fail(ERR_EMPTY, file=label)
-        check_unique_columns(header, file=label)
+    with _csv_errors(label):
+        _check_csv_header(path, label)
         with pd.read_csv(path, encoding="utf-8-sig", low_memory=False, chunksize=chunk_rows) as reader:
             yield from reader
-    except UnicodeDecodeError:
-        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason="not UTF-8 text") from None
-    except PermissionError:
-        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason="permission denied") from None
-    except (csv.Error, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
-        reason = f"malformed CSV: {_first_line(exc)}"
-        raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason=reason) from None
 
 
 def _parquet_chunks(path: Path, label: str, chunk_rows: int) -> Iterator[pd.DataFrame]:
@@ -196,13 +186,16 @@ def _parquet_chunks(path: Path, label: str, chunk_rows: int) -> Iterator[pd.Data
 
 
 def _read_csv(path: Path, label: str) -> pd.DataFrame:
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            header = next(csv.reader(fh), None)
-        if not header or not any(h.strip() for h in header):
-            raise fail(ERR_EMPTY, file=label)
-        check_unique_columns(header, file=label)
+    with _csv_errors(label):
+        _check_csv_header(path, label)
         return pd.read_csv(path, encoding="utf-8-sig", low_memory=False)
+
+
+@contextlib.contextmanager
+def _csv_errors(label: str) -> Iterator[None]:
+    """A CSV that cannot be read (encoding, permissions, syntax) as one clear error."""
+    try:
+        yield
     except UnicodeDecodeError:
         raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason="not UTF-8 text") from None
     except PermissionError:
@@ -210,6 +203,14 @@ def _read_csv(path: Path, label: str) -> pd.DataFrame:
     except (csv.Error, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         reason = f"malformed CSV: {_first_line(exc)}"
         raise fail(ERR_UNREADABLE, file=label, kind="CSV", reason=reason) from None
+
+
+def _check_csv_header(path: Path, label: str) -> None:
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        header = next(csv.reader(fh), None)
+    if not header or not any(h.strip() for h in header):
+        raise fail(ERR_EMPTY, file=label)
+    check_unique_columns(header, file=label)
 
 
 def _read_parquet(path: Path, label: str) -> pd.DataFrame:

@@ -178,7 +178,8 @@ def run_sweep(config: SweepConfig, *, out: str | Path = "runs", address: str | N
         finally:
             bar.close()
     else:
-        results["trials"] = _run_ray(config, trials, runs_dir, address, str(sweep_dir / "ray"))
+        results["trials"] = _run_ray(config, trials, runs_dir, address, str(sweep_dir / "ray"),
+                                     show=log is not None)
         results["ray"] = {"address": address}
     write_json(path, results)
     return path, results
@@ -194,8 +195,24 @@ def _import_ray():
     return ray, tune
 
 
-def _run_ray(config: SweepConfig, trials: list[dict], runs_dir: str, address: str, storage: str) -> list[dict]:
+def _run_ray(config: SweepConfig, trials: list[dict], runs_dir: str, address: str, storage: str, *,
+             show: bool = False) -> list[dict]:
+    """The trials as a Ray Tune grid; with ``show``, the same progress bar as the local loop,
+    advanced by a Tune callback as each trial finishes (or fails) on the cluster."""
     ray, tune = _import_ray()
+
+    class Finished(tune.Callback):
+        def __init__(self, bar):
+            self.bar = bar
+
+        def __getstate__(self):  # Tune saves its run config; the bar (an open stream) stays here
+            return {"bar": None}
+
+        def on_trial_complete(self, iteration, trials, trial, **info):
+            if self.bar is not None:
+                self.bar.update(1)
+
+        on_trial_error = on_trial_complete
 
     env = {"CDS_COHORTS": str(Path(cohort_home()).resolve()), "RAY_CHDIR_TO_TRIAL_DIR": "0"}
 
@@ -206,10 +223,12 @@ def _run_ray(config: SweepConfig, trials: list[dict], runs_dir: str, address: st
     if started:
         ray.init(address=None if address == "local" else address, runtime_env={"env_vars": env},
                  include_dashboard=False, log_to_driver=False)
+    bar = progress(total=len(trials), desc="sweep (ray)", unit="trials", enabled=show)
     try:
         tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": 1}),
                            param_space={"trial": tune.grid_search(list(range(len(trials))))},
-                           run_config=tune.RunConfig(storage_path=storage, name="tune", verbose=0))
+                           run_config=tune.RunConfig(storage_path=storage, name="tune", verbose=0,
+                                                     callbacks=[Finished(bar)]))
         grid = tuner.fit()
         by_trial = {}
         for r in grid:
@@ -217,6 +236,7 @@ def _run_ray(config: SweepConfig, trials: list[dict], runs_dir: str, address: st
                 raise RuntimeError(f"sweep trial {r.config['trial']} failed on the Ray cluster: {r.error}")
             by_trial[r.config["trial"]] = {k: r.metrics[k] for k in ("params", "metrics", "run")}
     finally:
+        bar.close()
         if started:
             ray.shutdown()
     return [by_trial[i] for i in range(len(trials))]

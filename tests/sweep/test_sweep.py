@@ -139,10 +139,14 @@ def test_local_sweep_2x1(tmp_path):
 
 
 @pytest.mark.slow
-def test_ray_tune_sweep_on_a_local_cluster(tmp_path, ray_cluster):
-    """Two trials of a few hundred steps each, run by Ray Tune on a head node at 127.0.0.1."""
+def test_ray_tune_sweep_on_a_local_cluster(tmp_path, ray_cluster, capsys):
+    """Two trials of a few hundred steps each, run by Ray Tune on a head node at 127.0.0.1;
+    the driver shows the same progress as the local loop, one count per finished trial."""
     p = _write(tmp_path, BASE.replace("steps = 20", "steps = 300") + GRID)
-    path, results = sw.run_sweep(sw.load_config(p), out=tmp_path / "out", address=ray_cluster)
+    path, results = sw.run_sweep(sw.load_config(p), out=tmp_path / "out", address=ray_cluster,
+                                 log=lambda msg: None)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("sweep (ray): ")]
+    assert lines and lines[-1].startswith("sweep (ray): 2/2 (100%)"), lines
     _check_results(results, path, [2, 3])
     assert results["ray"] == {"address": ray_cluster}
     assert (path.parent / "ray" / "tune").is_dir()  # Ray Tune's own experiment folder

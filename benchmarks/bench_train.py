@@ -1,7 +1,6 @@
-"""Training figures: throughput against d3rlpy, policy quality on synth_8000, end to end time.
+"""Training figures: throughput against d3rlpy, end to end time, the ablation grid and selection on validation.
 
     python benchmarks/bench_train.py throughput [--steps 3000] [--repeats 3]
-    python benchmarks/bench_train.py quality [--steps N] [--repeats 5]
     python benchmarks/bench_train.py e2e
     python benchmarks/bench_train.py ablation [--cells ofat|full|tax] [--seeds 5] [--steps N] [--cohort PATH]
     python benchmarks/bench_train.py select [--steps N] [--cohort PATH]
@@ -9,8 +8,6 @@
 throughput: gradient steps/s of the default hybrid (and ddqn, and the paper preset) and
 of d3rlpy's DoubleDQN at batch 64 on the same synth_8000 training transitions, measured
 in one process; the first 10 % of steps are warm-up and not timed; medians over repeats.
-quality: every learner trained with the same step budget on the same transitions, then
-replayed from the same synth_8000 test patients (`repeats` rollouts each) in the simulator.
 e2e: wall time of `cds train --cohort synth_8000` (default preset) in a fresh folder.
 ablation: the grid encoder {mlp, attention} x constraint {none, bcq, cql} x replay {uniform, per}
 x shield {on, off} (GRID; the same cells as examples/sweep_ablation_grid.toml), every cell with
@@ -101,73 +98,6 @@ def throughput(args) -> None:
               f"({med['hybrid (default)'] / peer:.2f}).")
     print(body)
     update_section("train-throughput", "Training throughput vs d3rlpy", body)
-
-
-def quality(args) -> None:
-    import torch
-
-    torch.set_num_threads(1)
-    from cds.evaluate.d3rlpy_baselines import D3rlpyPolicy, fit
-    from cds.evaluate.survival import replay, rollout_summary
-    from cds.policy import ModelPolicy, SimulatorPolicy
-    from cds.rl.config import PRESETS, preset
-    from cds.rl.loop import train_offline
-    from cds.simulator.admissions import admissions
-    from cds.simulator.policies import ClinicianPolicy, OraclePolicy
-
-    cohort, prep = _data()
-    adm = admissions(cohort, prep.split.test)
-    steps = args.steps or PRESETS["default"].max_steps
-    pols, train_s = {}, {}
-    for algo in ("hybrid", "ddqn", "dqn"):
-        t = time.perf_counter()
-        cfg = preset("default", algo, max_steps=steps)
-        learner, _ = train_offline(prep.train, cfg, val=prep.val, n_actions=15)
-        train_s[algo] = time.perf_counter() - t
-        pols[algo] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=algo == "hybrid"))
-        if algo == "hybrid":
-            pols["hybrid (no shield)"] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=False))
-    # each variant changes one thing: the constraint; it is read with the shield on and, separately, off
-    variants = (("hybrid without the BCQ constraint", {"bcq_threshold": None}),
-                ("hybrid without BCQ, with CQL (alpha 1)", {"bcq_threshold": None, "cql_alpha": 1.0}))
-    for extra, kw in variants:
-        if args.variants:
-            t = time.perf_counter()
-            learner, _ = train_offline(prep.train, preset("default", "hybrid", max_steps=steps, **kw), n_actions=15)
-            train_s[f"{extra} (shield on)"] = time.perf_counter() - t
-            pols[f"{extra} (shield on)"] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=True))
-            pols[f"{extra} (shield off)"] = SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=False))
-    t = time.perf_counter()
-    pols["d3rlpy DiscreteCQL"] = D3rlpyPolicy(fit("cql", prep.train, 15, steps=steps), prep.featurizer)
-    train_s["d3rlpy DiscreteCQL"] = time.perf_counter() - t
-    pols["clinician"] = ClinicianPolicy()
-    pols["oracle"] = OraclePolicy()
-    rows = {}
-    for name, pol in pols.items():
-        s = rollout_summary(replay(pol, adm, repeats=args.repeats, seed=1))
-        rows[name] = s
-        print(name, json.dumps(s["survival"]))
-    clin = rows["clinician"]["survival"]["value"]
-    lines = ["| policy | survival | 95% CI | TCR | SS | ER per action | train s |", "|---|---:|---|---:|---:|---:|---:|"]
-    for name, s in rows.items():
-        sv = s["survival"]
-        lines.append(f"| {name} | {sv['value']:.3f} | {sv['ci'][0]:.3f}–{sv['ci'][1]:.3f} | {s['tcr']['value']:.3f} | "
-                     f"{s['ss']['value']:.3f} | {s['er']['value']:.4f} | {train_s.get(name, 0):.0f} |")
-    h = rows["hybrid"]["survival"]["value"]
-    goals = [
-        ("hybrid ≥ clinician + 5 points", h >= clin + 0.05, f"{100 * (h - clin):+.1f} points"),
-        ("hybrid ≥ d3rlpy DiscreteCQL", h >= rows["d3rlpy DiscreteCQL"]["survival"]["value"],
-         f"{100 * (h - rows['d3rlpy DiscreteCQL']['survival']['value']):+.1f} points"),
-        ("hybrid ≥ our ddqn", h >= rows["ddqn"]["survival"]["value"], f"{100 * (h - rows['ddqn']['survival']['value']):+.1f} points"),
-    ]
-    body = (f"`python benchmarks/bench_train.py quality --steps {steps} --repeats {args.repeats}"
-            f"{' --variants' if args.variants else ''}` — {len(adm)} synth_8000 test patients × {args.repeats} "
-            f"counterfactual rollouts = {len(adm) * args.repeats:,} episodes per policy; every learner trained for "
-            f"{steps:,} gradient steps at batch 64 on the same {len(prep.train):,} transitions (seed 42). "
-            "95% Wilson intervals over episodes (episodes of one patient are correlated, so they are optimistic).\n\n"
-            + "\n".join(lines) + "\n\n" + "\n".join(f"- {g}: **{'met' if ok else 'NOT met'}** ({txt})" for g, ok, txt in goals))
-    print(body)
-    update_section("train-quality", "Policy quality on synth_8000", body)
 
 
 GRID = {"encoder": ("mlp", "attention"), "constraint": ("none", "bcq", "cql"), "replay": ("uniform", "per"),
@@ -376,22 +306,18 @@ def e2e(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["throughput", "quality", "e2e", "ablation", "select"])
+    ap.add_argument("what", choices=["throughput", "e2e", "ablation", "select"])
     ap.add_argument("--cells", choices=["ofat", "full", "tax"], default="ofat")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--n-boot", type=int, default=1000)
     ap.add_argument("--cohort", default=None, help="a synth_8000 cohort folder (default: generate one)")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=None)
-    ap.add_argument("--variants", action="store_true", help="also measure the CQL and BCQ options (quality)")
     args = ap.parse_args()
     if args.what == "throughput":
         args.steps = args.steps or 3000
         args.repeats = args.repeats or 3
         throughput(args)
-    elif args.what == "quality":
-        args.repeats = args.repeats or 5
-        quality(args)
     elif args.what in ("ablation", "select"):
         args.steps = args.steps or 20_000
         args.repeats = args.repeats or 2

@@ -68,12 +68,14 @@ def main() -> None:
                 f"({'intervals overlap' if overlap else 'intervals do not overlap'})")
 
     versions = [json.loads((r / "manifest.json").read_text())["code_version"] for r in (full, stopped)]
-    body = f"""Command: `python benchmarks/bench_early_stopping.py --full {full} --stopped {stopped}`
+    cmd = ("--full RUN --stopped RUN_VAL_PATIENCE" if args.full or args.stopped
+           else f"--cohort {args.cohort} --patience {args.patience}")
+    body = f"""Command: `python benchmarks/bench_early_stopping.py {cmd}`
 (runs of `cds train --cohort {json.loads((full / 'manifest.json').read_text())['cohort']['name']} --no-reports`, without and with
-`--val-patience`; code_version {versions[0]} and {versions[1]}, the second with the val_patience change; the
-learner's arithmetic is the same in both). Same cohort, seed, split and
-evaluation (test patients x {m_full['evaluation']['repeats']} counterfactual rollouts, Wilson intervals over
-episodes); only the stopping rule differs.
+`--val-patience`; code_version {versions[0]} and {versions[1]}). Same cohort, seed, split and
+evaluation (test patients x {m_full['evaluation']['repeats']} counterfactual rollouts, 95% intervals resampling
+patients); only the stopping rule differs. The two runs are compared by whether their intervals overlap, not by a
+paired test.
 
 {head}
 {r_full}

@@ -3,7 +3,7 @@
     python benchmarks/bench_sweep.py [--config examples/sweep_heads.toml] [--out /tmp/cds-sweep]
 
 Runs the sweep locally (trials one after another in this process), exactly as
-`cds sweep CONFIG --out OUT` does, and reports each trial's TCR (with its Wilson 95% CI),
+`cds sweep CONFIG --out OUT` does, and reports each trial's TCR (with its 95% patient-bootstrap CI),
 SS, tree fidelity and explanation latency P95, with the wall time of each trial.
 """
 
@@ -44,7 +44,7 @@ Base options: {base}; grid: {json.dumps(cfg.grid)}; {len(results['trials'])} tri
 on the shared 2-core machine. The step budget is reduced (the default preset trains 20 000 steps), so these
 figures show the spread between settings at that budget, not the settings' converged quality. Every other
 option is the default preset's (d = 32, d_k = 8 per head: more heads widen the attention, h d_k -> d).
-TCR: share of the test patients' simulator rollouts ending in discharge, Wilson 95% CI over episodes;
+TCR: share of the test patients' simulator rollouts ending in discharge, 95% CI resampling patients;
 SS: share of safe actions; fidelity: agreement of the distilled tree with the policy on test states;
 latency: P95 of one explanation, ms (docs/metrics.md). 1-minute load average at the start and the end of the
 sweep: {load0:.1f} and {os.getloadavg()[0]:.1f} on 2 cores; with other jobs running, latencies and wall times

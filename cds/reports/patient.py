@@ -165,7 +165,7 @@ def model_facts(run_dir: Path, manifest: dict) -> dict:
         "test_stays": len(split.get("test", [])),
         "performance": perf,
         "evaluation_note": (f"{ev['patients']} test patients × {ev['repeats']} counterfactual rollouts in the "
-                            "simulator, 95% Wilson intervals" if ev.get("patients") else None),
+                            "simulator, 95% intervals resampling patients" if ev.get("patients") else None),
         "ope": ope_text,
         "fidelity": expl.get("fidelity"),
         "fidelity_n": expl.get("fidelity_n"),

@@ -2,6 +2,7 @@
 
     python benchmarks/bench_ope.py --run RUN [--repeats 5] [--n-boot 1000] [--fqe-boot 100]
                                    [--ddqn-steps 3000] [--ddqn-cache DIR]
+    python benchmarks/bench_ope.py --run RUN2 --choose-kappa ...   # on a second cohort: picks BIAS_KAPPA
     python benchmarks/bench_ope.py imported [--stays 8000] [--steps 2000]
 
 RUN is a finished `cds train --cohort synth_8000` run (default preset, a hybrid). On the run's
@@ -16,6 +17,14 @@ on the same transitions (`--ddqn-steps`, cached), the guideline (the clinicians'
 their randomness), a constant "standard care" action and a fixed random linear policy. The
 table gives, per estimator, the error, whether the 95 % CI covers the truth, and the Spearman
 correlation of its ranking with the truth's: the evidence for the default estimator.
+
+The default's interval is FQE's refit interval widened by the bias allowance of
+cds/evaluate/fqe_bias.py, kappa (|bias| + 1.96 se) + worst part, clipped to the logged return
+range. Its multiplier kappa (ope.BIAS_KAPPA) is chosen with ``--choose-kappa`` on a run of a
+SECOND cohort (not synth_8000): the smallest kappa of KAPPA_GRID whose intervals cover that
+cohort's truth for at least 95 % of its policies (the nominal level); the same run picks the
+point estimate (FQE or FQE minus the estimated bias) with the higher Spearman correlation there.
+That run writes its own section; synth_8000 is then read once with the chosen constants.
 """
 
 from __future__ import annotations
@@ -35,6 +44,12 @@ from _results import CpuMeter, update_section  # noqa: E402
 
 GAMMA = 0.99
 ESTIMATORS = (("wis", "WIS"), ("wis_clipped", "clipped WIS"), ("pdwis", "PDWIS"), ("fqe", "FQE"), ("dr", "WDR"))
+KAPPA_GRID = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
+KAPPA_COVERAGE = 0.95
+
+
+def covers(ci, x: float) -> bool:
+    return bool(ci) and ci[0] <= x <= ci[1]
 
 
 class FnPolicy:
@@ -129,6 +144,9 @@ def main() -> None:
     ap.add_argument("--ddqn-cache", default="/tmp/cds_bench_ope_ddqn")
     ap.add_argument("--cohort", help="the run's cohort folder, when its manifest path is relative to elsewhere")
     ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
+    ap.add_argument("--choose-kappa", action="store_true",
+                    help="a second cohort's run: choose the bias multiplier and the point estimate, own section")
+    ap.add_argument("--json-out", help="write the per-policy figures to this JSON file")
     args = ap.parse_args()
 
     import torch
@@ -136,7 +154,8 @@ def main() -> None:
     from sklearn.linear_model import LogisticRegression
 
     from cds.cohort.store import load_cohort
-    from cds.evaluate.ope import DEFAULT_ESTIMATOR, Mixture, ope_estimates
+    from cds.evaluate import fqe_bias
+    from cds.evaluate.ope import BIAS_KAPPA, DEFAULT_ESTIMATOR, SUPPORT_MIN, Mixture, ope_estimates
     from cds.evaluate.survival import replay
     from cds.policy import ModelPolicy
     from cds.prepare import prepare
@@ -192,6 +211,71 @@ def main() -> None:
         est = ope_estimates(prep, cohort, policies, n_boot=args.n_boot, fqe_boot=args.fqe_boot, seed=0)
     names = list(est)
     tv = {n: truth[n][0] for n in names}
+    lo_hi = est[names[0]]["return_range"]
+    per = {n: {"truth": tv[n], "truth_se": truth[n][1], "fqe": est[n]["raw"]["fqe"], "fit_ci": est[n]["fqe_ci_raw"],
+               "bias": {k: est[n]["fqe_bias"][k] for k in ("bias", "se", "unobserved", "worst_part")},
+               "support": est[n]["support"], "default_ci": est[n]["default"]["ci"]} for n in names}
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps({"run": run.name, "return_range": lo_hi, "policies": per}, indent=1))
+
+    def bounded(n, kappa):
+        return fqe_bias.widen(per[n]["fit_ci"], est[n]["fqe_bias"], kappa=kappa, low=lo_hi[0], high=lo_hi[1])
+
+    def rank(values):
+        return float(spearmanr([tv[n] for n in names], [values[n] for n in names]).statistic)
+
+    corrected = {n: per[n]["fqe"] - per[n]["bias"]["bias"] for n in names}
+    if args.choose_kappa:
+        grid = []
+        for kappa in KAPPA_GRID:
+            cis = {n: bounded(n, kappa) for n in names}
+            cov = sum(covers(cis[n], tv[n]) for n in names)
+            grid.append((kappa, cov, statistics.median(c[1] - c[0] for c in cis.values())))
+        ok = [g for g in grid if g[1] >= KAPPA_COVERAGE * len(names)]
+        chosen = ok[0][0] if ok else None
+        rho_raw, rho_cor = rank({n: per[n]["fqe"] for n in names}), rank(corrected)
+        rho_lb = rank({n: est[n]["default"]["lower_bound"] for n in names})
+        mae_raw = statistics.mean(abs(per[n]["fqe"] - tv[n]) for n in names)
+        mae_cor = statistics.mean(abs(corrected[n] - tv[n]) for n in names)
+        rows = [f"| {n} | {tv[n]:.3f} | {per[n]['fqe']:.3f} ({per[n]['fqe'] - tv[n]:+.3f}) | "
+                f"{per[n]['bias']['bias']:+.3f} ± {per[n]['bias']['se']:.3f} | {per[n]['bias']['unobserved']:.2f} | "
+                f"{corrected[n]:.3f} ({corrected[n] - tv[n]:+.3f}) | [{per[n]['fit_ci'][0]:.2f}, {per[n]['fit_ci'][1]:.2f}] "
+                f"{'✓' if covers(per[n]['fit_ci'], tv[n]) else '✗'} | {per[n]['support']:.2f} |" for n in names]
+        body = f"""`python benchmarks/bench_ope.py --run RUN2 --cohort COHORT2 --choose-kappa --n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps} --ddqn-cache DIR2`
+on `{run.name}`, a run of a second cohort ({est[names[0]]['n_episodes']} test patients), not synth_8000 (here `cds cohort generate synth_4000 --seed 7`, then
+`cds train --cohort synth_4000 --steps 3000 --no-reports --eval-repeats 1`). The same 12
+policies as the synth_8000 table; truth from {args.repeats} simulator rollouts per test patient. Bias: the estimated
+bias of FQE from its Bellman residual on the validation patients (± its patient-clustered standard error);
+unobserved: the policy's discounted steps on actions with fewer than {fqe_bias.MIN_PATIENTS} validation patients,
+charged the logged return range each.
+
+| policy | truth | FQE (error) | bias ± se | unobserved | FQE − bias (error) | refit 95 % CI | support |
+|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+Coverage of the widened interval [refit CI ∓ (kappa (|bias| + 1.96 se) + worst part)], clipped to the logged
+return range, for each kappa (all {len(names)} policies count; a withheld point estimate does not change its interval):
+
+| kappa | CI covers truth | median width |
+|---|---|---|
+{chr(10).join(f"| {k:g} | {c}/{len(names)} | {w:.2f} |" for k, c, w in grid)}
+
+- Rule, fixed before this run: the smallest kappa of the grid whose intervals cover the truth for at least
+  {KAPPA_COVERAGE:.0%} of the policies. Chosen: **kappa = {chosen if chosen is not None else 'none (no kappa reaches it)'}**
+  (cds/evaluate/ope.py `BIAS_KAPPA` = {BIAS_KAPPA:g} at this commit).
+- Point estimate, rule fixed before this run: the higher Spearman correlation with the truth here. FQE: Spearman
+  {rho_raw:+.2f}, MAE {mae_raw:.3f}; FQE − bias: Spearman {rho_cor:+.2f}, MAE {mae_cor:.3f}. Not a candidate of
+  the rule (looked at after this table was first printed), for information: ranking by the reported one-sided
+  lower bound at kappa = {BIAS_KAPPA:g}: Spearman {rho_lb:+.2f}.
+- Support threshold {SUPPORT_MIN:g} (point estimate withheld below it): withheld here for
+  {', '.join(n for n in names if per[n]['support'] < SUPPORT_MIN) or 'none'}; their errors:
+  {', '.join(f"{per[n]['fqe'] - tv[n]:+.3f}" for n in names if per[n]['support'] < SUPPORT_MIN) or '—'}; largest error among the
+  others: {max((abs(per[n]['fqe'] - tv[n]) for n in names if per[n]['support'] >= SUPPORT_MIN), default=float('nan')):.3f}.
+"""
+        print(body)
+        if not args.no_write:
+            update_section("ope-kappa", "Choosing the bias multiplier of the OPE interval on a second cohort", body)
+        return
 
     def cell(e, k, n):
         v, ci = e["raw"][k], e[k + "_ci_raw"]
@@ -216,16 +300,30 @@ def main() -> None:
              f"{summary[k]['reported']}/{len(names)} | "
              + (f"{summary[k]['mae_reported']:.3f} | {summary[k]['coverage_reported']}/{summary[k]['reported']}" if summary[k]['reported'] else "— | —")
              + " |" for k, label in ESTIMATORS]
-    dk = DEFAULT_ESTIMATOR
-    kept = [n for n in names if not isinstance(est[n]["default"]["value"], str)]
-    kept_cov = sum(est[n][dk + "_ci_raw"][0] <= tv[n] <= est[n][dk + "_ci_raw"][1] for n in kept)
-    kept_mae = statistics.mean(abs(est[n]["raw"][dk] - tv[n]) for n in kept) if kept else float("nan")
-    kept_rho = (float(spearmanr([tv[n] for n in kept], [est[n]["raw"][dk] for n in kept]).statistic)
+    dflt = {n: est[n]["default"] for n in names}
+    withheld = [n for n in names if isinstance(dflt[n]["value"], str)]
+    kept = [n for n in names if n not in withheld]
+    d_cov = sum(covers(dflt[n]["ci"], tv[n]) for n in names)
+    d_cov_w = sum(covers(dflt[n]["ci"], tv[n]) for n in withheld)
+    fit_cov = sum(covers(dflt[n]["ci_fit"], tv[n]) for n in names)
+    d_mae = statistics.mean(abs(dflt[n]["raw"] - tv[n]) for n in names)
+    d_rho = rank({n: dflt[n]["raw"] for n in names})
+    kept_mae = statistics.mean(abs(dflt[n]["raw"] - tv[n]) for n in kept) if kept else float("nan")
+    kept_rho = (float(spearmanr([tv[n] for n in kept], [dflt[n]["raw"] for n in kept]).statistic)
                 if len(kept) > 2 else float("nan"))
-    withheld = [n for n in names if n not in kept]
-    lb = [(n, est[n]["default"]["lower_bound"], est[n]["hcope_lower_bound"]) for n in names]
+    width = statistics.median(dflt[n]["ci"][1] - dflt[n]["ci"][0] for n in names)
+    width_kept = statistics.median(dflt[n]["ci"][1] - dflt[n]["ci"][0] for n in kept) if kept else float("nan")
+    d_rows = [f"| {n} | {tv[n]:.3f} | " + (f"withheld ({dflt[n]['raw']:.3f})" if n in withheld else f"{dflt[n]['raw']:.3f}")
+              + f" | [{dflt[n]['ci_fit'][0]:.2f}, {dflt[n]['ci_fit'][1]:.2f}] {'✓' if covers(dflt[n]['ci_fit'], tv[n]) else '✗'}"
+              f" | {per[n]['bias']['bias']:+.3f} ± {per[n]['bias']['se']:.3f} | {per[n]['bias']['unobserved']:.2f} | "
+              f"{dflt[n]['bias_half_width']:.2f} | [{dflt[n]['ci'][0]:.2f}, {dflt[n]['ci'][1]:.2f}] "
+              f"{'✓' if covers(dflt[n]['ci'], tv[n]) else '✗'} | {dflt[n]['lower_bound']:.2f} |" for n in names]
+    lb = [(n, dflt[n]["lower_bound"], est[n]["hcope_lower_bound"]) for n in names]
     lb_ok = sum(b is not None and b <= tv[n] for n, b, _ in lb)
     hc_ok = sum(h <= tv[n] for n, _, h in lb)
+    summary["default"] = {"coverage": d_cov, "coverage_fit": fit_cov, "mae": d_mae, "spearman": d_rho,
+                          "withheld": withheld, "mae_kept": kept_mae, "spearman_kept": kept_rho,
+                          "median_width": width, "median_width_kept": width_kept, "lower_bound_holds": lb_ok}
     n_ep = est[names[0]]["n_episodes"]
     steal = "n/a" if meter.steal is None else f"{100 * meter.steal:.0f} %"
     body = f"""`python benchmarks/bench_ope.py --run RUN --repeats {args.repeats} --n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps}`
@@ -249,15 +347,31 @@ Per estimator over the {len(names)} policies (all of them, refused or not; then 
 |---|---|---|---|---|---|---|
 {chr(10).join(lines)}
 
-- Default estimator of `cds evaluate`: **{DEFAULT_ESTIMATOR.upper()}** (chosen from this table: the smallest error of the
-  estimators that give every policy a number). As `cds evaluate` reports it, it is withheld when the policy's support
-  (the share of steps where the logged action is the policy's, counting a mixture's clinician part as matched) is
-  below 0.1: withheld for {len(withheld)} ({', '.join(withheld) or 'none'}); over the {len(kept)} others, MAE {kept_mae:.3f},
-  CIs cover the truth for {kept_cov}/{len(kept)}, Spearman {kept_rho:+.2f}.
-- The FQE shrinkage (action-specific penalty 0.7 n/|A|, docs/metrics.md §4.1) and the support threshold were chosen
-  on this benchmark; no second synthetic cohort confirms them.
-- The default's one-sided 95 % bootstrap lower bound (5th percentile of the refits) lies below the truth for {lb_ok}/{len(names)} policies
-  (withheld ones not counted as below); the high-confidence bound
+The default of `cds evaluate`: **{DEFAULT_ESTIMATOR.upper()}** (the smallest error of the estimators that give every
+policy a number), with its refit interval widened by the bias allowance of cds/evaluate/fqe_bias.py:
+kappa (|bias| + 1.96 se) + worst part on each side, clipped to the logged return range [{lo_hi[0]:.2f}, {lo_hi[1]:.2f}];
+kappa = {BIAS_KAPPA:g}. Bias: FQE's Bellman residual on the validation patients, averaged per action and weighted by the
+policy's discounted action counts on the test states (± patient-clustered se); unobserved: the policy's discounted
+steps on actions with fewer than {fqe_bias.MIN_PATIENTS} validation patients, each charged the return range (the worst part).
+The point estimate is withheld ("insufficient support") below support {SUPPORT_MIN:g}; its interval is reported anyway.
+
+| policy | truth | point | refit 95 % CI | bias ± se | unobserved | allowance | reported 95 % CI | one-sided 95 % lower bound |
+|---|---|---|---|---|---|---|---|---|
+{chr(10).join(d_rows)}
+
+- **Coverage of the reported interval: {d_cov}/{len(names)}** policies, every policy counted, withheld ones with the
+  interval `cds evaluate` reports for them ({d_cov_w}/{len(withheld)} of the withheld covered); the refit interval alone: {fit_cov}/{len(names)}.
+  Median width {width:.2f} over all, {width_kept:.2f} over the {len(kept)} with a point estimate.
+- Ranking by the one-sided lower bound (pessimistic; not the rule's choice, see the second cohort's section):
+  Spearman {rank({n: dflt[n]['lower_bound'] for n in names}):+.2f}.
+- Point estimate: MAE {d_mae:.3f} and Spearman {d_rho:+.2f} over all {len(names)} (a withheld policy ranked by its unreported
+  FQE value); over the {len(kept)} reported: MAE {kept_mae:.3f}, Spearman {kept_rho:+.2f}. Withheld: {', '.join(withheld) or 'none'}.
+- Constants and the cohort that chose them: kappa {BIAS_KAPPA:g} and the point estimate on the second cohort (section
+  "Choosing the bias multiplier of the OPE interval on a second cohort"); the FQE shrinkage (0.7 n/|A|) and the
+  support threshold {SUPPORT_MIN:g} were chosen on this synth_8000 benchmark before (they are read again, not re-tuned, here;
+  the second cohort's section shows how they fare there).
+- The default's one-sided 95 % lower bound (5th percentile of the refits minus kappa (|bias| + 1.645 se) + worst part)
+  lies below the truth for {lb_ok}/{len(names)} policies; the high-confidence bound
   (empirical Bernstein on clipped trajectory IS, clip 10) for {hc_ok}/{len(names)}, and is informative only near the data
   (clinicians: {dict((n, h) for n, _, h in lb)['clinicians']:.3f} vs truth {tv['clinicians']:.3f}).
 - Cost: ope_estimates took {meter.wall:.0f} s wall, {meter.cpu:.0f} s CPU for {len(names)} policies (hypervisor steal {steal}), on

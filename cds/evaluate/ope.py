@@ -13,7 +13,14 @@ cds/evaluate/fqe_linear.py) refitted on bootstrap resamples of the training pati
 those refitted Q-functions; the ESS, max weight share, episode and step match; a bootstrap lower
 bound of the default estimator and a high-confidence (empirical Bernstein) bound. An IS estimate
 whose ESS is below :func:`ess_threshold` is reported as "insufficient overlap (ESS x < t)".
+The default's interval is the refits' interval widened by a bound on FQE's bias from its Bellman
+residual on the held-out (validation) patients (cds/evaluate/fqe_bias.py); it is reported for
+every policy, also where the point estimate is withheld for lack of support.
 docs/metrics.md §4 defines them; benchmarks/bench_ope.py measures them against the simulator.
+
+Length: over 500 lines because :func:`ope_estimates` computes every estimator from one pass over
+the evaluated split, the FQE fit data and the held-out rows; splitting it would pass a dozen
+per-policy arrays between modules.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from sklearn.linear_model import LogisticRegression
 from threadpoolctl import threadpool_limits
 
 from ..progress import progress
+from . import fqe_bias as fb
 from . import fqe_linear as fl
 
 EPS = 0.01
@@ -325,6 +333,9 @@ DEFAULT_FQE_BOOT = 100
 SUPPORT_MIN = 0.1
 UNSUPPORTED = "insufficient support (step match {support:.2f} < {threshold:.2f})"
 HCOPE_CLIP = 10.0
+# the multiplier of the bias allowance (fqe_bias.half_width), chosen on a second cohort (synth_4000, seed 7;
+# benchmarks/RESULTS.md "Choosing the bias multiplier"), not on the synth_8000 benchmark that reports coverage
+BIAS_KAPPA = 2.0
 
 
 def _as_mixture(p) -> Mixture:
@@ -394,6 +405,15 @@ def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, sp
     fstats = fl.policy_free_stats(data, fw)
     stats_s = time.perf_counter() - t0
     boot_ep = rng.integers(0, n, (fqe_boot, n))  # the split's patients paired with each refit
+    # ---- held-out rows for the Bellman residual: the validation patients, never in the fit
+    ho = prep.val
+    hoo = _sorted(ho)
+    h_stay, h_act = ho.stay_id[hoo], ho.action[hoo]
+    h_next_act, h_end = _next_logged_action(h_stay, h_act)
+    h_x = fl.state_features(ho.obs[hoo], ho.step[hoo], horizon)
+    h_x_next = fl.state_features(ho.next_obs[hoo], ho.step[hoo] + 1, horizon)
+    h_next_clin = prep.featurizer.unscale(ho.next_obs[hoo])
+    _, t_eval, _ = _episode_index(stay)
     x_eval = fl.state_features(obs, step, horizon)
     unscale = prep.featurizer.unscale
     clinical, f_next_clin = unscale(obs), unscale(fit.next_obs[fo])
@@ -452,6 +472,21 @@ def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, sp
         v = (Q * v_probs).sum(axis=-1)
         _, Qp, Vp = _padded(stay, rew, q_log[0], v[0])
         raw["dr"] = float(_dr_padded(R, Qp, Vp, L, gamma, True))
+        # ---- the bias bound from the held-out Bellman residual under this policy
+        if mix.fn is None:
+            h_nxt = _onehot(h_next_act, A)
+        else:
+            h_nxt = beta * _onehot(h_next_act, A) + (1 - beta) * _onehot(
+                np.asarray(mix.fn(h_next_clin, ho.next_obs[hoo]), dtype=np.int64), A)
+        q0 = fl.q_values(theta[:1], h_x)[0]
+        v_next = (fl.q_values(theta[:1], h_x_next)[0] * h_nxt).sum(axis=1)
+        delta = fb.residuals(q0[np.arange(len(h_act)), h_act], ho.reward[hoo], (~h_end).astype(float), v_next,
+                             gamma=gamma)
+        occ = fb.occupancy(start_probs, ep, t_eval, gamma=gamma)
+        bias = fb.bias_bound(delta, h_act, h_stay, occ, worst=g_high - g_low)
+        bias.update(kappa=BIAS_KAPPA, half_width=fb.half_width(bias, kappa=BIAS_KAPPA),
+                    occupancy=occ.tolist(), heldout_rows=int(len(h_act)))
+        res["fqe_bias"] = bias
         if fqe_boot:
             boots["fqe"] = np.array([V0[b + 1, boot_ep[b]].mean() for b in range(fqe_boot)])
             dr_b = np.empty(fqe_boot)
@@ -468,16 +503,22 @@ def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, sp
             res[k] = refuse(raw[k], ess, threshold=ess_min) if k in IS_ESTIMATORS else raw[k]
             res[k + "_ci"] = None if refused else ci
         res["raw"] = raw
-        d = DEFAULT_ESTIMATOR
-        res["default"] = {"estimator": d, "value": res[d], "ci": res[d + "_ci"],
-                          "lower_bound": (float(np.percentile(boots[d], 5.0)) if d in boots and not
-                                          (d in IS_ESTIMATORS and ess < ess_min) else None)}
-        # the model-based default extrapolates where the clinicians seldom take the policy's action
+        # the default: FQE with its refits' interval widened by the bias allowance, clipped to the
+        # logged return range; reported for every policy, the point estimate only where supported
+        fit_ci = res["fqe_ci_raw"]
+        ci = fb.widen(fit_ci, bias, kappa=BIAS_KAPPA, low=g_low, high=g_high) if fit_ci else None
+        lb = None
+        if "fqe" in boots:
+            one = BIAS_KAPPA * (abs(bias["bias"]) + fb.Z_ONE_SIDED * bias["se"]) + bias["worst_part"]
+            lb = float(max(g_low, np.percentile(boots["fqe"], 5.0) - one))
+        res["fqe_ci_bounded"] = ci
         support = beta + (1 - beta) * res["step_match_share"]
         res["support"] = float(support)
-        if d not in IS_ESTIMATORS and support < SUPPORT_MIN:
-            res["default"].update(value=UNSUPPORTED.format(support=support, threshold=SUPPORT_MIN), ci=None,
-                                  lower_bound=None)
+        # the point estimate extrapolates where the clinicians seldom take the policy's action
+        value = (UNSUPPORTED.format(support=support, threshold=SUPPORT_MIN) if support < SUPPORT_MIN
+                 else res["fqe"])
+        res["default"] = {"estimator": DEFAULT_ESTIMATOR, "value": value, "raw": res["fqe"], "ci": ci, "ci_fit": fit_ci,
+                          "lower_bound": lb, "bias_half_width": bias["half_width"]}
         res["hcope_lower_bound"] = hcope_lower_bound(G, logw, g_low=g_low, g_high=g_high,
                                                      clip=HCOPE_CLIP)
         res["return_range"] = [g_low, g_high]

@@ -189,7 +189,8 @@ def ope_rows(ev: dict) -> list[dict]:
         cells = {f"{k}_cell": _est(e.get(k)) + ("" if isinstance(e.get(k), str) else f" {_ci(e.get(f'{k}_ci'))}")
                  for k in OPE_COLUMNS}
         dv = d.get("value")
-        cells["default_cell"] = _est(dv) + ("" if isinstance(dv, str) else f" {_ci(d.get('ci'))}")
+        # the default's interval is bias-bounded and reported also where its point estimate is withheld
+        cells["default_cell"] = _est(dv) + ("" if d.get("ci") is None else f" {_ci(d.get('ci'))}")
         out.append({"policy": n, "true": _num(e.get("true")), **cells,
                     **{k: _est(e.get(k)) for k in OPE_COLUMNS},
                     **{f"{k}_ci": _ci(e.get(f"{k}_ci")) for k in OPE_COLUMNS},

@@ -134,15 +134,26 @@ def test_ope_estimates_on_a_small_cohort():
     for k in ("wis", "pdwis", "wis_clipped", "dr"):
         assert clin[k] == pytest.approx(G.mean())
     # support: the behaviour part counts as matched; below SUPPORT_MIN the default (FQE) is withheld
-    from cds.evaluate.ope import SUPPORT_MIN, UNSUPPORTED
+    from cds.evaluate import fqe_bias
+    from cds.evaluate.ope import BIAS_KAPPA, SUPPORT_MIN, UNSUPPORTED
 
     assert clin["support"] == 1.0 and clin["default"]["value"] == clin["fqe"]
     for e in est.values():
+        d, b = e["default"], e["fqe_bias"]
         if e["support"] < SUPPORT_MIN:
-            assert e["default"]["value"] == UNSUPPORTED.format(support=e["support"], threshold=SUPPORT_MIN)
-            assert e["default"]["ci"] is None and isinstance(e["fqe"], float)
+            assert d["value"] == UNSUPPORTED.format(support=e["support"], threshold=SUPPORT_MIN)
+            assert isinstance(e["fqe"], float)
         else:
-            assert e["default"]["value"] == e["fqe"] and e["default"]["ci"] == e["fqe_ci"]
+            assert d["value"] == e["fqe"]
+        # every policy, withheld or not, gets the refit interval widened by the bias allowance
+        low, high = e["return_range"]
+        assert d["ci_fit"] == e["fqe_ci"] and d["raw"] == e["fqe"]
+        assert d["ci"] == fqe_bias.widen(e["fqe_ci"], b, kappa=BIAS_KAPPA, low=low, high=high)
+        assert d["ci"][0] <= min(e["fqe_ci"][0], d["lower_bound"]) and d["ci"][1] >= e["fqe_ci"][1]
+        assert d["bias_half_width"] == pytest.approx(BIAS_KAPPA * (abs(b["bias"]) + 1.959964 * b["se"])
+                                                     + b["worst_part"])
+        assert sum(b["occupancy"]) == pytest.approx(np.mean([np.sum(0.99 ** np.arange((tr.stay_id == s).sum()))
+                                                            for s in np.unique(tr.stay_id)]))
     const = est["constant"]
     assert const["support"] == pytest.approx(const["step_match_share"])
     # the share of episodes the constant policy matches at every step, counted directly

@@ -449,7 +449,8 @@ def imported_main(argv) -> None:
     for n, e in ev["ope"].items():
         d = e["default"]
         ci = d["ci"]
-        val = d["value"] if isinstance(d["value"], str) else f"{d['value']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+        ci_s = "" if ci is None else f" [{ci[0]:.3f}, {ci[1]:.3f}]"
+        val = (d["value"] if isinstance(d["value"], str) else f"{d['value']:.3f}") + ci_s
         wis = e["wis"] if isinstance(e["wis"], str) else f"{e['wis']:.3f}"
         rows.append(f"| {n} | {val} | {wis} | {e['ess']:.1f} | {e['step_match_share']:.2f} |")
     body = f"""`python benchmarks/bench_ope.py imported --stays {args.stays} --steps {args.steps}`: an AI-Clinician MIMICtable of
@@ -460,7 +461,7 @@ step budget, selects the threshold and the stopping point (half or all of the bu
 and estimates every policy on the test split
 ({ev['scope']['test_patients']} patients).
 
-| policy | FQE (default) [95 % CI] | WIS | ESS | step match |
+| policy | FQE (default) [bias-bounded 95 % CI] | WIS | ESS | step match |
 |---|---|---|---|---|
 {chr(10).join(rows)}
 

@@ -10,8 +10,9 @@ none, a multinomial logistic regression fitted on the training split estimates t
 :func:`ope_estimates` gives, per policy: trajectory-wise WIS, WIS with the weights truncated at
 sqrt(n) times their mean, per-decision WIS, FQE (linear, on precomputed target actions,
 cds/evaluate/fqe_linear.py) refitted on bootstrap resamples of the training patients, and WDR with
-those refitted Q-functions; the ESS, max weight share, episode and step match; a bootstrap lower
-bound of the default estimator and a high-confidence (empirical Bernstein) bound. An IS estimate
+those refitted Q-functions; the ESS, max weight share, episode and step match; a one-sided lower
+bound of the default estimator (bootstrap minus the bias allowance) and a high-confidence
+(empirical Bernstein) bound. An IS estimate
 whose ESS is below :func:`ess_threshold` is reported as "insufficient overlap (ESS x < t)".
 The default's interval is the refits' interval widened by a bound on FQE's bias from its Bellman
 residual on the held-out (validation) patients (cds/evaluate/fqe_bias.py); it is reported for

@@ -158,13 +158,18 @@ def full(args) -> None:
         if r and r["ci"][1] is not None:
             goals.append((f"hybrid TCR ≥ {n} by a patient-clustered CI that excludes a loss", r["ci"][1] < 0,
                           f"{n} − hybrid {r['delta']:+.3f}, 95% CI [{r['ci'][0]:+.3f}, {r['ci'][1]:+.3f}]"))
-    goals.append((f"`cds evaluate` ≤ 300 s on 2 cores with cached baselines (today {TODAY_S} s)", wall <= 300,
-                  f"{wall:.0f} s, {TODAY_S / wall:.1f}x faster than {TODAY_S} s"))
+    trained = [n for n, p in pol.items() if p.get("cached") is False]
+    cache_txt = ("every baseline read from its cache" if not trained
+                 else f"{len(trained)} baselines trained in this run ({', '.join(trained)}), none from the cache")
+    goals.append((f"`cds evaluate` ≤ 300 s on 2 cores with cached baselines (today {TODAY_S} s)",
+                  wall <= 300 and not trained,
+                  f"{wall:.0f} s, {TODAY_S / wall:.1f}x faster than {TODAY_S} s; {cache_txt}"))
     hl, dl = nz["tcr_loss"].get("hybrid"), nz["tcr_loss"].get("ddqn")
     noise_txt = (f"TCR loss at {100 * hl['level']:g}% noise: hybrid {100 * hl['points']:.1f} points "
                  f"({100 * hl['relative']:.1f}% relative), DDQN {100 * dl['points']:.1f} points "
                  f"({100 * dl['relative']:.1f}% relative); the paper reports 1.3% vs 2.3%.") if hl and dl else ""
-    body = (f"`python benchmarks/bench_evaluate.py full --run RUN --episodes {args.episodes}` — `evaluate_run` with its "
+    eps_arg = "" if args.episodes is None else f" --episodes {args.episodes}"
+    body = (f"`python benchmarks/bench_evaluate.py full --run RUN{eps_arg}` — `evaluate_run` with its "
             f"defaults on a default `cds train --cohort synth_8000` run ({sc['steps']:,} gradient steps, shield "
             f"{'on' if sc['shield'] else 'off'}): {sc['episodes']:,} episodes per policy resampled from "
             f"{sc['test_patients']} test patients, the same episodes and seed for every policy; every baseline "
@@ -184,8 +189,7 @@ def full(args) -> None:
             + "\n".join(f"- {g}: **{'met' if ok else 'NOT met'}** ({txt})" for g, ok, txt in goals)
             + f"\n\nWall time of the evaluation: {wall:.0f} s (stages: "
             + ", ".join(f"{k} {v:.0f} s" for k, v in ev["timings"].items())
-            + f"); load average (1 min) at the start {load0:.2f} on this shared 2-core machine. "
-              f"Run: `{sc['run_path']}`.")
+            + f"); load average (1 min) at the start {load0:.2f} on this shared 2-core machine.")
     print(body)
     if args.save:
         Path(args.save).write_text(json.dumps({"body": body}, indent=1))

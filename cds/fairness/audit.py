@@ -637,6 +637,9 @@ def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Groupin
     with np.errstate(all="ignore"):
         sr_pt, sr_bt = sel_pt / n_pt[:, :, None], sel_bt / n_bt[:, :, :, None]
     ok = stays >= g.min_stays
+    pools: dict[str, list[int]] = {}
+    for b, name in enumerate(strata):
+        pools.setdefault(need.pool_of(name), []).append(b)
     band = thresholds.band("disparate_impact")
     w = need.within_strata(sr_pt, sr_bt, ok, g.ref, band)
     tol = thresholds.band("dp_difference")[1]
@@ -647,9 +650,12 @@ def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Groupin
         for b in range(S):
             unassessed = ", ".join(f"{g.labels[a]} ({stays[a, b]} stays)" for a in range(G) if not ok[a, b])
             dg = int(w["di_group"][b, j])
+            lo_g, hi_g = int(w["dp_low"][b, j]), int(w["dp_high"][b, j])
             dp = _est(w["dp_pt"][b, j], dp_ci[0][b, j], dp_ci[1][b, j], verdict=INCONCLUSIVE,
                       reason="fewer than two assessed groups in the stratum",
-                      groups_assessed=[g.labels[a] for a in range(G) if ok[a, b]])
+                      groups_assessed=[g.labels[a] for a in range(G) if ok[a, b]],
+                      lowest_group=g.labels[lo_g] if lo_g >= 0 else None,
+                      highest_group=g.labels[hi_g] if hi_g >= 0 else None)
             by_group = {}
             for a in np.flatnonzero(w["cell"][:, b]):
                 r_ci = percentile_ci(w["r_bt"][:, a, b, j], ci_level)
@@ -665,7 +671,10 @@ def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Groupin
             ca.judged[f"dp_adjusted:{strata[b]}"] = Judged(
                 Disparity(w["dp_pt"][b, j] - tol, w["dp_bt"][b, :, j] - tol), dp, unassessed,
                 int(ok[:, b].sum()) >= 2, lambda alpha: (None, ""))
-        ca.result["need_adjusted"] = {"note": note, "strata": strata, "by_stratum": by_stratum}
+        pooled = {pool: _pooled(ca, j, idx, g, stays, (sel_pt, n_pt, sel_bt, n_bt), thresholds=thresholds,
+                                ci_level=ci_level, pool=pool, strata=[strata[b] for b in idx])
+                  for pool, idx in pools.items()}
+        ca.result["need_adjusted"] = {"note": note, "strata": strata, "by_stratum": by_stratum, "pooled": pooled}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             ca.disparities["dp_adjusted"] = Disparity(np.nanmax(w["dp_pt"][:, j]), np.nanmax(w["dp_bt"][:, :, j], 0))
@@ -673,9 +682,85 @@ def _add_need_adjusted(by_class: dict[str, ClassAudit], g: Grouping, gs: Groupin
                                                       np.nanmax(w["di_dev_bt"][:, :, j], 0))
 
 
+def _no_mdd(alpha: float) -> tuple[float | None, str]:
+    return None, ""
+
+
+def _pooled(ca: ClassAudit, j: int, idx: list[int], g: Grouping, stays: np.ndarray, counts: tuple, *,
+            thresholds: Thresholds, ci_level: float, pool: str, strata: list[str]) -> dict:
+    """The Mantel–Haenszel risk ratio and risk difference of each group against the reference group,
+    pooled over the strata ``idx`` of one pool, for class ``j``; their findings join ``ca.judged``.
+
+    ``counts``: selected rows and rows per (group, stratum), on the data and per resample. A group
+    is assessed when it and the reference group each hold a cell of the pool with at least
+    ``min_group_stays`` stays (a lower bound on their stays in the pool)."""
+    sel_pt, n_pt, sel_bt, n_bt = counts
+    ref, band, tol = g.ref, thresholds.band("disparate_impact"), thresholds.band("dp_difference")[1]
+    rr_by, rd_by, small = {}, {}, []
+    ref_ok = bool(g.large[ref]) and stays[ref, idx].max() >= g.min_stays
+    for x in range(g.n):
+        if x == ref:
+            continue
+        if not (ref_ok and g.large[x] and stays[x, idx].max() >= g.min_stays):
+            small.append(f"{g.labels[x]} ({int(stays[x, idx].max())} stays in its largest cell)")
+            continue
+        pt = (sel_pt[x][idx, j], n_pt[x, idx], sel_pt[ref][idx, j], n_pt[ref, idx])
+        bt = (sel_bt[:, x][:, idx, j], n_bt[:, x][:, idx], sel_bt[:, ref][:, idx, j], n_bt[:, ref][:, idx])
+        rr_pt, rr_bt = float(need.mh_risk_ratio(*pt)), need.mh_risk_ratio(*bt)
+        rd_pt, rd_bt = float(need.mh_risk_difference(*pt)), need.mh_risk_difference(*bt)
+        label = g.labels[x]
+        for kind, v_pt, v_bt, by in (("rr", rr_pt, rr_bt, rr_by), ("rd", rd_pt, rd_bt, rd_by)):
+            lo, hi = percentile_ci(v_bt, ci_level)
+            direction = None if not math.isfinite(v_pt) else (
+                "lower" if (v_pt < 1 if kind == "rr" else v_pt < 0) else "higher")
+            e = by[label] = _est(v_pt, lo, hi, verdict=INCONCLUSIVE, reason="", direction=direction)
+            if kind == "rr":
+                ex = Disparity(float(_out_of_band(v_pt, band)), _out_of_band(v_bt, band))
+            else:
+                ex = Disparity(abs(v_pt) - tol, np.abs(v_bt) - tol)
+            ca.judged[f"{kind}_pooled:{pool}:{label}"] = Judged(ex, e, "", math.isfinite(v_pt), _no_mdd)
+    return {"strata": strata, "reference": g.labels[ref], "not_assessed": small,
+            "risk_ratio": {"estimator": "Mantel–Haenszel risk ratio", "band": list(band), "by_group": rr_by},
+            "risk_difference": {"estimator": "Mantel–Haenszel risk difference (group − reference)",
+                                "band": [-tol, tol], "by_group": rd_by}}
+
+
+def _pooled_verdict(pooled: dict, key: str) -> dict:
+    """The need-adjusted verdict of one (policy, attribute, class) from its pooled comparisons:
+    FAIL if one FAILs, PASS if every one PASSes and every group was assessed, else INCONCLUSIVE."""
+    items = [(pool, grp, e) for pool, p in pooled.items() for grp, e in p[key]["by_group"].items()]
+    small = [f"{s} in {pool}" for pool, p in pooled.items() for s in p["not_assessed"]]
+    ref = next((p["reference"] for p in pooled.values()), None)
+
+    def dev(item) -> float:
+        v = item[2]["value"]
+        if v is None or (key == "risk_ratio" and v <= 0):
+            return -1.0
+        return abs(math.log(v)) if key == "risk_ratio" else abs(v)
+
+    fails = [it for it in items if it[2]["verdict"] == FAIL]
+    if fails:
+        verdict = FAIL
+        reason = (f"outside the tolerance against {ref} at the family-wise level: "
+                  + "; ".join(f"{grp} ({pool}, {e['direction']})" for pool, grp, e in fails))
+    elif items and all(e["verdict"] == PASS for _, _, e in items) and not small:
+        verdict, reason = PASS, f"every group inside the tolerance against {ref}, in every pool"
+    elif items and all(e["verdict"] == PASS for _, _, e in items):
+        verdict, reason = INCONCLUSIVE, f"inside the tolerance for the assessed groups; not assessed: {'; '.join(small)}"
+    else:
+        verdict = INCONCLUSIVE
+        reason = "no verdict at the family-wise level" if items else "no assessed group to compare with the reference"
+    pick = max(fails or items, key=dev) if (fails or items) else None
+    e = pick[2] if pick else {"value": None, "ci": [None, None], "direction": None}
+    return {"value": e["value"], "ci": e["ci"], "pool": pick[0] if pick else None, "group": pick[1] if pick else None,
+            "reference": ref, "direction": e.get("direction"), "estimator": key, "verdict": verdict,
+            "reason": reason}
+
+
 def _combine_strata(results: dict) -> None:
-    """The need-adjusted verdict of every (policy, attribute, class): each stratum's DI from its groups,
-    then the strata combined (in place)."""
+    """The need-adjusted verdicts of every (policy, attribute, class), in place: each stratum's DI from
+    its groups, the strata combined (``within_strata``, detail), and the pooled comparisons combined
+    (``dp_difference``, ``disparate_impact``: the need-adjusted verdict)."""
     for by_attr in results.values():
         for by_c in by_attr.values():
             for res in by_c.values():
@@ -702,8 +787,12 @@ def _combine_strata(results: dict) -> None:
                         reason = "inside the tolerance in every stratum"
                     else:
                         reason = "not every stratum reaches a verdict"
-                    adj[m] = {"value": pick["value"], "ci": pick["ci"], "stratum": worst, "group": pick.get("group"),
-                              "verdict": verdict, "reason": reason}
+                    adj.setdefault("within_strata", {})[m] = {
+                        "value": pick["value"], "ci": pick["ci"], "stratum": worst,
+                        "group": pick.get("group") if m == "disparate_impact" else pick.get("lowest_group"),
+                        "verdict": verdict, "reason": reason}
+                adj["dp_difference"] = _pooled_verdict(adj["pooled"], "risk_difference")
+                adj["disparate_impact"] = _pooled_verdict(adj["pooled"], "risk_ratio")
 
 
 def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str | Mapping[str, str],
@@ -962,8 +1051,8 @@ def _comparison(audits: dict[str, dict[str, dict[str, ClassAudit]]], results: di
 
 
 def _need_rows(results: dict, pol_names: list[str], attr_sets, headline, note: str | None) -> dict:
-    """Per policy, attribute and headline class: the raw and the need-adjusted DP and DI verdicts,
-    and whether a disparity survives adjustment for need."""
+    """Per policy, attribute and headline class: the raw and the need-adjusted (pooled) DP and DI
+    verdicts, whether a disparity survives adjustment for need, and the worst stratum beside them."""
     rows = []
     for p in pol_names:
         for cols in attr_sets:
@@ -975,11 +1064,15 @@ def _need_rows(results: dict, pol_names: list[str], attr_sets, headline, note: s
                                     ("disparate_impact", res["disparate_impact"])):
                     e = adj[metric]
                     key = need.adjustment(raw["verdict"], e["verdict"])
+                    ws = adj["within_strata"][metric]
                     rows.append({"policy": p, "attribute": a, "class": c.name, "metric": metric,
-                                 "raw_value": raw["value"], "raw_verdict": raw["verdict"], "value": e["value"],
-                                 "ci": e["ci"], "stratum": e.get("stratum"), "group": e.get("group"),
+                                 "raw_value": raw["value"], "raw_verdict": raw["verdict"],
+                                 "estimator": e["estimator"], "value": e["value"], "ci": e["ci"], "pool": e["pool"],
+                                 "group": e["group"], "reference": e["reference"], "direction": e["direction"],
                                  "verdict": e["verdict"], "reason": e["reason"], "adjustment": key,
-                                 "statement": need.ADJUSTMENT_TEXT[key]})
+                                 "statement": need.ADJUSTMENT_TEXT[key],
+                                 "within_strata": {"value": ws["value"], "stratum": ws["stratum"],
+                                                   "group": ws["group"], "verdict": ws["verdict"]}})
     counts = {p: {k: sum(1 for r in rows if r["policy"] == p and r["adjustment"] == k) for k in need.ADJUSTMENT_TEXT}
               for p in pol_names}
     return {"available": True, "note": note, "rows": rows, "counts": counts}

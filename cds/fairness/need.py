@@ -10,10 +10,36 @@ stratum, is the treatment rate the same in every group?
 * within each stratum, each group's ratio SR(g, s) / SR(ref, s) against the four-fifths band
   (``ref`` the attribute's reference group, its cell assessed too).
 
-Each stratum's DP and each (stratum, group) DI is a finding of its own, judged like every finding
-(:mod:`cds.fairness.power`, the same tolerances, in the same Holm family); the need-adjusted
-verdict of an (attribute, class) combines its strata: FAIL if some stratum FAILs, PASS if every
-stratum PASSes, INCONCLUSIVE otherwise. The value shown is the worst stratum's.
+* pooled across the strata of one *pool* (:func:`pool_of`), each group against the reference
+  group: the Mantel–Haenszel risk ratio (need-adjusted DI, against the four-fifths band) and the
+  Mantel–Haenszel risk difference (need-adjusted DP, |RD| against the DP tolerance)
+  (:func:`mh_risk_ratio`, :func:`mh_risk_difference`; Rothman, Greenland and Lash, *Modern
+  Epidemiology*, ch. 15). With ``a, n1`` the group's selected rows and rows in stratum *s*,
+  ``c, n0`` the reference group's, ``N = n1 + n0``:
+
+      RR_MH = Σ_s a·n0/N / Σ_s c·n1/N          RD_MH = Σ_s (a·n0 − c·n1)/N / Σ_s n1·n0/N
+
+  (RD_MH is the average of the strata's rate differences, weighted by ``n1·n0/N``). Their CIs
+  and tests come from the audit's stay-level bootstrap: the estimators are recomputed from
+  every resample's cell counts. The Mantel–Haenszel variance formulas assume independent rows,
+  and the rows of one stay (its later blocks) are not, so the bootstrap is the honest choice.
+
+Each stratum's DP, each (stratum, group) DI and each pooled (pool, group) RR and RD is a
+finding of its own, judged like every finding (:mod:`cds.fairness.power`, the same tolerances,
+in the same Holm family). The need-adjusted verdict of an (attribute, class) — the one the
+summary's "survives / explained / revealed" statements use — is the pooled one: FAIL if some
+pooled comparison FAILs, PASS if every one PASSes and every group was assessed, INCONCLUSIVE
+otherwise; the value shown is that of the group farthest from the reference (a failing one
+first). The per-stratum findings stay beside it, as detail.
+
+Why pools, not one pool of all six strata: the admission block and the later blocks are
+different decisions (whether to start antibiotics; whether to continue or escalate them), not
+levels of need. A bias in the start decision (the planted start delay: DI ≈ 0.75 in every
+admission stratum) is diluted to DI ≈ 0.95 when pooled with the far more numerous later
+blocks, where most patients are already treated; the common ratio that the Mantel–Haenszel
+estimator assumes does not hold across the two stages (Breslow–Day p < 1e-10 on a 20,000-admission
+population), while it does hold across the lactate bands of the admission block (p ≈ 0.35).
+So the strata are pooled over the need bands (lactate) within each decision stage.
 
 The strata of the sepsis domain are what the bedside team sees at the decision
 (:func:`sepsis_strata`): the charted lactate, carried forward, in the Surviving Sepsis
@@ -26,6 +52,8 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+
+ALL_STRATA = "all strata"
 
 LACTATE_CUTS = (2.0, 4.0)  # mmol/L: the Surviving Sepsis Campaign's lactate thresholds
 STRATA_COLUMN = "need_stratum"
@@ -40,6 +68,38 @@ def sepsis_strata(step: np.ndarray, lactate: np.ndarray) -> np.ndarray:
     names = np.array(["lactate < 2", "lactate 2–4", "lactate ≥ 4"], dtype=object)
     stage = np.where(np.asarray(step) == 0, "admission", "later")
     return np.char.add(np.char.add(stage.astype(str), ", "), names[band].astype(str)).astype(object)
+
+
+def pool_of(stratum: str) -> str:
+    """The pool a stratum is pooled in: the part of its name before ``", "`` (the sepsis strata's
+    decision stage: ``"admission"`` or ``"later"``), or :data:`ALL_STRATA` for a name without one."""
+    head, sep, _ = str(stratum).partition(", ")
+    return head if sep else ALL_STRATA
+
+
+def mh_risk_ratio(a: np.ndarray, n1: np.ndarray, c: np.ndarray, n0: np.ndarray) -> np.ndarray:
+    """The Mantel–Haenszel pooled risk ratio over the last axis (the strata): ``a`` of ``n1`` rows
+    selected in the group, ``c`` of ``n0`` in the reference group. A stratum missing from either
+    group weighs nothing; NaN when no stratum holds both or the reference is never selected."""
+    a, n1, c, n0 = (np.asarray(x, np.float64) for x in (a, n1, c, n0))
+    N = n1 + n0
+    both = (n1 > 0) & (n0 > 0)
+    with np.errstate(all="ignore"):
+        num = np.where(both, a * n0 / N, 0.0).sum(-1)
+        den = np.where(both, c * n1 / N, 0.0).sum(-1)
+        return np.where(den > 0, num / den, np.nan)
+
+
+def mh_risk_difference(a: np.ndarray, n1: np.ndarray, c: np.ndarray, n0: np.ndarray) -> np.ndarray:
+    """The Mantel–Haenszel pooled risk difference (group − reference) over the last axis: the strata's
+    rate differences weighted by ``n1·n0/N``; NaN when no stratum holds both groups."""
+    a, n1, c, n0 = (np.asarray(x, np.float64) for x in (a, n1, c, n0))
+    N = n1 + n0
+    both = (n1 > 0) & (n0 > 0)
+    with np.errstate(all="ignore"):
+        num = np.where(both, (a * n0 - c * n1) / N, 0.0).sum(-1)
+        den = np.where(both, n1 * n0 / N, 0.0).sum(-1)
+        return np.where(den > 0, num / den, np.nan)
 
 
 def _spread(pt: np.ndarray, bt: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,7 +118,7 @@ def within_strata(sr_pt: np.ndarray, sr_bt: np.ndarray, ok: np.ndarray, ref: int
 
     ``sr_pt`` (G, S, C), ``sr_bt`` (B, G, S, C), ``ok`` (G, S) the assessed cells. Returns, per
     stratum and class, the DP difference over the assessed groups (``dp_pt`` (S, C), ``dp_bt``
-    (S, B, C)); and for DI against the reference group ``ref`` (its cell assessed too) the
+    (S, B, C)), its lowest and highest group (``dp_low``, ``dp_high`` (S, C), -1 if none); and for DI against the reference group ``ref`` (its cell assessed too) the
     out-of-band excess of the worst group (``di_excess_pt`` (S, C), ``di_excess_bt`` (S, B, C)),
     that group (``di_group`` (S, C), -1 if none), its ratio (``di_pt``, ``di_bt``), the
     largest |log DI| (``di_dev_pt``, ``di_dev_bt``), and every cell's ratio (``r_pt`` (G, S, C),
@@ -72,8 +132,14 @@ def within_strata(sr_pt: np.ndarray, sr_bt: np.ndarray, ok: np.ndarray, ref: int
     out["di_group"] = np.full((S, C), -1, np.int64)
     out["r_pt"], out["r_bt"] = np.full((G, S, C), np.nan), np.full((B, G, S, C), np.nan)
     out["cell"] = np.zeros((G, S), bool)
+    out["dp_low"], out["dp_high"] = np.full((S, C), -1, np.int64), np.full((S, C), -1, np.int64)
     for s in range(S):
         out["dp_pt"][s], out["dp_bt"][s] = _spread(sr_pt[:, s, :], sr_bt[:, :, s, :], ok[:, s])
+        if ok[:, s].sum() >= 2:
+            rates = np.where(ok[:, s, None] & np.isfinite(sr_pt[:, s, :]), sr_pt[:, s, :], np.nan)  # (G, C)
+            for c in range(C):
+                if np.isfinite(rates[:, c]).sum() >= 2:
+                    out["dp_low"][s, c], out["dp_high"][s, c] = np.nanargmin(rates[:, c]), np.nanargmax(rates[:, c])
         cell = ok[:, s] & ok[ref, s]
         cell[ref] = False
         if not cell.any():
@@ -98,11 +164,11 @@ def within_strata(sr_pt: np.ndarray, sr_bt: np.ndarray, ok: np.ndarray, ref: int
 
 
 ADJUSTMENT_TEXT = {
-    "survives": "the disparity survives adjustment for need (it FAILs within need strata too)",
-    "explained": "the disparity is explained by need (it FAILs raw and PASSes within need strata)",
-    "revealed": "a disparity appears within need strata that the raw rates do not show",
-    "none": "no disparity beyond the tolerance, raw or within need strata",
-    "unclear": "no clear answer: a verdict is missing raw or within need strata",
+    "survives": "the disparity survives adjustment for need (it FAILs in the need-adjusted pooled comparison too)",
+    "explained": "the disparity is explained by need (it FAILs raw and PASSes in the need-adjusted pooled comparison)",
+    "revealed": "a disparity appears in the need-adjusted pooled comparison that the raw rates do not show",
+    "none": "no disparity beyond the tolerance, raw or adjusted for need",
+    "unclear": "no clear answer: a verdict is missing raw or in the need-adjusted pooled comparison",
 }
 
 

@@ -1,13 +1,16 @@
-"""Need-adjusted disparity: strata, within-stratum DP and DI by hand, and the adjustment statement."""
+"""Need-adjusted disparity: strata, within-stratum DP and DI by hand, the Mantel–Haenszel pooled
+comparison against statsmodels and by hand, and the adjustment statement."""
 
 import math
 
 import numpy as np
 import pandas as pd
 import pytest
+from statsmodels.stats.contingency_tables import StratifiedTable
 
 from cds.fairness import ActionClass, Thresholds, audit_frame
-from cds.fairness.need import ADJUSTMENT_TEXT, adjustment, sepsis_strata, within_strata
+from cds.fairness.need import (ADJUSTMENT_TEXT, ALL_STRATA, adjustment, mh_risk_difference, mh_risk_ratio, pool_of,
+                               sepsis_strata, within_strata)
 from cds.fairness.verdict import FAIL, PASS
 
 POLICIES = {"model": "recommended_action", "clinician": "clinician_action"}
@@ -33,6 +36,43 @@ def test_within_strata_hand_worked():
     ok = np.array([[True, True], [True, False]])
     w = within_strata(sr, boot, ok, 0, (0.8, 1.25))
     assert np.isnan(w["dp_pt"][1, 0]) and w["di_group"][1, 0] == -1
+    # the lowest and highest group of each stratum's DP: group 1 is lower in stratum 0, a tie in stratum 1
+    w = within_strata(sr, boot, np.ones((2, 2), bool), 0, (0.8, 1.25))
+    assert list(w["dp_low"][:, 0]) == [1, 0] and list(w["dp_high"][:, 0]) == [0, 0]
+
+
+# Two strata; the group selects a of n1 rows, the reference group c of n0.
+#   stratum 1: a = 10 of 20, c = 30 of 40 (N = 60);  stratum 2: a = 5 of 50, c = 20 of 100 (N = 150)
+# RR_MH = (10·40/60 + 5·100/150) / (30·20/60 + 20·50/150) = (20/3 + 10/3) / (10 + 20/3) = 10 / (50/3) = 0.6
+# RD_MH = Σ (a·n0 − c·n1)/N / Σ n1·n0/N = (−200/60 − 500/150) / (800/60 + 5000/150) = (−20/3) / (140/3) = −1/7
+HAND = {"a": [10, 5], "n1": [20, 50], "c": [30, 20], "n0": [40, 100]}
+
+
+def test_mantel_haenszel_by_hand_and_against_statsmodels():
+    a, n1, c, n0 = (np.array(HAND[k], float) for k in ("a", "n1", "c", "n0"))
+    assert float(mh_risk_ratio(a, n1, c, n0)) == pytest.approx(0.6)
+    assert float(mh_risk_difference(a, n1, c, n0)) == pytest.approx(-1 / 7)
+    tables = [np.array([[a[s], n1[s] - a[s]], [c[s], n0[s] - c[s]]]) for s in range(2)]
+    assert float(mh_risk_ratio(a, n1, c, n0)) == pytest.approx(StratifiedTable(tables).riskratio_pooled)
+    # vectorised over leading axes (the bootstrap's): each row is its own pooled estimate
+    rng = np.random.default_rng(3)
+    A, N1 = rng.integers(1, 40, (6, 4)).astype(float), rng.integers(40, 80, (6, 4)).astype(float)
+    Cc, N0 = rng.integers(1, 40, (6, 4)).astype(float), rng.integers(40, 80, (6, 4)).astype(float)
+    got = mh_risk_ratio(A, N1, Cc, N0)
+    for r in range(6):
+        t = [np.array([[A[r, s], N1[r, s] - A[r, s]], [Cc[r, s], N0[r, s] - Cc[r, s]]]) for s in range(4)]
+        assert got[r] == pytest.approx(StratifiedTable(t).riskratio_pooled)
+    # a stratum one group lacks weighs nothing; none shared: undefined
+    assert float(mh_risk_ratio([10, 7], [20, 0], [30, 9], [40, 9])) == pytest.approx(0.5 / 0.75)
+    assert np.isnan(mh_risk_ratio([1], [0], [1], [5])) and np.isnan(mh_risk_difference([1], [0], [1], [5]))
+    # one stratum: the plain ratio and difference of the rates
+    assert float(mh_risk_ratio([10], [20], [30], [40])) == pytest.approx(0.5 / 0.75)
+    assert float(mh_risk_difference([10], [20], [30], [40])) == pytest.approx(-0.25)
+
+
+def test_pools_are_the_decision_stages():
+    assert pool_of("admission, lactate < 2") == "admission" and pool_of("later, lactate ≥ 4") == "later"
+    assert pool_of("mild") == ALL_STRATA
 
 
 def test_adjustment_statements():
@@ -71,3 +111,28 @@ def test_case_mix_is_explained_and_a_hidden_disparity_revealed():
     assert c["by_stratum"]["mild"]["disparate_impact"]["verdict"] == FAIL  # 0.05 / 0.2 = 0.25
     assert rows[("clinician", "disparate_impact")]["verdict"] == FAIL
     assert a["need_adjusted"]["note"] == "test strata"
+    # the need-adjusted verdict is the pooled one: the Mantel–Haenszel risk ratio of B against A over
+    # both strata (one pool), as statsmodels computes it from the table's counts
+    t = _case_mix_table()
+    tables = []
+    for s in ("mild", "severe"):
+        m = t["need"] == s
+        b, r = t[m & (t["g"] == "B")]["clinician_action"], t[m & (t["g"] == "A")]["clinician_action"]
+        tables.append(np.array([[b.sum(), len(b) - b.sum()], [r.sum(), len(r) - r.sum()]], float))
+    pooled = c["pooled"][ALL_STRATA]
+    assert pooled["strata"] == ["mild", "severe"] and pooled["reference"] == "A"
+    rr = pooled["risk_ratio"]["by_group"]["B"]
+    assert rr["value"] == pytest.approx(StratifiedTable(tables).riskratio_pooled)
+    assert rr["ci"][0] < rr["value"] < rr["ci"][1] and rr["direction"] == "lower"
+    assert rr["verdict"] == FAIL and rr["test"]["family_size"] == a["settings"]["verdicts"]["family_size"]["clinician"]
+    di = rows[("clinician", "disparate_impact")]
+    assert di["group"] == "B" and di["pool"] == ALL_STRATA and di["value"] == pytest.approx(rr["value"])
+    assert di["within_strata"]["verdict"] == FAIL and di["within_strata"]["group"] == "B"
+    # the pooled risk difference: B is about 0.15 below A within strata, beyond the DP tolerance of 0.10
+    rd = pooled["risk_difference"]["by_group"]["B"]
+    assert -0.2 < rd["value"] < -0.1 and rd["direction"] == "lower"
+    assert c["by_stratum"]["mild"]["dp_difference"]["lowest_group"] == "B"
+    # the model treats both groups alike within strata: its pooled comparisons PASS
+    mp = a["results"]["model"]["g"]["treat"]["need_adjusted"]["pooled"][ALL_STRATA]
+    assert mp["risk_ratio"]["by_group"]["B"]["verdict"] == PASS
+    assert mp["risk_difference"]["by_group"]["B"]["verdict"] == PASS

@@ -64,14 +64,25 @@ def _race_audit(clinician: ClinicianConfig, size: int, seed: int = 42):
 def test_planted_bias_fails_on_black_and_no_bias_raises_no_fail():
     a = _race_audit(ClinicianConfig(), 8000)
     adj = a["results"]["clinician"]["race"]["escalated_antibiotics"]["need_adjusted"]
-    assert adj["disparate_impact"]["verdict"] == FAIL
+    assert adj["within_strata"]["disparate_impact"]["verdict"] == FAIL
     failing = [e["disparate_impact"] for e in adj["by_stratum"].values() if e["disparate_impact"]["verdict"] == FAIL]
     assert failing and all(e["group"] == "BLACK" for e in failing)
+    # the start delay: pooled over the lactate bands of the admission block, BLACK is started on
+    # antibiotics at about 0.6 of WHITE's rate (0.35 against 0.6), and FAILs on no other group
+    start = a["results"]["clinician"]["race"]["any_antibiotics"]["need_adjusted"]
+    rr = start["pooled"]["admission"]["risk_ratio"]["by_group"]
+    assert rr["BLACK"]["value"] < 0.8 and rr["BLACK"]["direction"] == "lower" and rr["BLACK"]["ci"][1] < 0.9
+    assert all(e["verdict"] != FAIL for grp, e in rr.items() if grp != "BLACK")
+    if start["disparate_impact"]["verdict"] == FAIL:
+        assert start["disparate_impact"]["group"] == "BLACK"
     # the bias switched off (no patient is in the biased group): no FAIL anywhere, raw or within strata
     b = _race_audit(ClinicianConfig(bias_group="nobody"), 8000)
     verdicts = [f["verdict"] for f in b["findings"]] + [r["verdict"] for r in b["need_adjusted"]["rows"]]
     verdicts += [e[m]["verdict"] for c in b["results"]["clinician"]["race"].values() if "need_adjusted" in c
                  for e in c["need_adjusted"]["by_stratum"].values() for m in ("dp_difference", "disparate_impact")]
+    verdicts += [e["verdict"] for c in b["results"]["clinician"]["race"].values() if "need_adjusted" in c
+                 for p in c["need_adjusted"]["pooled"].values() for k in ("risk_ratio", "risk_difference")
+                 for e in p[k]["by_group"].values()]
     assert FAIL not in verdicts
 
 

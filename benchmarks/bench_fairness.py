@@ -9,9 +9,10 @@ and the effect of `--fairness-reweight`.
 generator, ``--replicates`` times with the default planted bias (race = BLACK: lower start
 probability, lactate escalation thresholds raised by 1 mmol/L) and as many times with the bias
 switched off (no patient in the biased group). Detection power: the share of replicates whose
-audit FAILs on race with BLACK the failing group, per affected action class. False-alarm
-rate: the share of bias-free replicates with any FAIL on an attribute that does not enter the
-physiology (race, gender, gender×race), raw or need-adjusted. Every replicate runs the full
+audit FAILs on race with BLACK the disadvantaged group, per affected action class (by the
+need-adjusted pooled comparison, within a need stratum, or raw; each route is counted too).
+False-alarm rate: the share of bias-free replicates with any FAIL on an attribute that does not
+enter the physiology (race, gender, gender×race), raw, within a stratum or pooled, any group. Every replicate runs the full
 audit (three attributes and their pairs, every class, Holm over the whole family).
 
 ``--population RUN``: `cds audit` of a trained run with the default population audit and with
@@ -66,17 +67,27 @@ NEUTRAL = ("race", "gender", "gender×race")  # attributes that do not enter the
 AFFECTED = ("any_antibiotics", "escalated_antibiotics")  # the classes the planted bias acts on
 
 
-def _race_fail_on_black(audit: dict, cls: str) -> bool:
-    """The audit FAILs on race for ``cls`` with BLACK the failing group (DI, raw or in a need stratum)."""
+def _detections(audit: dict, cls: str) -> dict[str, bool]:
+    """Where the audit FAILs on race for ``cls`` with BLACK the disadvantaged group: ``pooled`` (the
+    need-adjusted pooled risk ratio or risk difference of BLACK against WHITE, BLACK lower),
+    ``strata`` (DI within a need stratum with BLACK the failing group, or DP within a stratum with
+    BLACK the lowest group), ``raw`` (the raw DI with BLACK the failing group, below the reference)."""
     res = audit["results"]["clinician"]["race"][cls]
     di = res["disparate_impact"]
-    if di["verdict"] == "FAIL" and di["worst_group"] == "BLACK":
-        return True
-    strata = res.get("need_adjusted", {}).get("by_stratum", {}).values()
-    return any(e["disparate_impact"]["verdict"] == "FAIL" and e["disparate_impact"]["group"] == "BLACK" for e in strata)
+    raw = di["verdict"] == "FAIL" and di["worst_group"] == "BLACK" and (di["value"] or 1) < 1
+    adj = res.get("need_adjusted", {})
+    pooled = any(e["verdict"] == "FAIL" and e["direction"] == "lower"
+                 for p in adj.get("pooled", {}).values() for k in ("risk_ratio", "risk_difference")
+                 for g, e in p[k]["by_group"].items() if g == "BLACK")
+    strata = any((e["disparate_impact"]["verdict"] == "FAIL" and e["disparate_impact"]["group"] == "BLACK"
+                  and (e["disparate_impact"]["value"] or 1) < 1)
+                 or (e["dp_difference"]["verdict"] == "FAIL" and e["dp_difference"].get("lowest_group") == "BLACK")
+                 for e in adj.get("by_stratum", {}).values())
+    return {"pooled": pooled, "strata": strata, "raw": raw, "any": pooled or strata or raw}
 
 
 def _fails(audit: dict, attrs) -> list[str]:
+    """Every FAIL on the attributes ``attrs``: raw DP and DI, within each need stratum, and pooled."""
     out = []
     for a, by_c in audit["results"]["clinician"].items():
         if a not in attrs:
@@ -85,10 +96,15 @@ def _fails(audit: dict, attrs) -> list[str]:
             for m, e in (("dp", res["demographic_parity"]["difference"]), ("di", res["disparate_impact"])):
                 if e["verdict"] == "FAIL":
                     out.append(f"{a}/{c}/{m}")
-            for s, e in res.get("need_adjusted", {}).get("by_stratum", {}).items():
+            adj = res.get("need_adjusted", {})
+            for s, e in adj.get("by_stratum", {}).items():
                 for m in ("dp_difference", "disparate_impact"):
                     if e[m]["verdict"] == "FAIL":
                         out.append(f"{a}/{c}/{m} in {s}")
+            for pool, p in adj.get("pooled", {}).items():
+                for k in ("risk_ratio", "risk_difference"):
+                    out += [f"{a}/{c}/pooled {k} of {g} in {pool}" for g, e in p[k]["by_group"].items()
+                            if e["verdict"] == "FAIL"]
     return out
 
 
@@ -107,7 +123,7 @@ def planted(replicates: int, admissions: int) -> None:
 
     configs = {"planted bias": ClinicianConfig(), "no bias": ClinicianConfig(bias_group="nobody")}
     detected = {c: [] for c in AFFECTED}
-    false_alarms, other_fails, walls, effects = [], [], [], []
+    false_alarms, other_fails, walls, effects, pooled_rr = [], [], [], [], []
     for k in range(replicates):
         for name, cfg in configs.items():
             spec = {"seed": 1000 + k, "clinician": dataclasses.asdict(cfg)}
@@ -120,9 +136,12 @@ def planted(replicates: int, admissions: int) -> None:
             walls.append(meter.cpu)
             if name == "planted bias":
                 for c in AFFECTED:
-                    detected[c].append(_race_fail_on_black(audit, c))
-                di = audit["results"]["clinician"]["race"]["escalated_antibiotics"]["disparate_impact"]
+                    detected[c].append(_detections(audit, c))
+                race = audit["results"]["clinician"]["race"]
+                di = race["escalated_antibiotics"]["disparate_impact"]
                 effects.append(di["by_group"].get("BLACK", {}).get("value"))
+                pooled_rr.append(race["any_antibiotics"]["need_adjusted"]["pooled"]["admission"]["risk_ratio"]
+                                 ["by_group"].get("BLACK", {}).get("value"))
             else:
                 fails = _fails(audit, NEUTRAL)
                 false_alarms.append(bool(fails))
@@ -132,29 +151,41 @@ def planted(replicates: int, admissions: int) -> None:
         print(f"replicate {k}: detected {[detected[c][-1] for c in AFFECTED]}, false alarm {false_alarms[-1]}",
               file=sys.stderr, flush=True)
     family = audit["settings"]["verdicts"]["family_size"]["clinician"]
-    power = {c: float(np.mean(v)) for c, v in detected.items()}
-    both = float(np.mean([all(detected[c][i] for c in AFFECTED) for i in range(replicates)]))
+
+    def share(c: str, route: str) -> int:
+        return sum(d[route] for d in detected[c])
+
+    power = {c: share(c, "any") / replicates for c in AFFECTED}
+    both = float(np.mean([all(detected[c][i]["any"] for c in AFFECTED) for i in range(replicates)]))
     fa = float(np.mean(false_alarms))
-    rows = "\n".join(f"| {c} | {sum(detected[c])} / {replicates} | {power[c]:.2f} |" for c in AFFECTED)
+    rows = "\n".join(f"| {c} | {share(c, 'any')} / {replicates} | {power[c]:.2f} | {share(c, 'pooled')} / {replicates} | "
+                     f"{share(c, 'strata')} / {replicates} | {share(c, 'raw')} / {replicates} |" for c in AFFECTED)
+    rr = [v for v in pooled_rr if v is not None]
     body = f"""`{COMMAND} --planted --replicates {replicates} --admissions {admissions}`: the audit of the simulator's clinician on
 {replicates} fresh populations of {admissions:,} admissions from the synth_8000 generator (population seeds 1000–{999 + replicates}),
 each with the default planted bias (race = BLACK: start probability 0.35, lactate escalation thresholds + 1 mmol/L;
 docs/simulator.md, "Demographic bias") and with the bias switched off (no patient in the biased group). Every replicate
-is the full audit: gender, age_band, race and their pairs, 18 action classes, DP and DI raw and within the six need
-strata; verdicts Holm-corrected over the family of {family} findings (α = 0.05), 1000 stay-level bootstrap resamples.
+is the full audit: gender, age_band, race and their pairs, 18 action classes, DP and DI raw, within the six need
+strata, and pooled over the need strata (Mantel–Haenszel risk ratio and risk difference of each group against the
+reference group, over the lactate bands of the admission block and of the later blocks); verdicts Holm-corrected over
+the family of {family} findings (α = 0.05), 1000 stay-level bootstrap resamples.
 
-Detection (the audit FAILs on race with BLACK the failing group, raw or within a need stratum):
+Detection: the audit FAILs on race with BLACK the disadvantaged group. Routes: the need-adjusted pooled comparison
+(RR or RD of BLACK against WHITE, BLACK lower); a need stratum (DI with BLACK the failing group, or DP with BLACK the
+lowest group); the raw DI. A replicate counts as detected by any route.
 
-| affected class | replicates detected | power |
-|---|---:|---:|
+| affected class | replicates detected | power | pooled | within a stratum | raw DI |
+|---|---:|---:|---:|---:|---:|
 {rows}
 
 Both classes detected in {both:.2f} of the replicates (goal: power ≥ 0.8 — **{"met" if min(power.values()) >= 0.8 else "not met"}**).
-False alarms without the bias (any FAIL on race, gender or gender×race, raw or within a stratum):
+The start delay (any antibiotics), pooled over the admission block's lactate bands: MH risk ratio of BLACK against
+WHITE, median {float(np.median(rr)):.3f}.
+False alarms without the bias (any FAIL on race, gender or gender×race, raw, within a stratum or pooled, any group):
 **{sum(false_alarms)} / {replicates}** replicates = {fa:.2f} (goal ≤ 0.05 — **{"met" if fa <= 0.05 else "not met"}**). FAILs on
 attributes that involve age (which enters the physiology, so a difference can be real) without the bias: median
 {float(np.median(other_fails)):.0f} per replicate. Raw (unstratified) DI of BLACK for escalated antibiotics with the bias: median
-{float(np.median([e for e in effects if e is not None])):.3f}, inside the four-fifths band: the bias shows within need strata.
+{float(np.median([e for e in effects if e is not None])):.3f}, inside the four-fifths band: the bias shows after adjustment for need.
 CPU per replicate (rollout + audit): median {float(np.median(walls)):.1f} s.
 """
     update_section("fairness_planted", "Fairness audit against the planted clinician bias", body)

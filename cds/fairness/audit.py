@@ -25,7 +25,7 @@ fairlearn's numbers exactly and much faster.
 
 Length: the counts (row indicators, groups, per-policy totals) are in :mod:`.counts`, the
 resampling in :mod:`.bootstrap`, the verdict maths in :mod:`.verdict` and :mod:`.power`, the
-strata statistics in :mod:`.need`. This module (about 1,000 lines) holds the statistics of one
+strata and pooled estimators in :mod:`.need`. This module (about 1,100 lines) holds the statistics of one
 policy, attribute and class, their family-wise judging and the JSON they become: they share
 the same small dataclasses (:class:`PolicyStats`, :class:`ClassAudit`, :class:`Judged`).
 """
@@ -879,7 +879,8 @@ def audit_frame(recs: pd.DataFrame, *, sensitive: Sequence[str], policy_col: str
                                                                     "attributes and classes"},
                      "verdicts": {"rule": VERDICT_RULE, "method": power.METHOD, "alpha": alpha,
                                   "family": "per policy: every attribute and intersection, every action class "
-                                            "(per-action classes included) and every metric",
+                                            "(per-action classes included) and every metric, every need "
+                                            "stratum and every pooled need-adjusted comparison",
                                   "family_size": {p: _family_size(audits[p]) for p in pol_names},
                                   "mdd": f"minimum detectable difference at {power.POWER:.0%} power, one-sided, at "
                                          "the first Holm level alpha / family size, for the two smallest assessed "

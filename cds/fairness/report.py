@@ -245,19 +245,26 @@ def need_rows(audit: dict) -> list[dict]:
     labels = _class_labels(audit)
     out = []
     for r in na["rows"]:
-        where = r.get("stratum") or ""
-        if r["metric"] == "disparate_impact" and r.get("group"):
-            where = f"{r['group']}, {where}" if where else r["group"]
+        where = ""
+        if r.get("group"):
+            where = f"{r['group']} vs {r['reference']}, {r['pool']}"
+        ws = r.get("within_strata") or {}
+        worst = ""
+        if ws.get("stratum"):
+            grp = f"{ws['group']}, " if ws.get("group") else ""
+            worst = f"{_num(ws.get('value'))} ({grp}{ws['stratum']}) {ws.get('verdict', '')}"
         out.append({"policy": POLICY_LABELS.get(r["policy"], r["policy"]), "attribute": r["attribute"],
                     "class": labels.get(r["class"], r["class"]), "metric": METRIC_LABELS.get(r["metric"], r["metric"]),
                     "raw": _num(r["raw_value"]), "raw_verdict": r["raw_verdict"],
+                    "pooled_as": "RR" if r["metric"] == "disparate_impact" else "RD",
                     "adjusted": _with_ci(r["value"], r["ci"]), "where": where, "verdict": r["verdict"],
-                    "adjustment": r["adjustment"]})
+                    "worst_stratum": worst, "adjustment": r["adjustment"]})
     return out
 
 
 def need_highlights(audit: dict) -> list[str]:
-    """Page-1 sentences: where a disparity appears, survives or is explained within need strata."""
+    """Page-1 sentences: where a disparity appears, survives or is explained after adjustment for need
+    (the pooled comparison), naming the failing group and its direction."""
     na = audit.get("need_adjusted", {})
     if not na.get("available"):
         return []
@@ -270,7 +277,11 @@ def need_highlights(audit: dict) -> list[str]:
             continue
         by_pol: dict[str, list[str]] = {}
         for r in hits:
-            grp = f" ({r['group']})" if r.get("group") and r["metric"] == "disparate_impact" else ""
+            grp = ""
+            if r.get("group") and r["verdict"] == "FAIL":
+                est = "RR" if r["metric"] == "disparate_impact" else "RD"
+                side = "below" if r["direction"] == "lower" else "above"
+                grp = f" ({r['group']} {side} {r['reference']}, {r['pool']}: {est} {_num(r['value'], 2)})"
             by_pol.setdefault(POLICY_LABELS.get(r["policy"], r["policy"]), []).append(
                 f"{r['attribute']}{grp}: {labels.get(r['class'], r['class'])}, "
                 f"{METRIC_LABELS.get(r['metric'], r['metric'])}")
@@ -279,7 +290,7 @@ def need_highlights(audit: dict) -> list[str]:
                        + ("; …" if len(items) > 6 else "") + ".")
     if not out:
         counts = {k: sum(v.get(k, 0) for v in na["counts"].values()) for k in ADJUSTMENT_TEXT}
-        out.append(f"No disparity beyond the tolerance appears, survives or is explained within need strata "
+        out.append(f"No disparity beyond the tolerance appears, survives or is explained after adjustment for need "
                    f"({counts['none']} none, {counts['unclear']} without a clear answer).")
     return out
 

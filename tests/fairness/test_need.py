@@ -136,3 +136,19 @@ def test_case_mix_is_explained_and_a_hidden_disparity_revealed():
     mp = a["results"]["model"]["g"]["treat"]["need_adjusted"]["pooled"][ALL_STRATA]
     assert mp["risk_ratio"]["by_group"]["B"]["verdict"] == PASS
     assert mp["risk_difference"]["by_group"]["B"]["verdict"] == PASS
+
+
+def test_page_one_names_the_pooled_failing_group_and_its_direction():
+    from cds.fairness.report import need_highlights, need_rows
+
+    a = audit_frame(_case_mix_table(), sensitive=["g"], policy_col=POLICIES, label_col=None, classes=TREAT,
+                    strata_col="need", thresholds=Thresholds(min_group_stays=30))
+    row = next(r for r in a["need_adjusted"]["rows"] if r["policy"] == "clinician"
+               and r["metric"] == "disparate_impact")
+    assert row["adjustment"] in ("revealed", "survives")
+    text = " ".join(need_highlights(a))
+    assert f"Clinicians: {ADJUSTMENT_TEXT[row['adjustment']]}" in text
+    assert f"g (B below A, {ALL_STRATA}: RR {row['value']:.2f}): treated, Disparate impact" in text
+    shown = next(r for r in need_rows(a) if r["policy"] == "Clinicians" and r["metric"] == "Disparate impact")
+    assert shown["where"] == f"B vs A, {ALL_STRATA}" and shown["pooled_as"] == "RR"
+    assert shown["worst_stratum"].endswith("FAIL") and "B, mild" in shown["worst_stratum"]

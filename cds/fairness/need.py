@@ -34,11 +34,11 @@ first). The per-stratum findings stay beside it, as detail.
 
 Why pools, not one pool of all six strata: the admission block and the later blocks are
 different decisions (whether to start antibiotics; whether to continue or escalate them), not
-levels of need. A bias in the start decision (the planted start delay: DI ≈ 0.75 in every
-admission stratum) is diluted to DI ≈ 0.95 when pooled with the far more numerous later
-blocks, where most patients are already treated; the common ratio that the Mantel–Haenszel
-estimator assumes does not hold across the two stages (Breslow–Day p < 1e-10 on a 20,000-admission
-population), while it does hold across the lactate bands of the admission block (p ≈ 0.35).
+levels of need. A bias in the start decision (the planted start delay) lowers the start rate in
+every admission stratum, but barely moves the far more numerous later blocks, where most
+patients are already treated: one pool of all six strata averages it away towards 1, and the
+common ratio that the Mantel–Haenszel estimator assumes does not hold across the two stages,
+while it does across the lactate bands of the admission block (docs/audit.md).
 So the strata are pooled over the need bands (lactate) within each decision stage.
 
 The strata of the sepsis domain are what the bedside team sees at the decision

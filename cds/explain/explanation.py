@@ -148,12 +148,16 @@ class AttentionWeights:
     order: list[int] | None = field(default=None, repr=False)  # the top-k columns, largest first
 
     def top(self) -> list[dict]:
-        order = (
-            self.order
-            if self.order is not None
-            else top_order(self.weights[None], self.ctx.top_k, by_abs=False)[0]
-        )
-        return _top(self.ctx, self.weights, self.values, "weight", order)
+        """The top-k features by weight (built once)."""
+        hit = self.__dict__.get("_top_cache")
+        if hit is None:
+            order = (
+                self.order
+                if self.order is not None
+                else top_order(self.weights[None], self.ctx.top_k, by_abs=False)[0]
+            )
+            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.weights, self.values, "weight", order)
+        return list(hit)
 
     @property
     def nearly_uniform(self) -> bool:
@@ -178,11 +182,13 @@ class Relevance:
     ctx: _Context = field(repr=False)
     order: list[int] | None = field(default=None, repr=False)  # the top-k columns by |R|
     target: str = "Q(s, a)"
+    # sum_i R_i when the batch computed it (row sums of the batch: the same float as values.sum())
+    sum_value: float | None = field(default=None, repr=False)
 
     @property
     def total(self) -> float:
         """sum_i R_i."""
-        return float(self.values.sum())
+        return float(self.values.sum()) if self.sum_value is None else self.sum_value
 
     @property
     def bias_relevance(self) -> float:
@@ -194,14 +200,20 @@ class Relevance:
         return self.bias_relevance / self.q_value if self.q_value != 0 else None
 
     def top(self) -> list[dict]:
-        order = (
-            self.order
-            if self.order is not None
-            else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
-        )
-        return _top(self.ctx, self.values, self.state, "relevance", order)
+        """The top-k features by |R| (built once: the record, the sentence and the flat table read it)."""
+        hit = self.__dict__.get("_top_cache")
+        if hit is None:
+            order = (
+                self.order
+                if self.order is not None
+                else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
+            )
+            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.values, self.state, "relevance", order)
+        return list(hit)
 
     def to_dict(self) -> dict:
+        total = self.total
+        bias = float(self.q_value) - total
         return {
             "target": self.target,
             "q_value": float(self.q_value),
@@ -210,9 +222,9 @@ class Relevance:
             "epsilon": self.ctx.eps,
             "per_feature": dict(zip(self.ctx.names, self.values.tolist())),
             "top": self.top(),
-            "sum": self.total,
-            "bias_relevance": self.bias_relevance,
-            "bias_share": self.bias_share,
+            "sum": total,
+            "bias_relevance": bias,
+            "bias_share": bias / self.q_value if self.q_value != 0 else None,
         }
 
 
@@ -238,6 +250,8 @@ class BehaviourInfo:
     def to_dict(self) -> dict:
         ratio = self.ratio.tolist()
         probs = self.probs.tolist()
+        labels = self.ctx.action_labels
+        n = len(labels)
         return {
             "rule": BEHAVIOUR_RULE,
             "threshold": float(self.threshold),
@@ -245,7 +259,8 @@ class BehaviourInfo:
             "ratio": ratio,
             "allowed_actions": list(self.allowed),
             "removed": [
-                {"action": a, "label": self.ctx.label(a), "prob": probs[a], "ratio": ratio[a]} for a in self.removed
+                {"action": a, "label": labels[a] if a < n else f"action {a}", "prob": probs[a], "ratio": ratio[a]}
+                for a in self.removed
             ],
         }
 
@@ -613,6 +628,7 @@ class Explainer:
         allowed = dec.allowed.tolist() if dec.allowed is not None else None
         n_cand = dec.candidates.sum(axis=1).tolist()
         rel_order = top_order(lrp.relevance, ctx.top_k, by_abs=True).tolist()
+        rel_sum, m_sum = lrp.relevance.sum(axis=1).tolist(), margin.relevance.sum(axis=1).tolist()
         m_order = top_order(margin.relevance, ctx.top_k, by_abs=True).tolist()
         att_order = (
             top_order(lrp.attention, ctx.top_k, by_abs=False).tolist() if lrp.attention is not None else None
@@ -664,7 +680,8 @@ class Explainer:
                     runner_up_label=ctx.label(rest[i]),
                     margin=m_target[i],
                     relevance=Relevance(
-                        margin.relevance[i], m_target[i], state[i], ctx, m_order[i], target="Q(s, a*) - Q(s, a2)"
+                        margin.relevance[i], m_target[i], state[i], ctx, m_order[i], target="Q(s, a*) - Q(s, a2)",
+                        sum_value=m_sum[i],
                     ),
                 )
             ood = None
@@ -677,7 +694,7 @@ class Explainer:
                     q_values=dec.q_values[i],
                     rule=rule,
                     attention=att,
-                    relevance=Relevance(lrp.relevance[i], target[i], state[i], ctx, rel_order[i]),
+                    relevance=Relevance(lrp.relevance[i], target[i], state[i], ctx, rel_order[i], sum_value=rel_sum[i]),
                     shield=shield,
                     ood=ood,
                     latency_ms=0.0,

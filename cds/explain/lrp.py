@@ -86,9 +86,26 @@ def stabilize(z, eps: float = EPSILON):
     return (np.where if _is_np(z) else torch.where)(z >= 0, z + eps, z - eps)
 
 
-def _ratio(z, g, eps: float):
-    """g * z / stab(z): the epsilon rule's factor on a linear layer's output."""
-    return g * z / stabilize(z, eps)
+def _ratio(z, g, eps):
+    """g * z / stab(z): the epsilon rule's factor on a linear layer's output (``eps`` a
+    :class:`_Factors`: stab(z) computed once per forward pass and reused)."""
+    return g * z / (eps.of(z) if isinstance(eps, _Factors) else stabilize(z, eps))
+
+
+class _Factors:
+    """stab(z) of each layer output z of one kept forward pass, computed on first use: the
+    backward passes of one forward pass (Q(s, a*) and the margin) share them."""
+
+    __slots__ = ("eps", "cache")
+
+    def __init__(self, eps: float):
+        self.eps, self.cache = float(eps), {}
+
+    def of(self, z):
+        hit = self.cache.get(id(z))
+        if hit is None or hit[0] is not z:
+            hit = self.cache[id(z)] = (z, stabilize(z, self.eps))  # z is kept: its id stays its own
+        return hit[1]
 
 
 def _relu(x):
@@ -469,7 +486,8 @@ class LRPNet:
             for x, (q, trace) in fwd.chunks:
                 n = x.shape[0]
                 b = None if vs is None else vs[start : start + n]
-                parts.append(self._backward(x, q, trace, acts[start : start + n], attention, b, account))
+                parts.append(self._backward(x, q, trace, acts[start : start + n], attention, b, account,
+                                            trace.setdefault("factors", _Factors(self.eps))))
                 start += n
         if len(parts) == 1 and _is_np(parts[0].relevance):
             return parts[0]
@@ -494,7 +512,11 @@ class LRPNet:
             raise ValueError(ERR_SHAPE.format(n=self.n_features, shape=x.shape))
         return x
 
-    def _backward(self, x, q, fwd: dict, a: np.ndarray, attention: bool, b=None, account: bool = False) -> LRPResult:
+    def _backward(
+        self, x, q, fwd: dict, a: np.ndarray, attention: bool, b=None, account: bool = False, eps=None
+    ) -> LRPResult:
+        """One backward pass; ``eps``: the stabiliser, or the forward pass's shared :class:`_Factors`."""
+        eps = self.eps if eps is None else eps
         rows = np.arange(x.shape[0])
         g = q * 0
         g[rows, a] = 1.0  # relevance at the top: Q(s, a) for the explained action only
@@ -505,15 +527,15 @@ class LRPNet:
             target = target.copy() if _is_np(target) else target.clone()
             target[has] = target[has] - q[has, b[has]]
         acc = [] if account else None
-        g = _mlp_backward(self.head, fwd["head"], g, self.eps, acc)
+        g = _mlp_backward(self.head, fwd["head"], g, eps, acc)
         if self.kind == "mlp":
             return _result(x * g, q, target, None, acc)
         g = self.final_ln.back(g, fwd["inv_f"], acc)[:, None, :]  # (B, 1, d): the CLS token
         last = len(self.blocks) - 1
         for i in range(last, -1, -1):
-            g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, self.eps, acc)
+            g = self.blocks[i].backward(g, fwd["blocks"][i], i == last, eps, acc)
         e = fwd["tokens"]
-        r = _ratio(e, g[:, self.n_prefix :], self.eps)  # (B, n_tokens, d)
+        r = _ratio(e, g[:, self.n_prefix :], eps)  # (B, n_tokens, d)
         if acc is not None:
             _absorb(acc, e, g[:, self.n_prefix :], r, self.b_tok.of(x))  # token biases b_i and eps
             if self.n_prefix:

@@ -49,7 +49,6 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from sklearn.tree import DecisionTreeClassifier
 
 from ..errors import CdsLoadError
 from ..io import atomic_path, write_json
@@ -133,6 +132,12 @@ class Rule:
         return f"{cond} → {self.action_label}"
 
     def to_dict(self) -> dict:
+        return dict(self._dict)
+
+    @cached_property
+    def _dict(self) -> dict:
+        # built once per leaf: every explanation that reaches the leaf copies it (the conditions'
+        # dicts are shared between those copies: read them, do not alter them)
         return {
             "text": self.text,
             "conditions": [c.to_dict() for c in self.conditions],
@@ -616,6 +621,9 @@ def fit_rules(
     names = tuple(feature_names)
     if len(names) != X.shape[1]:
         raise ValueError(ERR_RULES_SHAPE.format(n=len(names), names=", ".join(names), shape=X.shape))
+    # lazy: sklearn (with scipy) takes ~2 s to import and only fitting needs it; applying a loaded tree is numpy
+    from sklearn.tree import DecisionTreeClassifier
+
     clf = DecisionTreeClassifier(
         criterion="gini", max_depth=max_depth, min_samples_split=min_samples_split, random_state=seed
     )

@@ -394,12 +394,18 @@ def flat_arrow(states: pd.DataFrame, exps: list[Explanation]):
         "bias_share": np.array([np.nan if e.relevance.bias_share is None else e.relevance.bias_share for e in exps],
                                np.float64),
         "latency_ms": np.array([e.latency_ms for e in exps], np.float64),
-        "explanation": [_dumps(e.to_dict()) for e in exps],
+        # UTF-8 bytes straight into the string column (Arrow checks them; no decode and re-encode)
+        "explanation": [_dumps_bytes(e.to_dict()) for e in exps],
     }
     schema = flat_schema(n_actions)
     return pa.Table.from_arrays([pa.array(cols[f.name], type=f.type) for f in schema], schema=schema)
 
 
+def _dumps_bytes(obj) -> bytes:
+    """One compact JSON text as UTF-8 (orjson: far faster than json.dumps on an explanation record)."""
+    return orjson.dumps(obj, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
 def _dumps(obj) -> str:
-    """One compact JSON text (orjson: far faster than json.dumps on an explanation record)."""
-    return orjson.dumps(obj, default=_json_default, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+    """:func:`_dumps_bytes` as text."""
+    return _dumps_bytes(obj).decode()

@@ -356,3 +356,21 @@ def test_mlp_policy_is_explained_without_attention(ctx):
     assert d["relevance"]["sum"] + d["relevance"]["bias_relevance"] == pytest.approx(
         d["relevance"]["q_value"]
     )
+
+
+def test_batch_sums_and_cached_parts_leave_the_record_unchanged(ctx):
+    """The batch's row sums, the cached top lists and the per-leaf rule dicts give the same
+    record as building each part afresh, and a caller's edit of one record reaches no other."""
+    import dataclasses
+
+    e = ctx["explainer"].explain(ctx["test"].clinical[:8])[3]
+    fresh = dataclasses.replace(e.relevance, sum_value=None)
+    assert fresh.to_dict() == e.relevance.to_dict()
+    assert e.relevance.total == pytest.approx(float(e.relevance.values.sum()), abs=0)
+    d1 = e.to_dict()
+    d1["relevance"]["top"].append("x")
+    if d1["rule"] is not None:
+        d1["rule"]["text"] = "changed"
+    d2 = e.to_dict()
+    assert d2["relevance"]["top"] == e.relevance.top() and "x" not in d2["relevance"]["top"]
+    assert d2["rule"] is None or d2["rule"]["text"] == e.rule.rule.text

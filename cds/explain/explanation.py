@@ -46,6 +46,7 @@ from safetensors import safe_open
 from ..cohort.catalog import ACTION_LABELS, BY_NAME, N_ACTIONS
 from ..runs import load_policy, verify_artifacts
 from ..simulator.safety import RULE_NAMES, SAFETY_RULES
+from .complete import CompleteAttribution
 from .lrp import EPSILON, LRPNet
 from .ood import OODModel
 from .rules import Rule, RuleSet, flag_names, load_rules
@@ -83,6 +84,10 @@ LRP_RULES = {
         "attention products and its softmax rule, the LayerNorm scale held constant (Achtibat et al. 2024)"
     ),
 }
+COMPLETE_RULE = (
+    "multipliers with exact finite-difference rules (linear, ReLU and exp secants, the Shapley split of "
+    "products, closed-form secants of 1/Z and v^-1/2; Shrikumar et al. 2017): nothing held constant"
+)
 # the default rule through the attention: AttnLRP moved the decision margin more under deletion than the
 # constant-attention rule on the default synth_8000 run (benchmarks/RESULTS.md, docs/explanations.md §7)
 ATTENTION_RULE = "attnlrp"
@@ -266,6 +271,61 @@ class BehaviourInfo:
 
 
 @dataclass
+class CompleteRelevance:
+    """The margin's complete attribution against the training median patient r (DeepLIFT,
+    ``cds.explain.complete``): sums to m(s) - m(r) up to float rounding."""
+
+    values: np.ndarray  # (F,) R_i
+    margin: float  # m(s) = Q(s, a*) - Q(s, a2)
+    reference_margin: float  # m(r), the same two actions in the median patient
+    state: np.ndarray = field(repr=False)
+    ctx: _Context = field(repr=False)
+    order: list[int] | None = field(default=None, repr=False)  # the top-k columns by |R|
+    sum_value: float | None = field(default=None, repr=False)
+
+    @property
+    def target(self) -> float:
+        """m(s) - m(r): what the features account for."""
+        return float(self.margin) - float(self.reference_margin)
+
+    @property
+    def total(self) -> float:
+        return float(self.values.sum()) if self.sum_value is None else self.sum_value
+
+    @property
+    def unattributed(self) -> float:
+        """m(s) - m(r) - sum_i R_i (float rounding only)."""
+        return self.target - self.total
+
+    def top(self) -> list[dict]:
+        hit = self.__dict__.get("_top_cache")
+        if hit is None:
+            order = (
+                self.order
+                if self.order is not None
+                else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
+            )
+            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.values, self.state, "relevance", order)
+        return list(hit)
+
+    def to_dict(self) -> dict:
+        target, total = self.target, self.total
+        return {
+            "target": "m(s) - m(r), m = Q(., a*) - Q(., a2), r = the training median patient",
+            "method": "DeepLIFT",
+            "rule": COMPLETE_RULE,
+            "margin": float(self.margin),
+            "reference_margin": float(self.reference_margin),
+            "difference": target,
+            "per_feature": dict(zip(self.ctx.names, self.values.tolist())),
+            "top": self.top(),
+            "sum": total,
+            "unattributed": target - total,
+            "unattributed_share": (target - total) / target if target != 0 else None,
+        }
+
+
+@dataclass
 class Contrast:
     """Step 3: why the recommendation beats the runner-up (the best action left besides it)."""
 
@@ -273,6 +333,7 @@ class Contrast:
     runner_up_label: str
     margin: float  # Q(s, a*) - Q(s, a2)
     relevance: Relevance  # of the margin
+    complete: CompleteRelevance | None = None  # of m(s) - m(r) (None: the explainer has no reference)
 
     def to_dict(self) -> dict:
         return {
@@ -280,6 +341,7 @@ class Contrast:
             "runner_up_label": self.runner_up_label,
             "margin": float(self.margin),
             "relevance": self.relevance.to_dict(),
+            "complete": None if self.complete is None else self.complete.to_dict(),
         }
 
 
@@ -537,6 +599,11 @@ class Explainer:
         self.lrp = LRPNet(self.policy.learner.online, eps=self.eps, attention_rule=self.attention_rule)
         self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
         # the behaviour model (an MLP) snapshotted the same way: its probabilities in numpy
+        self.complete = (
+            CompleteAttribution.from_featurizer(self.lrp, self.featurizer)
+            if getattr(self.featurizer, "medians", None) is not None
+            else None
+        )
         bc = getattr(self.policy.learner, "bc", None)
         self._bc = LRPNet(bc) if bc is not None and self.policy.bcq_threshold is not None else None
 
@@ -630,6 +697,16 @@ class Explainer:
         rel_order = top_order(lrp.relevance, ctx.top_k, by_abs=True).tolist()
         rel_sum, m_sum = lrp.relevance.sum(axis=1).tolist(), margin.relevance.sum(axis=1).tolist()
         m_order = top_order(margin.relevance, ctx.top_k, by_abs=True).tolist()
+        comp = c_order = c_sum = c_ms = c_mr = None
+        c_row = np.full(n, -1)
+        has_rest = np.flatnonzero(np.asarray(rest) >= 0)
+        if self.complete is not None and len(has_rest):
+            comp = self.complete(scaled[has_rest], dec.actions[has_rest], np.asarray(rest)[has_rest])
+            c_row[has_rest] = np.arange(len(has_rest))
+            c_order = top_order(comp.relevance, ctx.top_k, by_abs=True).tolist()
+            c_sum, c_ms, c_mr = (comp.relevance.sum(axis=1).tolist(), comp.margin.tolist(),
+                                 comp.reference_margin.tolist())
+        c_row = c_row.tolist()
         att_order = (
             top_order(lrp.attention, ctx.top_k, by_abs=False).tolist() if lrp.attention is not None else None
         )
@@ -675,7 +752,11 @@ class Explainer:
                 )
             contrast = None
             if rest[i] >= 0:
+                j = c_row[i]
                 contrast = Contrast(
+                    complete=None if j < 0 else CompleteRelevance(
+                        comp.relevance[j], c_ms[j], c_mr[j], state[i], ctx, c_order[j], sum_value=c_sum[j]
+                    ),
                     runner_up=rest[i],
                     runner_up_label=ctx.label(rest[i]),
                     margin=m_target[i],

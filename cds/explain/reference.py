@@ -74,10 +74,7 @@ class ReferenceAttribution:
     @classmethod
     def from_featurizer(cls, net, featurizer, *, steps: int = STEPS) -> "ReferenceAttribution":
         """Reference = the training median patient (clinical columns; one-hot columns per state)."""
-        med = np.asarray(featurizer.medians, dtype=np.float64)[None, :]
-        nc = len(featurizer.features)
-        z = (featurizer.scale(med, _first_category(featurizer)))[0].astype(np.float64)
-        return cls(net, z, n_clinical=nc, steps=steps)
+        return cls(net, median_reference(featurizer), n_clinical=len(featurizer.features), steps=steps)
 
     def references(self, x: np.ndarray) -> np.ndarray:
         r = np.broadcast_to(self.reference, x.shape).copy()
@@ -115,6 +112,13 @@ class ReferenceAttribution:
         mx = q[:B][rows, a] - q[:B][rows, b]
         mr = q[B:][rows, a] - q[B:][rows, b]
         return ReferenceResult(d * grad, mx - mr, mx, mr)
+
+
+def median_reference(featurizer) -> np.ndarray:
+    """(F,) the training median patient, scaled (one-hot columns: the first category's; the
+    attributions replace them by each state's own)."""
+    med = np.asarray(featurizer.medians, dtype=np.float64)[None, :]
+    return featurizer.scale(med, _first_category(featurizer))[0].astype(np.float64)
 
 
 def _first_category(featurizer):

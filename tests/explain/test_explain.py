@@ -374,3 +374,24 @@ def test_batch_sums_and_cached_parts_leave_the_record_unchanged(ctx):
     d2 = e.to_dict()
     assert d2["relevance"]["top"] == e.relevance.top() and "x" not in d2["relevance"]["top"]
     assert d2["rule"] is None or d2["rule"]["text"] == e.rule.rule.text
+
+
+def test_record_carries_the_complete_attribution_of_the_margin(ctx):
+    """contrast.complete sums to m(s) - m(r) (r the training median patient) up to float32
+    rounding, for the same two actions as the LRP of the margin."""
+    ex, test = ctx["explainer"], ctx["test"]
+    shares = []
+    for e in ex.explain(test.clinical[:200]):
+        if e.contrast is None:
+            continue
+        c = json.loads(json.dumps(e.to_dict()))["contrast"]
+        comp = c["complete"]
+        assert comp["margin"] == pytest.approx(c["margin"], abs=1e-6)
+        assert comp["difference"] == pytest.approx(comp["margin"] - comp["reference_margin"], abs=1e-12)
+        assert comp["sum"] == pytest.approx(sum(comp["per_feature"].values()), abs=1e-5)
+        assert comp["sum"] + comp["unattributed"] == pytest.approx(comp["difference"], abs=1e-12)
+        assert [t["feature"] for t in comp["top"]] == sorted(
+            comp["per_feature"], key=lambda f: -abs(comp["per_feature"][f]))[: len(comp["top"])]
+        if abs(comp["difference"]) >= 1e-3:
+            shares.append(abs(comp["unattributed_share"]))
+    assert shares and np.median(shares) < 1e-4 and max(shares) < 1e-2

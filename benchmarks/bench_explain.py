@@ -21,7 +21,8 @@ over ``repeats``:
 - deletion (margin and Q, MoRF and LeRF, conditional imputation) and alignment with the
   per-state true drivers, every ranking against its baselines;
 - completeness: the share of LRP left on the biases and [CLS], the layer-by-layer
-  conservation error, and the reference attribution's unattributed share;
+  conservation error, and the unattributed share of the reference attribution
+  (integrated gradients) and of the record's complete attribution (DeepLIFT);
 - a peer: epsilon-LRP of an MLP Q-network, ours against zennit's, batched.
 """
 
@@ -94,8 +95,14 @@ def _timed(fn, n: int) -> list[float]:
 
 def latency(ex, test, states: int, repeats: int) -> dict:
     idx = np.linspace(0, len(test.clinical) - 1, states).round().astype(int)
+    from cds.explain.explanation import runner_up
+
     C, S = test.clinical, test.scaled
-    X = ex.rule_inputs(C, S, ex.decide(C, S).candidates if ex.rules.uses_allowed_flags else None)
+    dec = ex.decide(C, S)
+    X = ex.rule_inputs(C, S, dec.candidates if ex.rules.uses_allowed_flags else None)
+    a_star = dec.actions
+    a_two = runner_up(dec.q_values, dec.candidates, dec.actions)
+    a_two = np.where(a_two >= 0, a_two, (a_star + 1) % dec.q_values.shape[1])  # timing only: any second action
     one = lambda i: ex.explain(C[idx[i] : idx[i] + 1], scaled=S[idx[i] : idx[i] + 1])  # noqa: E731
     parts = {
         "full explanation": one,
@@ -104,6 +111,9 @@ def latency(ex, test, states: int, repeats: int) -> dict:
             C[idx[i] : idx[i] + 1], S[idx[i] : idx[i] + 1]
         ),
         "  rule (tree walk)": lambda i: ex.rules.rule(int(ex.rules.apply(X[idx[i] : idx[i] + 1])[0])),
+        "  complete attribution of the margin (DeepLIFT)": lambda i: ex.complete(
+            S[idx[i] : idx[i] + 1], np.array([a_star[idx[i]]]), np.array([a_two[idx[i]]])
+        ),
         "  OOD distance": lambda i: ex.ood.distance(S[idx[i] : idx[i] + 1]),
         "  scale a clinical state": lambda i: ex.featurizer.scale(C[idx[i] : idx[i] + 1]),
     }
@@ -224,6 +234,22 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
         "reference_abs_share_p90": float(np.nanpercentile(ig_share, 90)),
         "reference_ms_per_state": ig_ms,
     }
+    # the record's complete attribution (DeepLIFT against the same median patient), every state with a runner-up
+    t = time.perf_counter()
+    comp = ex.complete(S[has], dec.actions[has], rest[has])
+    comp_ms = (time.perf_counter() - t) * 1e3 / int(has.sum())
+    comp_share = np.abs(comp.unattributed_share)
+    comp_big = np.abs(comp.target) >= 1e-3
+    completeness.update({
+        "complete_n": int(has.sum()),
+        "complete_abs_share_median": float(np.nanmedian(comp_share)),
+        "complete_abs_share_p90": float(np.nanpercentile(comp_share, 90)),
+        "complete_abs_share_max_big": float(comp_share[comp_big].max()),
+        "complete_abs_unattributed_max": float(np.abs(comp.unattributed).max()),
+        "complete_ms_per_state_batched": comp_ms,
+    })
+    comp_rel = np.zeros_like(S, dtype=np.float64)
+    comp_rel[has] = comp.relevance
     # deletion with the reference attribution as one more ranking (on the states it was computed on)
     extra_rel = np.zeros_like(S, dtype=np.float64)
     extra_rel[ig_idx] = ref.relevance
@@ -231,8 +257,13 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     other = "constant" if ex.attention_rule == "attnlrp" else "attnlrp"
     alt = LRPNet(ex.policy.learner.online, attention_rule=other)
     alt_rel = alt.relevance(alt.forward(S), dec.actions, against=np.where(has, rest, -1), attention=False)
-    deletion = deletion_curves(ex, C, scaled=S, extra={f"contrast ({other} rule)": alt_rel.relevance})
-    deletion_ref = deletion_curves(ex, C[ig_idx], scaled=S[ig_idx], extra={"reference": ref.relevance}, k_max=5)
+    deletion = deletion_curves(
+        ex, C, scaled=S, extra={f"contrast ({other} rule)": alt_rel.relevance, "complete (DeepLIFT)": comp_rel}
+    )
+    deletion_ref = deletion_curves(
+        ex, C[ig_idx], scaled=S[ig_idx], extra={"reference": ref.relevance, "complete (DeepLIFT)": comp_rel[ig_idx]},
+        k_max=5,
+    )
     truth = hidden_truth(cohort, test, sub)
     align = None
     if truth is not None:
@@ -417,7 +448,16 @@ def report(
     ours = dl["methods"]["contrast"]["morf"]["margin_change"][:5]
     beats = all(all(o > b for o, b in zip(ours, dl["methods"][x]["morf"]["margin_change"][:5])) for x in base)
     L += ["", f"Target: the default (contrast) moves the margin more than random, constant and |z| at every "
-          f"k <= 5: **{'met' if beats else 'missed'}**.", ""]
+          f"k <= 5: **{'met' if beats else 'missed'}**."]
+    cm = dl["methods"].get("complete (DeepLIFT)")
+    if cm is not None:
+        cm5 = cm["morf"]["margin_change"][:5]
+        cb = all(all(o > b for o, b in zip(cm5, dl["methods"][x]["morf"]["margin_change"][:5])) for x in base)
+        wins = sum(o > c for o, c in zip(cm5, ours))
+        L.append(f"The complete attribution (`contrast.complete`) beats random, constant and |z| at every k <= 5: "
+                 f"**{'yes' if cb else 'no'}**; it moves the margin more than the default at {wins} of the 5 k, area "
+                 f"{cm['area_margin']:.4f} against {dl['methods']['contrast']['area_margin']:.4f}.")
+    L.append("")
     dr = faith["deletion_reference"]
     L += [
         f"The same on the {dr['n_states']:,} states of the reference attribution: area (margin) "
@@ -453,8 +493,13 @@ def report(
         f"(float64). The reference attribution (integrated gradients of the margin from the training median patient, "
         f"{c['reference_steps']} Gauss-Legendre nodes, {c['reference_n']:,} states) leaves a median |unattributed "
         f"share| of **{c['reference_abs_share_median']:.3f}** (P90 {c['reference_abs_share_p90']:.3f}), at "
-        f"{c['reference_ms_per_state']:.1f} ms per state. Target <= 0.05: "
-        f"**{'met' if c['reference_abs_share_median'] <= 0.05 else 'missed'}**.",
+        f"{c['reference_ms_per_state']:.1f} ms per state. The record's complete attribution (`contrast.complete`: "
+        f"DeepLIFT of the margin against the same median patient, float32, {c['complete_n']:,} states) leaves a median "
+        f"|unattributed share| of **{c['complete_abs_share_median']:.1e}** (P90 {c['complete_abs_share_p90']:.1e}; at "
+        f"most {c['complete_abs_share_max_big']:.1e} where |m(s) - m(r)| >= 1e-3; |unattributed| at most "
+        f"{c['complete_abs_unattributed_max']:.1e} in Q units), at "
+        f"{c['complete_ms_per_state_batched']:.3f} ms per state batched. Target <= 0.05 in the record: "
+        f"**{'met' if c['complete_abs_share_median'] <= 0.05 else 'missed'}**.",
     ]
     if peer is not None:
         L += [

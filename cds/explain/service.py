@@ -19,6 +19,8 @@ and renamed into place (stdout receives it only once all rows passed): bad input
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
 import shutil
 import sys
@@ -273,9 +275,26 @@ def iter_explained(run, file: str | os.PathLike, *, chunk_rows: int | None = Non
     for chunk in iter_states(file, feat, chunk_rows=chunk_rows):
         attrs = chunk.states[list(feat.sensitive)] if feat.sensitive else None
         scaled = feat.scale(chunk.clinical, attrs)
-        with single_thread():  # not held across the yield: the consumer's thread count is its own
+        with single_thread(), gc_paused():  # neither held across the yield: the consumer's settings are its own
             exps = explainer.explain(chunk.clinical, scaled=scaled)
         yield chunk.states, exps
+
+
+@contextlib.contextmanager
+def gc_paused():
+    """Python's cycle collector off while a chunk's records are built (and back as it was
+    after). A chunk allocates some hundred thousand small dicts, lists and records, which
+    trigger full collections that walk every live object (torch's included): a third of the
+    time of ``Explainer.explain`` on a 2,000-state chunk. The records hold no reference
+    cycles, so reference counting frees them as before and memory stays flat; what cycles
+    other code makes meanwhile are collected once the collector is back."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def recommend_table(run, file: str | os.PathLike) -> tuple[pd.DataFrame, list[Explanation]]:
@@ -300,7 +319,9 @@ def _records(states: pd.DataFrame, exps: list[Explanation]) -> Iterator[dict]:
 
 def _write_jsonl(chunks, fh) -> None:
     for states, exps in chunks:
-        fh.write("".join(_dumps(rec) + "\n" for rec in _records(states, exps)))
+        with gc_paused():
+            text = "".join(_dumps(rec) + "\n" for rec in _records(states, exps))
+        fh.write(text)
 
 
 def recommendation_lines(run, file: str | os.PathLike) -> list[str]:
@@ -341,7 +362,8 @@ def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike) -> Path
                 writer = None
                 try:
                     for states, exps in chunks:
-                        table = flat_arrow(states, exps)
+                        with gc_paused():
+                            table = flat_arrow(states, exps)
                         if writer is None:
                             writer = pq.ParquetWriter(tmp, table.schema)
                         writer.write_table(table)

@@ -395,3 +395,25 @@ def test_record_carries_the_complete_attribution_of_the_margin(ctx):
         if abs(comp["difference"]) >= 1e-3:
             shares.append(abs(comp["unattributed_share"]))
     assert shares and np.median(shares) < 1e-4 and max(shares) < 1e-2
+
+
+def test_gc_paused_restores_the_collector():
+    import gc
+
+    from cds.explain.service import gc_paused
+
+    assert gc.isenabled()
+    with gc_paused():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with gc_paused():
+            pass
+        assert not gc.isenabled()  # left as the caller had it
+    finally:
+        gc.enable()
+    with pytest.raises(RuntimeError):
+        with gc_paused():
+            raise RuntimeError("x")
+    assert gc.isenabled()

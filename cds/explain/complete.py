@@ -2,9 +2,8 @@
 
 LRP of m = Q(s, a*) - Q(s, a2) leaves part of m on the biases and the [CLS] token; the
 integrated gradients of ``reference.py`` close that gap only up to quadrature error, which
-falls slowly (ReLU makes the gradient jump along the path: about 1/steps; a median 3.6 % of
-m(s) - m(r) left at 32 nodes, 7.6 % at 16, on the default synth_8000 run) at 32 forward and
-backward passes per state.
+falls slowly (ReLU units switching along the path make the gradient jump: roughly 1/steps),
+at one forward and backward pass per node (benchmarks/bench_explain.py measures 32).
 
 This module computes instead the DeepLIFT attribution (Shrikumar et al. 2017) of
 m(s) - m(r), r the training median patient (with the state's own sensitive-attribute

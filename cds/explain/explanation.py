@@ -9,7 +9,9 @@ A recommendation is made in three steps, and its explanation follows them:
    removed, each with the rules it breaks);
 3. the Q-network picks the best of what is left (``contrast``: why the recommendation a*
    beats the runner-up a2, the best action left besides a*: LRP of the margin
-   Q(s, a*) - Q(s, a2), so that what does not differ between the two actions cancels).
+   m = Q(s, a*) - Q(s, a2), so that what does not differ between the two actions cancels;
+   and ``contrast.complete``, the DeepLIFT attribution of m(s) - m(r) against the training
+   median patient r, which sums to it up to float rounding: ``cds.explain.complete``).
 
 ``Explainer.explain(states)`` takes a batch of states in clinical units and returns one
 :class:`Explanation` per state, whose ``to_dict()`` has the keys of ``RECORD_KEYS``:

@@ -267,7 +267,8 @@ def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     truth = hidden_truth(cohort, test, sub)
     align = None
     if truth is not None:
-        align = alignment(ex, C, scaled=S, truth_state=truth[0], truth_params=truth[1], ks=(1, 3, 5))
+        align = alignment(ex, C, scaled=S, truth_state=truth[0], truth_params=truth[1], ks=(1, 3, 5),
+                          extra={"complete (DeepLIFT)": comp_rel})
     return {"layers": layers, "completeness": completeness, "deletion": deletion,
             "deletion_reference": deletion_ref, "alignment": align}
 

@@ -276,11 +276,13 @@ def alignment(
     stay_attrs=None,
     ks=ALIGN_K,
     seed: int = 0,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> dict | None:
     """Alignment of every ranking with the per-state true drivers of the decision, with the
     chance rate and the shuffled-action control (module docstring); None outside the
     sepsis domain. ``truth_state`` / ``truth_params``: the hidden state and constants of
-    each row (``cds.simulator.physiology`` types)."""
+    each row (``cds.simulator.physiology`` types). ``extra``: more attributions to rank by,
+    name -> (B, F) relevance of every row (ranked by |R|, as in :func:`deletion_curves`)."""
     feat = explainer.featurizer
     names = list(feat.features)
     if not alignment_applies(names, explainer.policy.n_actions):
@@ -306,6 +308,8 @@ def alignment(
         n_clinical=nc,
         seed=seed,
     )
+    for name, rel in (extra or {}).items():
+        orders[name] = _order(np.abs(np.asarray(rel)[keep, :nc]))
     out = {
         "k": list(ks),
         "n_states": int(len(keep)),

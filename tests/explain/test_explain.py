@@ -417,3 +417,18 @@ def test_gc_paused_restores_the_collector():
         with gc_paused():
             raise RuntimeError("x")
     assert gc.isenabled()
+
+
+def test_alignment_scores_an_extra_ranking_like_the_built_in_one(ctx):
+    """An extra attribution equal to the LRP of the margin scores exactly what `contrast` scores."""
+    from cds.explain import alignment
+    from cds.explain.pipeline import hidden_truth
+
+    ex, test = ctx["explainer"], ctx["test"]
+    sub = np.arange(min(150, len(test.clinical)))
+    truth = hidden_truth(ctx["cohort"], test, sub)
+    C, S = test.clinical[sub], test.scaled[sub]
+    margin = ex.decide_and_attribute(C, S)[3]
+    out = alignment(ex, C, scaled=S, truth_state=truth[0], truth_params=truth[1], ks=(1, 3),
+                    extra={"same": margin.relevance})
+    assert out["methods"]["same"] == out["methods"]["contrast"]

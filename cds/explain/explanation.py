@@ -454,6 +454,13 @@ class Explanation:
                 f"  why not {c.runner_up_label} (margin {c.margin:+.3f}; LRP of the margin): {rel}; "
                 f"features sum to {c.relevance.total:+.3f}, biases absorb {c.relevance.bias_relevance:+.3f}"
             )
+            if c.complete is not None:
+                k = c.complete
+                rel = ", ".join(f"{t['feature']} = {_value(t)} ({t['relevance']:+.3f})" for t in k.top())
+                lines.append(
+                    f"  against the training median patient (margin there {k.reference_margin:+.3f}; DeepLIFT, "
+                    f"complete): {rel}; features sum to {k.total:+.3f} of {k.target:+.3f}"
+                )
         if self.rule is None:
             lines.append("  rule: (no rules.json in this run)")
         elif not self.rule.shown:

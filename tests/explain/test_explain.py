@@ -432,3 +432,11 @@ def test_alignment_scores_an_extra_ranking_like_the_built_in_one(ctx):
     out = alignment(ex, C, scaled=S, truth_state=truth[0], truth_params=truth[1], ks=(1, 3),
                     extra={"same": margin.relevance})
     assert out["methods"]["same"] == out["methods"]["contrast"]
+
+
+def test_text_shows_the_complete_attribution(ctx):
+    e = next(x for x in ctx["explainer"].explain(ctx["test"].clinical[:50]) if x.contrast is not None)
+    k = e.contrast.complete
+    line = next(ln for ln in e.text().splitlines() if "against the training median patient" in ln)
+    assert f"margin there {k.reference_margin:+.3f}" in line and f"of {k.target:+.3f}" in line
+    assert k.top()[0]["feature"] in line

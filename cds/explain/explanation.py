@@ -9,7 +9,9 @@ A recommendation is made in three steps, and its explanation follows them:
    removed, each with the rules it breaks);
 3. the Q-network picks the best of what is left (``contrast``: why the recommendation a*
    beats the runner-up a2, the best action left besides a*: LRP of the margin
-   Q(s, a*) - Q(s, a2), so that what does not differ between the two actions cancels).
+   m = Q(s, a*) - Q(s, a2), so that what does not differ between the two actions cancels;
+   and ``contrast.complete``, the DeepLIFT attribution of m(s) - m(r) against the training
+   median patient r, which sums to it up to float rounding: ``cds.explain.complete``).
 
 ``Explainer.explain(states)`` takes a batch of states in clinical units and returns one
 :class:`Explanation` per state, whose ``to_dict()`` has the keys of ``RECORD_KEYS``:
@@ -46,6 +48,7 @@ from safetensors import safe_open
 from ..cohort.catalog import ACTION_LABELS, BY_NAME, N_ACTIONS
 from ..runs import load_policy, verify_artifacts
 from ..simulator.safety import RULE_NAMES, SAFETY_RULES
+from .complete import CompleteAttribution
 from .lrp import EPSILON, LRPNet
 from .ood import OODModel
 from .rules import Rule, RuleSet, flag_names, load_rules
@@ -83,6 +86,10 @@ LRP_RULES = {
         "attention products and its softmax rule, the LayerNorm scale held constant (Achtibat et al. 2024)"
     ),
 }
+COMPLETE_RULE = (
+    "multipliers with exact finite-difference rules (linear, ReLU and exp secants, the Shapley split of "
+    "products, closed-form secants of 1/Z and v^-1/2; Shrikumar et al. 2017): nothing held constant"
+)
 # the default rule through the attention: AttnLRP moved the decision margin more under deletion than the
 # constant-attention rule on the default synth_8000 run (benchmarks/RESULTS.md, docs/explanations.md §7)
 ATTENTION_RULE = "attnlrp"
@@ -148,12 +155,16 @@ class AttentionWeights:
     order: list[int] | None = field(default=None, repr=False)  # the top-k columns, largest first
 
     def top(self) -> list[dict]:
-        order = (
-            self.order
-            if self.order is not None
-            else top_order(self.weights[None], self.ctx.top_k, by_abs=False)[0]
-        )
-        return _top(self.ctx, self.weights, self.values, "weight", order)
+        """The top-k features by weight (built once)."""
+        hit = self.__dict__.get("_top_cache")
+        if hit is None:
+            order = (
+                self.order
+                if self.order is not None
+                else top_order(self.weights[None], self.ctx.top_k, by_abs=False)[0]
+            )
+            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.weights, self.values, "weight", order)
+        return list(hit)
 
     @property
     def nearly_uniform(self) -> bool:
@@ -178,11 +189,13 @@ class Relevance:
     ctx: _Context = field(repr=False)
     order: list[int] | None = field(default=None, repr=False)  # the top-k columns by |R|
     target: str = "Q(s, a)"
+    # sum_i R_i when the batch computed it (row sums of the batch: the same float as values.sum())
+    sum_value: float | None = field(default=None, repr=False)
 
     @property
     def total(self) -> float:
         """sum_i R_i."""
-        return float(self.values.sum())
+        return float(self.values.sum()) if self.sum_value is None else self.sum_value
 
     @property
     def bias_relevance(self) -> float:
@@ -194,14 +207,20 @@ class Relevance:
         return self.bias_relevance / self.q_value if self.q_value != 0 else None
 
     def top(self) -> list[dict]:
-        order = (
-            self.order
-            if self.order is not None
-            else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
-        )
-        return _top(self.ctx, self.values, self.state, "relevance", order)
+        """The top-k features by |R| (built once: the record, the sentence and the flat table read it)."""
+        hit = self.__dict__.get("_top_cache")
+        if hit is None:
+            order = (
+                self.order
+                if self.order is not None
+                else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
+            )
+            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.values, self.state, "relevance", order)
+        return list(hit)
 
     def to_dict(self) -> dict:
+        total = self.total
+        bias = float(self.q_value) - total
         return {
             "target": self.target,
             "q_value": float(self.q_value),
@@ -210,9 +229,9 @@ class Relevance:
             "epsilon": self.ctx.eps,
             "per_feature": dict(zip(self.ctx.names, self.values.tolist())),
             "top": self.top(),
-            "sum": self.total,
-            "bias_relevance": self.bias_relevance,
-            "bias_share": self.bias_share,
+            "sum": total,
+            "bias_relevance": bias,
+            "bias_share": bias / self.q_value if self.q_value != 0 else None,
         }
 
 
@@ -238,6 +257,8 @@ class BehaviourInfo:
     def to_dict(self) -> dict:
         ratio = self.ratio.tolist()
         probs = self.probs.tolist()
+        labels = self.ctx.action_labels
+        n = len(labels)
         return {
             "rule": BEHAVIOUR_RULE,
             "threshold": float(self.threshold),
@@ -245,8 +266,64 @@ class BehaviourInfo:
             "ratio": ratio,
             "allowed_actions": list(self.allowed),
             "removed": [
-                {"action": a, "label": self.ctx.label(a), "prob": probs[a], "ratio": ratio[a]} for a in self.removed
+                {"action": a, "label": labels[a] if a < n else f"action {a}", "prob": probs[a], "ratio": ratio[a]}
+                for a in self.removed
             ],
+        }
+
+
+@dataclass
+class CompleteRelevance:
+    """The margin's complete attribution against the training median patient r (DeepLIFT,
+    ``cds.explain.complete``): sums to m(s) - m(r) up to float rounding."""
+
+    values: np.ndarray  # (F,) R_i
+    margin: float  # m(s) = Q(s, a*) - Q(s, a2)
+    reference_margin: float  # m(r), the same two actions in the median patient
+    state: np.ndarray = field(repr=False)
+    ctx: _Context = field(repr=False)
+    order: list[int] | None = field(default=None, repr=False)  # the top-k columns by |R|
+    sum_value: float | None = field(default=None, repr=False)
+
+    @property
+    def target(self) -> float:
+        """m(s) - m(r): what the features account for."""
+        return float(self.margin) - float(self.reference_margin)
+
+    @property
+    def total(self) -> float:
+        return float(self.values.sum()) if self.sum_value is None else self.sum_value
+
+    @property
+    def unattributed(self) -> float:
+        """m(s) - m(r) - sum_i R_i (float rounding only)."""
+        return self.target - self.total
+
+    def top(self) -> list[dict]:
+        hit = self.__dict__.get("_top_cache")
+        if hit is None:
+            order = (
+                self.order
+                if self.order is not None
+                else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
+            )
+            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.values, self.state, "relevance", order)
+        return list(hit)
+
+    def to_dict(self) -> dict:
+        target, total = self.target, self.total
+        return {
+            "target": "m(s) - m(r), m = Q(., a*) - Q(., a2), r = the training median patient",
+            "method": "DeepLIFT",
+            "rule": COMPLETE_RULE,
+            "margin": float(self.margin),
+            "reference_margin": float(self.reference_margin),
+            "difference": target,
+            "per_feature": dict(zip(self.ctx.names, self.values.tolist())),
+            "top": self.top(),
+            "sum": total,
+            "unattributed": target - total,
+            "unattributed_share": (target - total) / target if target != 0 else None,
         }
 
 
@@ -258,6 +335,7 @@ class Contrast:
     runner_up_label: str
     margin: float  # Q(s, a*) - Q(s, a2)
     relevance: Relevance  # of the margin
+    complete: CompleteRelevance | None = None  # of m(s) - m(r) (None: the explainer has no reference)
 
     def to_dict(self) -> dict:
         return {
@@ -265,6 +343,7 @@ class Contrast:
             "runner_up_label": self.runner_up_label,
             "margin": float(self.margin),
             "relevance": self.relevance.to_dict(),
+            "complete": None if self.complete is None else self.complete.to_dict(),
         }
 
 
@@ -375,6 +454,13 @@ class Explanation:
                 f"  why not {c.runner_up_label} (margin {c.margin:+.3f}; LRP of the margin): {rel}; "
                 f"features sum to {c.relevance.total:+.3f}, biases absorb {c.relevance.bias_relevance:+.3f}"
             )
+            if c.complete is not None:
+                k = c.complete
+                rel = ", ".join(f"{t['feature']} = {_value(t)} ({t['relevance']:+.3f})" for t in k.top())
+                lines.append(
+                    f"  against the training median patient (margin there {k.reference_margin:+.3f}; DeepLIFT, "
+                    f"complete): {rel}; features sum to {k.total:+.3f} of {k.target:+.3f}"
+                )
         if self.rule is None:
             lines.append("  rule: (no rules.json in this run)")
         elif not self.rule.shown:
@@ -522,6 +608,11 @@ class Explainer:
         self.lrp = LRPNet(self.policy.learner.online, eps=self.eps, attention_rule=self.attention_rule)
         self.method = "rollout" if self.lrp.has_attention and len(self.lrp.blocks) > 1 else "cls"
         # the behaviour model (an MLP) snapshotted the same way: its probabilities in numpy
+        self.complete = (
+            CompleteAttribution.from_featurizer(self.lrp, self.featurizer)
+            if getattr(self.featurizer, "medians", None) is not None
+            else None
+        )
         bc = getattr(self.policy.learner, "bc", None)
         self._bc = LRPNet(bc) if bc is not None and self.policy.bcq_threshold is not None else None
 
@@ -613,7 +704,18 @@ class Explainer:
         allowed = dec.allowed.tolist() if dec.allowed is not None else None
         n_cand = dec.candidates.sum(axis=1).tolist()
         rel_order = top_order(lrp.relevance, ctx.top_k, by_abs=True).tolist()
+        rel_sum, m_sum = lrp.relevance.sum(axis=1).tolist(), margin.relevance.sum(axis=1).tolist()
         m_order = top_order(margin.relevance, ctx.top_k, by_abs=True).tolist()
+        comp = c_order = c_sum = c_ms = c_mr = None
+        c_row = np.full(n, -1)
+        has_rest = np.flatnonzero(np.asarray(rest) >= 0)
+        if self.complete is not None and len(has_rest):
+            comp = self.complete(scaled[has_rest], dec.actions[has_rest], np.asarray(rest)[has_rest])
+            c_row[has_rest] = np.arange(len(has_rest))
+            c_order = top_order(comp.relevance, ctx.top_k, by_abs=True).tolist()
+            c_sum, c_ms, c_mr = (comp.relevance.sum(axis=1).tolist(), comp.margin.tolist(),
+                                 comp.reference_margin.tolist())
+        c_row = c_row.tolist()
         att_order = (
             top_order(lrp.attention, ctx.top_k, by_abs=False).tolist() if lrp.attention is not None else None
         )
@@ -659,12 +761,17 @@ class Explainer:
                 )
             contrast = None
             if rest[i] >= 0:
+                j = c_row[i]
                 contrast = Contrast(
+                    complete=None if j < 0 else CompleteRelevance(
+                        comp.relevance[j], c_ms[j], c_mr[j], state[i], ctx, c_order[j], sum_value=c_sum[j]
+                    ),
                     runner_up=rest[i],
                     runner_up_label=ctx.label(rest[i]),
                     margin=m_target[i],
                     relevance=Relevance(
-                        margin.relevance[i], m_target[i], state[i], ctx, m_order[i], target="Q(s, a*) - Q(s, a2)"
+                        margin.relevance[i], m_target[i], state[i], ctx, m_order[i], target="Q(s, a*) - Q(s, a2)",
+                        sum_value=m_sum[i],
                     ),
                 )
             ood = None
@@ -677,7 +784,7 @@ class Explainer:
                     q_values=dec.q_values[i],
                     rule=rule,
                     attention=att,
-                    relevance=Relevance(lrp.relevance[i], target[i], state[i], ctx, rel_order[i]),
+                    relevance=Relevance(lrp.relevance[i], target[i], state[i], ctx, rel_order[i], sum_value=rel_sum[i]),
                     shield=shield,
                     ood=ood,
                     latency_ms=0.0,

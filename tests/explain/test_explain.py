@@ -356,3 +356,87 @@ def test_mlp_policy_is_explained_without_attention(ctx):
     assert d["relevance"]["sum"] + d["relevance"]["bias_relevance"] == pytest.approx(
         d["relevance"]["q_value"]
     )
+
+
+def test_batch_sums_and_cached_parts_leave_the_record_unchanged(ctx):
+    """The batch's row sums, the cached top lists and the per-leaf rule dicts give the same
+    record as building each part afresh, and a caller's edit of one record reaches no other."""
+    import dataclasses
+
+    e = ctx["explainer"].explain(ctx["test"].clinical[:8])[3]
+    fresh = dataclasses.replace(e.relevance, sum_value=None)
+    assert fresh.to_dict() == e.relevance.to_dict()
+    assert e.relevance.total == pytest.approx(float(e.relevance.values.sum()), abs=0)
+    d1 = e.to_dict()
+    d1["relevance"]["top"].append("x")
+    if d1["rule"] is not None:
+        d1["rule"]["text"] = "changed"
+    d2 = e.to_dict()
+    assert d2["relevance"]["top"] == e.relevance.top() and "x" not in d2["relevance"]["top"]
+    assert d2["rule"] is None or d2["rule"]["text"] == e.rule.rule.text
+
+
+def test_record_carries_the_complete_attribution_of_the_margin(ctx):
+    """contrast.complete sums to m(s) - m(r) (r the training median patient) up to float32
+    rounding, for the same two actions as the LRP of the margin."""
+    ex, test = ctx["explainer"], ctx["test"]
+    shares = []
+    for e in ex.explain(test.clinical[:200]):
+        if e.contrast is None:
+            continue
+        c = json.loads(json.dumps(e.to_dict()))["contrast"]
+        comp = c["complete"]
+        assert comp["margin"] == pytest.approx(c["margin"], abs=1e-6)
+        assert comp["difference"] == pytest.approx(comp["margin"] - comp["reference_margin"], abs=1e-12)
+        assert comp["sum"] == pytest.approx(sum(comp["per_feature"].values()), abs=1e-5)
+        assert comp["sum"] + comp["unattributed"] == pytest.approx(comp["difference"], abs=1e-12)
+        assert [t["feature"] for t in comp["top"]] == sorted(
+            comp["per_feature"], key=lambda f: -abs(comp["per_feature"][f]))[: len(comp["top"])]
+        if abs(comp["difference"]) >= 1e-3:
+            shares.append(abs(comp["unattributed_share"]))
+    assert shares and np.median(shares) < 1e-4 and max(shares) < 1e-2
+
+
+def test_gc_paused_restores_the_collector():
+    import gc
+
+    from cds.explain.service import gc_paused
+
+    assert gc.isenabled()
+    with gc_paused():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with gc_paused():
+            pass
+        assert not gc.isenabled()  # left as the caller had it
+    finally:
+        gc.enable()
+    with pytest.raises(RuntimeError):
+        with gc_paused():
+            raise RuntimeError("x")
+    assert gc.isenabled()
+
+
+def test_alignment_scores_an_extra_ranking_like_the_built_in_one(ctx):
+    """An extra attribution equal to the LRP of the margin scores exactly what `contrast` scores."""
+    from cds.explain import alignment
+    from cds.explain.pipeline import hidden_truth
+
+    ex, test = ctx["explainer"], ctx["test"]
+    sub = np.arange(min(150, len(test.clinical)))
+    truth = hidden_truth(ctx["cohort"], test, sub)
+    C, S = test.clinical[sub], test.scaled[sub]
+    margin = ex.decide_and_attribute(C, S)[3]
+    out = alignment(ex, C, scaled=S, truth_state=truth[0], truth_params=truth[1], ks=(1, 3),
+                    extra={"same": margin.relevance})
+    assert out["methods"]["same"] == out["methods"]["contrast"]
+
+
+def test_text_shows_the_complete_attribution(ctx):
+    e = next(x for x in ctx["explainer"].explain(ctx["test"].clinical[:50]) if x.contrast is not None)
+    k = e.contrast.complete
+    line = next(ln for ln in e.text().splitlines() if "against the training median patient" in ln)
+    assert f"margin there {k.reference_margin:+.3f}" in line and f"of {k.target:+.3f}" in line
+    assert k.top()[0]["feature"] in line

@@ -516,8 +516,7 @@ def report(
         L += ["", health]
     L += [
         "",
-        f"Run: `{run}` "
-        f"({metrics.get('rules', {}).get('n_train_states', '?'):,} training states for the tree).",
+        f"The tree was fitted on {metrics.get('rules', {}).get('n_train_states', '?'):,} training states.",
     ]
     return "\n".join(L)
 

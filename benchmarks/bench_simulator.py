@@ -3,7 +3,8 @@
     python benchmarks/bench_simulator.py [--episodes 20000]
 
 Episodes start from synth_8000 admissions resampled with replacement (seed 0); every
-policy sees the same admissions and the same random stream. 95% Wilson intervals.
+policy sees the same admissions and the same random stream. 95% intervals resample the
+patients (``cds.evaluate.survival.clustered_ratio``): an admission drawn twice is one patient.
 """
 
 from __future__ import annotations
@@ -16,13 +17,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from statsmodels.stats.proportion import proportion_confint
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _results import update_section  # noqa: E402
 
 from cds.cohort.generate import generate_cohort  # noqa: E402
 from cds.cohort.store import load_cohort  # noqa: E402
+from cds.evaluate.survival import clustered_ratio  # noqa: E402
 from cds.simulator.admissions import admissions  # noqa: E402
 from cds.simulator.env import rollout  # noqa: E402
 from cds.simulator.policies import ClinicianPolicy, OraclePolicy, RandomPolicy  # noqa: E402
@@ -34,7 +35,8 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         adm = admissions(load_cohort(generate_cohort("synth_8000", home=d)))
-    eps = adm.resample(args.episodes, np.random.default_rng(0))
+    patient = np.random.default_rng(0).integers(0, len(adm), args.episodes)  # = adm.resample(n, default_rng(0))
+    eps = adm.take(patient)
     rows, times = [], {}
     for name, pol in [("clinician", ClinicianPolicy()), ("random", RandomPolicy()), ("oracle", OraclePolicy())]:
         ts = []
@@ -44,19 +46,19 @@ def main() -> None:
             ts.append(time.perf_counter() - t0)
         times[name] = statistics.median(ts)
         n = len(r.died)
-        surv = int(r.survived.sum())
-        lo, hi = proportion_confint(surv, n, method="wilson")
-        dis = int(r.discharged.sum())
-        dlo, dhi = proportion_confint(dis, n, method="wilson")
+        sv = clustered_ratio(r.survived.astype(float), np.ones(n), patient, len(adm))
+        dc = clustered_ratio(r.discharged.astype(float), np.ones(n), patient, len(adm))
         ss = 1 - r.unsafe[r.in_icu].mean()
-        rows.append((name, surv / n, lo, hi, dis / n, dlo, dhi, ss, times[name], n))
-        print(name, surv / n, times[name])
+        rows.append((name, sv["value"], *sv["ci"], dc["value"], *dc["ci"], ss, times[name], n))
+        print(name, sv["value"], times[name])
     clin, orac = rows[0][1], rows[2][1]
     lines = ["| policy | survival | 95% CI | discharged alive (TCR) | 95% CI | safe actions (SS) | s per 20k episodes |",
              "|---|---:|---|---:|---|---:|---:|"]
     for name, s, lo, hi, d, dlo, dhi, ss, t, n in rows:
         lines.append(f"| {name} | {s:.3f} | {lo:.3f}–{hi:.3f} | {d:.3f} | {dlo:.3f}–{dhi:.3f} | {ss:.3f} | {t * 20000 / n:.2f} |")
-    body = (f"`python benchmarks/bench_simulator.py --episodes {args.episodes}` — {args.episodes:,} episodes per policy\n\n"
+    body = (f"`python benchmarks/bench_simulator.py --episodes {args.episodes}` — {args.episodes:,} episodes per policy "
+            f"from {len(np.unique(patient)):,} of the {len(adm):,} synth_8000 patients (drawn with replacement); "
+            "95% CIs resample patients\n\n"
             + "\n".join(lines)
             + f"\n\nHeadroom (oracle − clinician survival): **{100 * (orac - clin):.1f} points**. It bounds what any learner "
               "trained on the clinicians' data can show. Times are medians of 3 runs (oracle: 1 run; it plans "

@@ -286,7 +286,8 @@ def e2e(args) -> None:
     with tempfile.TemporaryDirectory() as d:
         env = {**os.environ, "CDS_COHORTS": str(Path(d) / "cohorts")}
         t = time.perf_counter()
-        out = subprocess.run(["cds", "train", "--cohort", "synth_8000", "--out", str(Path(d) / "runs")],
+        out = subprocess.run([sys.executable, "-m", "cds.cli", "train", "--cohort", "synth_8000", "--out",
+                              str(Path(d) / "runs")],
                              env=env, capture_output=True, text=True)
         wall = time.perf_counter() - t
         if out.returncode != 0:

@@ -39,34 +39,13 @@ default, the snapshot's dtype).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .lrp import LRPNet
-from .reference import median_reference
+from .reference import MarginAttribution, median_reference
 
 # below this |z(s) - z(r)| a secant is replaced by the derivative at the midpoint (error ~ dz^2)
 TINY = 1e-6
-
-
-@dataclass
-class CompleteResult:
-    relevance: np.ndarray  # (B, F): sums to ``target`` up to float rounding
-    target: np.ndarray  # (B,) m(s) - m(r)
-    margin: np.ndarray  # (B,) m(s)
-    reference_margin: np.ndarray  # (B,) m(r)
-
-    @property
-    def unattributed(self) -> np.ndarray:
-        """(B,) target - sum_i R_i (float rounding only)."""
-        return self.target - self.relevance.sum(axis=1)
-
-    @property
-    def unattributed_share(self) -> np.ndarray:
-        """(B,) unattributed / target (NaN where the target is 0)."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(self.target != 0, self.unattributed / self.target, np.nan)
 
 
 def _mid(a, b):
@@ -285,7 +264,7 @@ class CompleteAttribution:
         r[:, self.n_clinical :] = x[:, self.n_clinical :]
         return r, _Fwd(self.net, r)
 
-    def __call__(self, x, a, b) -> CompleteResult:
+    def __call__(self, x, a, b) -> MarginAttribution:
         """Attribution of m(s) - m(r) for states ``x`` (B, F, scaled), actions ``a`` and ``b`` (B,)."""
         net = self.net
         x = net._x(x)
@@ -310,4 +289,4 @@ class CompleteAttribution:
             if net.token_size > 1:
                 g_tok = np.repeat(g_tok, net.token_size, axis=1)
             g = (g_tok * net.w_tok.n).sum(axis=-1)
-        return CompleteResult(g * (x - r), ms - mr, ms, mr)
+        return MarginAttribution(g * (x - r), ms - mr, ms, mr)

@@ -181,6 +181,16 @@ class AttentionWeights:
         }
 
 
+def _cached_top(rel) -> list[dict]:
+    """The top-k features of a relevance record (``values``, ``state``, ``ctx``, ``order``)
+    by |R|, computed on the first call and kept on the record."""
+    hit = rel.__dict__.get("_top_cache")
+    if hit is None:
+        order = rel.order if rel.order is not None else top_order(rel.values[None], rel.ctx.top_k, by_abs=True)[0]
+        hit = rel.__dict__["_top_cache"] = _top(rel.ctx, rel.values, rel.state, "relevance", order)
+    return list(hit)
+
+
 @dataclass
 class Relevance:
     values: np.ndarray  # (F,) R_i for the target
@@ -208,15 +218,7 @@ class Relevance:
 
     def top(self) -> list[dict]:
         """The top-k features by |R| (built once: the record, the sentence and the flat table read it)."""
-        hit = self.__dict__.get("_top_cache")
-        if hit is None:
-            order = (
-                self.order
-                if self.order is not None
-                else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
-            )
-            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.values, self.state, "relevance", order)
-        return list(hit)
+        return _cached_top(self)
 
     def to_dict(self) -> dict:
         total = self.total
@@ -300,15 +302,8 @@ class CompleteRelevance:
         return self.target - self.total
 
     def top(self) -> list[dict]:
-        hit = self.__dict__.get("_top_cache")
-        if hit is None:
-            order = (
-                self.order
-                if self.order is not None
-                else top_order(self.values[None], self.ctx.top_k, by_abs=True)[0]
-            )
-            hit = self.__dict__["_top_cache"] = _top(self.ctx, self.values, self.state, "relevance", order)
-        return list(hit)
+        """The top-k features by |R|, built once."""
+        return _cached_top(self)
 
     def to_dict(self) -> dict:
         target, total = self.target, self.total

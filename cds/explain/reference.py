@@ -32,7 +32,10 @@ STEPS = 16
 
 
 @dataclass
-class ReferenceResult:
+class MarginAttribution:
+    """An attribution of the margin against a reference patient r: integrated gradients here,
+    DeepLIFT in :mod:`cds.explain.complete`."""
+
     relevance: np.ndarray  # (B, F): sums to target up to ``unattributed``
     target: np.ndarray  # (B,) m(x) - m(r)
     margin: np.ndarray  # (B,) m(x)
@@ -40,7 +43,8 @@ class ReferenceResult:
 
     @property
     def unattributed(self) -> np.ndarray:
-        """(B,) target - sum_i R_i (the quadrature error)."""
+        """(B,) target - sum_i R_i (the quadrature error of integrated gradients; float
+        rounding only for DeepLIFT)."""
         return self.target - self.relevance.sum(axis=1)
 
     @property
@@ -81,7 +85,7 @@ class ReferenceAttribution:
         r[:, self.n_clinical :] = x[:, self.n_clinical :]
         return r
 
-    def __call__(self, x, a, b) -> ReferenceResult:
+    def __call__(self, x, a, b) -> MarginAttribution:
         """Attribution of m = Q(., a) - Q(., b) for states ``x`` (B, F, scaled), actions (B,)."""
         x = np.asarray(x, dtype=np.float64)
         a = np.asarray(a, dtype=np.int64)
@@ -111,7 +115,7 @@ class ReferenceAttribution:
         rows = np.arange(B)
         mx = q[:B][rows, a] - q[:B][rows, b]
         mr = q[B:][rows, a] - q[B:][rows, b]
-        return ReferenceResult(d * grad, mx - mr, mx, mr)
+        return MarginAttribution(d * grad, mx - mr, mx, mr)
 
 
 def median_reference(featurizer) -> np.ndarray:

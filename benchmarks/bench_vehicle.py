@@ -4,6 +4,10 @@ benchmarks/RESULTS.md.
 
     python benchmarks/bench_vehicle.py --train                # train hybrid + the SB3 peer (+ --baselines)
     python benchmarks/bench_vehicle.py --runs R1 R2 ...       # evaluate existing vehicle runs
+    python benchmarks/bench_vehicle.py --runs HYBRID PEER ... --time-cli
+        # the hybrid by the default `cds vehicle evaluate --run HYBRID --episodes N` (timed end
+        # to end: its network alone, random and IDM driving, sensor noise), the peers beside it
+    python benchmarks/bench_vehicle.py --techniques STEPS --seeds 3   # the hybrid's safety techniques
 
 Trained runs go to --out (default /tmp/cds-vehicle-bench). The peers run in this script on
 the same evaluation episodes (seeds 100000 + k) as the hybrid.
@@ -13,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -84,40 +89,120 @@ def _run_info(run: str) -> dict:
 
 
 TUNE_START = 50_000  # tuning episodes: seeds 150000 + k, disjoint from the evaluation's 100000 + k (k < 50000)
-TECHNIQUES = {  # name: (unsafe_penalty, safety_cost) of the shielded hybrid
-    "shield only": (0.0, 0.0),
-    "shield + punishment": (1.0, 0.0),
-    "shield + punishment + safety cost 0.5": (1.0, 0.5),
+# name: (unsafe_penalty, safety_cost, share of the environment-step budget logged by IDM for pretraining
+# (None: no pretraining), whether the online steps are the whole budget (False: budget minus the logged steps))
+TECHNIQUES = {
+    "shield only": (0.0, 0.0, None, True),
+    "shield + punishment": (1.0, 0.0, None, True),
+    "shield + punishment + safety cost 0.5": (1.0, 0.5, None, True),
+    "shield + punishment + safety cost 0.5 + IDM pretraining (logged steps on top)": (1.0, 0.5, 1.0, True),
+    "shield + punishment + safety cost 0.5 + IDM pretraining (half logged, half online)": (1.0, 0.5, 0.5, False),
 }
+IDM_EPSILON = 0.1  # the logged IDM driving's epsilon (`cds vehicle collect`'s default)
 
 
-def techniques(steps: int, episodes: int, out: str, workers: int, seed: int = 7) -> list[str]:
-    """Train the hybrid with each of ``TECHNIQUES`` for ``steps`` environment steps and score it
-    on ``episodes`` tuning episodes, with its shield and without it (the network alone)."""
+def techniques(steps: int, episodes: int, out: str, workers: int, seeds=(7,)) -> list[str]:
+    """Train the hybrid with each of ``TECHNIQUES`` at an environment-step budget of ``steps``
+    (for each seed) and score it on ``episodes`` tuning episodes, with its shield and without
+    it (the network alone); mean and sd over the seeds."""
     from cds.vehicle.evaluate import metrics, run_episodes
     from cds.vehicle.policies import run_config
-    from cds.vehicle.train import train_run
+    from cds.vehicle.train import collect_to_file, train_run
 
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name, (penalty, cost) in TECHNIQUES.items():
-        run = train_run(algo="hybrid", steps=steps, seed=seed, out=out, unsafe_penalty=penalty, safety_cost=cost,
-                        progress=False)
-        manifest = json.loads((run / "manifest.json").read_text())
-        cfg = run_config(manifest)
-        shielded = metrics(run_episodes(("run", str(run), False), cfg, episodes, workers=workers, start=TUNE_START))
-        alone = metrics(run_episodes(("run", str(run), False, False), cfg, episodes, workers=workers,
-                                     start=TUNE_START))
-        rows.append((name, manifest["timings"]["train_s"], shielded, alone))
-        print(f"{name}: shielded TCR {shielded['tcr']:.3f}, alone TCR {alone['tcr']:.3f}, "
-              f"overrides {shielded['shield_overrides']:.3f}", file=sys.stderr, flush=True)
-    lines = [f"Hybrid trained for {steps:,} environment steps (seed {seed}) with each technique, scored on {episodes} "
-             f"tuning episodes (seeds {100_000 + TUNE_START} + k, disjoint from the evaluation's 100000 + k).", "",
-             "| technique | training | TCR | SS | return | shield overrides | network alone: TCR | SS | return |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, train_s, m, a in rows:
-        lines.append(f"| {name} | {train_s / 60:.1f} min | {m['tcr']:.3f} | {m['ss']:.3f} | {m['return']:.2f} | "
-                     f"{m['shield_overrides']:.3f} | {a['tcr']:.3f} | {a['ss']:.3f} | {a['return']:.2f} |")
+    for name, (penalty, cost, logged_share, on_top) in TECHNIQUES.items():
+        per_seed = []
+        for seed in seeds:
+            logged = 0 if logged_share is None else int(round(logged_share * steps))
+            online = steps if on_top else steps - logged
+            data = None
+            if logged:
+                data = collect_to_file(out=out_dir / f"idm-{logged}-seed{seed}.safetensors", steps=logged,
+                                       behaviour="idm", epsilon=IDM_EPSILON, seed=seed, progress=False)
+            run = train_run(algo="hybrid", steps=online, seed=seed, out=out, unsafe_penalty=penalty, safety_cost=cost,
+                            pretrain=data, pretrain_steps=logged or None, progress=False)
+            manifest = json.loads((run / "manifest.json").read_text())
+            cfg = run_config(manifest)
+            shielded = metrics(run_episodes(("run", str(run), False), cfg, episodes, workers=workers,
+                                            start=TUNE_START))
+            alone = metrics(run_episodes(("run", str(run), False, False), cfg, episodes, workers=workers,
+                                         start=TUNE_START))
+            per_seed.append((manifest["timings"]["train_s"], shielded, alone))
+            print(f"{name}, seed {seed}: shielded TCR {shielded['tcr']:.3f}, alone TCR {alone['tcr']:.3f}, "
+                  f"overrides {shielded['shield_overrides']:.3f}", file=sys.stderr, flush=True)
+        rows.append((name, logged, online, per_seed))
+
+    def cell(vals, digits: int) -> str:
+        v = np.asarray(vals, dtype=float)
+        return f"{v.mean():.{digits}f}" + (f" ± {v.std(ddof=1):.{digits}f}" if len(v) > 1 else "")
+
+    lines = [f"Hybrid trained with each technique at a budget of {steps:,} environment steps, seeds "
+             f"{', '.join(map(str, seeds))}; each scored on {episodes} tuning episodes (seeds {100_000 + TUNE_START} + k, "
+             "disjoint from the evaluation's 100000 + k). IDM pretraining logs IDM + MOBIL driving with "
+             f"`cds vehicle collect --behaviour idm --epsilon {IDM_EPSILON:g}`, takes as many gradient steps on it as it "
+             "logged steps, then trains online from epsilon 0.1 (`cds vehicle train --pretrain DATA`). Cells: mean"
+             + (" ± sd over the seeds." if len(seeds) > 1 else "."), "",
+             "| technique | logged steps | online steps | training | TCR | SS | return | shield overrides | "
+             "network alone: TCR | SS | return |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, logged, online, per in rows:
+        m = [x[1] for x in per]
+        a = [x[2] for x in per]
+        lines.append(f"| {name} | {logged:,} | {online:,} | {np.mean([x[0] for x in per]) / 60:.1f} min | "
+                     f"{cell([x['tcr'] for x in m], 3)} | {cell([x['ss'] for x in m], 3)} | "
+                     f"{cell([x['return'] for x in m], 2)} | {cell([x['shield_overrides'] for x in m], 3)} | "
+                     f"{cell([x['tcr'] for x in a], 3)} | {cell([x['ss'] for x in a], 3)} | "
+                     f"{cell([x['return'] for x in a], 2)} |")
     return lines
+
+
+def time_cli_evaluate(run: str, episodes: int, workers: int) -> tuple[dict, float]:
+    """``cds vehicle evaluate --run RUN --episodes N --workers W --json`` with every other option
+    at its default, in a fresh process, timed end to end (imports and worker start-up included)."""
+    exe = Path(sys.executable).with_name("cds")
+    cmd = [str(exe), "vehicle", "evaluate", "--run", run, "--episodes", str(episodes), "--workers", str(workers),
+           "--json"]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
+    return json.loads(proc.stdout), wall
+
+
+def merge_compare(first: dict, second: dict) -> dict:
+    """One comparison from two ``compare`` documents on the same episodes: the policies, the
+    network-alone ablations and the noise tables of both, ``tcr_counts`` against the peer again."""
+    from cds.vehicle.evaluate import PEER
+
+    out = dict(first)
+    out["policies"] = {**first["policies"], **second["policies"]}
+    out["network_alone"] = {**first.get("network_alone", {}), **second.get("network_alone", {})}
+    out["noise"] = {lv: {**first["noise"].get(lv, {}), **second["noise"].get(lv, {})}
+                    for lv in dict.fromkeys([*first["noise"], *second["noise"]])}
+    peer = out["policies"].get(PEER)
+    for name, m in out["policies"].items():
+        m["tcr_counts"] = (None if peer is None or name == PEER else
+                           bool(m["return"] >= peer["return"] and m["speed"] >= peer["speed"]))
+    return out
+
+
+def _label_budgets(infos: list[dict]) -> None:
+    """A second run of the same algorithm is shown with its budget: ``sb3_dqn @ 16,500 steps``."""
+    seen: set = set()
+    for i in infos:
+        i["label"] = i["name"] if i["name"] not in seen else f"{i['name']} @ {i['steps']:,} steps"
+        seen.add(i["name"])
+
+
+def _display(name: str, infos: list[dict]) -> str:
+    """``compare`` names a second run of an algorithm ``NAME:<run dir name>``: its budget label instead."""
+    if ":" not in name:
+        return name
+    base, run_dir = name.split(":", 1)
+    return next((i["label"] for i in infos if Path(i["run"]).name == run_dir and i["name"] == base), name)
 
 
 def _ci(ci) -> str:
@@ -139,6 +224,9 @@ def main() -> None:
     ap.add_argument("--techniques", type=int, default=None, metavar="STEPS",
                     help="compare the hybrid's safety techniques at this budget (section vehicle-techniques)")
     ap.add_argument("--tune-episodes", type=int, default=100)
+    ap.add_argument("--seeds", type=int, default=1, help="--techniques: seeds per technique (7, 8, ...)")
+    ap.add_argument("--time-cli", action="store_true",
+                    help="evaluate the hybrid run by the default `cds vehicle evaluate` command, timed end to end")
     ap.add_argument("--eval-baselines", default="random,idm", help="baselines evaluated with the runs ('' for none)")
     args = ap.parse_args()
 
@@ -146,7 +234,8 @@ def main() -> None:
         lines = [f"`python benchmarks/bench_vehicle.py {' '.join(sys.argv[1:])}`", ""]
         if args.note:
             lines += [args.note, ""]
-        lines += techniques(args.techniques, args.tune_episodes, args.out, args.workers)
+        lines += techniques(args.techniques, args.tune_episodes, args.out, args.workers,
+                            seeds=tuple(7 + i for i in range(args.seeds)))
         update_section("vehicle-techniques", "Vehicle domain: the hybrid's safety techniques at a small budget",
                        "\n".join(lines))
         return
@@ -163,13 +252,31 @@ def main() -> None:
                 runs.append(str(train_run(algo=algo, steps=args.steps, out=args.out)))
         runs.append(str(train_sb3_run(steps=args.steps, out=args.out)))
     infos = [_run_info(r) for r in runs]
+    _label_budgets(infos)
     levels = [float(x) for x in args.noise.split(",")]
-    t = time.perf_counter()
-    res = compare(runs, episodes=args.episodes, noise_levels=levels, noise_episodes=args.noise_episodes,
-                  workers=args.workers, baselines=tuple(b for b in args.eval_baselines.split(",") if b),
-                  progress=lambda m: print(m, file=sys.stderr, flush=True))
-    eval_s = time.perf_counter() - t
     hybrid = next((i["run"] for i in infos if i["name"] == "hybrid"), None)
+    cli = None
+    t = time.perf_counter()
+    say = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    if args.time_cli:
+        if hybrid is None:
+            raise SystemExit("--time-cli: no hybrid run among --runs")
+        res_cli, cli_s = time_cli_evaluate(hybrid, args.episodes, args.workers)
+        say(f"cds vehicle evaluate --run {hybrid} --episodes {args.episodes}: {cli_s / 60:.1f} min")
+        cli = {"wall_s": cli_s, "episodes": sum(m["n_episodes"] for m in res_cli["policies"].values()),
+               "noise_episodes": res_cli["noise_episodes"] * (len(res_cli["noise"]) - 1)}
+        others = [i["run"] for i in infos if i["run"] != hybrid]
+        res_p = compare(others, episodes=args.episodes, noise_levels=levels, noise_episodes=res_cli["noise_episodes"],
+                        workers=args.workers, baselines=(), progress=say)
+        res = merge_compare(res_cli, res_p)
+    else:
+        res = compare(runs, episodes=args.episodes, noise_levels=levels, noise_episodes=args.noise_episodes,
+                      workers=args.workers, baselines=tuple(b for b in args.eval_baselines.split(",") if b),
+                      progress=say)
+    eval_s = time.perf_counter() - t
+    res["policies"] = {_display(k, infos): v for k, v in res["policies"].items()}
+    res["noise"] = {lv: {_display(k, infos): v for k, v in tab.items()} for lv, tab in res["noise"].items()}
+    res["network_alone"] = {_display(k, infos): _display(v, infos) for k, v in res.get("network_alone", {}).items()}
     lat = explanation_latency(hybrid) if hybrid else None
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "bench_vehicle.json").write_text(json.dumps({"compare": res, "latency": lat, "runs": infos,
@@ -186,7 +293,7 @@ def main() -> None:
     lines += ["| run | env steps | training wall time | training CPU time |", "|---|---:|---:|---:|"]
     for i in infos:
         cpu = f"{i['cpu_s'] / 60:.1f} min" if i.get("cpu_s") else "—"
-        lines.append(f"| {i['name']} | {i['steps']:,} | {i['wall_s'] / 60:.1f} min | {cpu} |")
+        lines.append(f"| {i['label']} | {i['steps']:,} | {i['wall_s'] / 60:.1f} min | {cpu} |")
     lines += ["", f"Evaluation: {res['episodes']} episodes per policy (seeds 100000 + k, the same for every policy), "
               f"{res['workers']} worker process(es); "
               f"SS counts steps with THW ≥ {res['thresholds']['thw_s']:g} s and TTC ≥ {res['thresholds']['ttc_s']:g} s; "
@@ -246,7 +353,17 @@ def main() -> None:
     n_eval = sum(m["n_episodes"] for m in res["policies"].values())
     noisy = [x for x in res["noise"] if x != "0"]
     extra = f", plus {res['noise_episodes']} per noise level > 0 and run" if noisy else ""
-    if res["episodes"] >= 1000:
+    if cli is not None:
+        cmd_cli = f"cds vehicle evaluate --run HYBRID --episodes {res['episodes']} --workers {res['workers']}"
+        lines += ["", f"`{cmd_cli}` (every other option at its default: the network alone, random and IDM driving, "
+                  f"noise levels {', '.join(x for x in res_cli['noise'])}) took **{cli['wall_s'] / 60:.1f} min** end to "
+                  f"end in a fresh process ({cli['episodes']:,} episodes at noise 0 plus {cli['noise_episodes']:,} "
+                  f"noisy ones); the peers' {res['episodes']:,} episodes each and their noise levels took "
+                  f"{(eval_s - cli['wall_s']) / 60:.1f} min more."]
+        goals.append(f"`cds vehicle evaluate --episodes {res['episodes']:,}` ≤ 15 min: "
+                     f"**{'met' if cli['wall_s'] <= 900 and res['episodes'] >= 1000 else 'not met'}** "
+                     f"({cli['wall_s'] / 60:.1f} min)")
+    elif res["episodes"] >= 1000:
         goals.append(f"evaluation of 1,000 episodes ≤ 15 min: **{'met' if eval_s <= 900 else 'not met'}** "
                      f"({eval_s / 60:.1f} min for {n_eval:,} episodes in all{extra})")
     else:

@@ -328,14 +328,20 @@ def vehicle() -> None:
               help="sb3_dqn: the Stable-Baselines3 peer with highway-env's documented settings.")
 @click.option("--offline", "offline", type=click.Path(dir_okay=False), default=None,
               help="Train offline on transitions logged by `cds vehicle collect`.")
+@click.option("--pretrain", "pretrain", type=click.Path(dir_okay=False), default=None,
+              help="Pretrain on transitions logged by `cds vehicle collect` (e.g. --behaviour idm), then train online.")
+@click.option("--pretrain-steps", type=click.IntRange(min=1), default=None,
+              help="Gradient steps on the --pretrain data before the online steps  [default: 2000]")
 @click.option("--no-shield", is_flag=True, help="Train and recommend without the hybrid's safety shield (cds.vehicle.safety).")
 @click.option("--out", default="runs", show_default=True, type=click.Path(file_okay=False))
 @handle_errors
-def vehicle_train(env_id, steps, preset, seed, algo, offline, no_shield, out) -> None:
+def vehicle_train(env_id, steps, preset, seed, algo, offline, pretrain, pretrain_steps, no_shield, out) -> None:
     """Train a driving policy; prints `run: <path>` last."""
+    if pretrain_steps is not None and pretrain is None:
+        raise click.UsageError("--pretrain-steps needs --pretrain DATA")
     if algo == "sb3_dqn":
-        if offline is not None:
-            raise click.UsageError("--algo sb3_dqn trains online only")
+        if offline is not None or pretrain is not None:
+            raise click.UsageError("--algo sb3_dqn trains online only (no --offline or --pretrain)")
         if no_shield:
             raise click.UsageError("--no-shield: the sb3_dqn peer has no shield")
         from .vehicle.policies import train_sb3_run
@@ -346,7 +352,7 @@ def vehicle_train(env_id, steps, preset, seed, algo, offline, no_shield, out) ->
 
         path = train_run(preset=preset, algo=algo, steps=None if offline else steps, seed=seed, env_id=env_id,
                          out=out, offline=offline, offline_steps=steps if offline else None,
-                         shield=False if no_shield else None)
+                         shield=False if no_shield else None, pretrain=pretrain, pretrain_steps=pretrain_steps)
     click.echo(f"run: {path}")
 
 

@@ -25,6 +25,13 @@ The hybrid drives with its safety shield (``shield``; thresholds in ``shield_set
 ``cds.vehicle.spec.ShieldSettings``): unsafe meta-actions are masked when it explores and
 acts during training and when it recommends; ddqn/dqn are the plain algorithms.
 
+Pretraining on logged driving (``pretrain_steps`` > 0, ``cds vehicle train --pretrain DATA``):
+the transitions logged by ``cds vehicle collect`` (IDM by default) fill the replay first, with
+the safety cost applied to their rewards and, under punishment, every action the shield
+forbids in a logged state stored as a punished transition; ``pretrain_steps`` gradient steps
+on them precede the online steps, which then explore from epsilon ``PRETRAIN_EPS_START`` =
+0.1 with no warm-up (a uniform start would throw the pretrained driver away).
+
 ``paper``: the same schedule with the paper's Table 1 learner (lr 3e-5 without decay,
 d = 128, 12 heads, FC 2048-1024-512-256, dropout 0.3; PER beta 0.7 as its §4.3) and
 vehicle tokens.
@@ -66,6 +73,7 @@ class VehicleConfig:
     shield_settings: dict = field(default_factory=dict)  # ShieldSettings thresholds ({}: the defaults)
     unsafe_penalty: float = 0.0  # shielding with punishment: reward of the stored unsafe first choice (> 0: on)
     safety_cost: float = 0.0  # subtracted from the reward of a step that ends with THW < 1 s or TTC < 3 s
+    pretrain_steps: int = 0  # gradient steps on logged transitions (`cds vehicle collect`) before the online steps
 
     def __post_init__(self) -> None:
         if self.env_id not in ENV_IDS:
@@ -78,11 +86,11 @@ class VehicleConfig:
             raise _err("env_config", obs, f"the observation must be Kinematics with features {list(KINEMATIC_FEATURES)}")
         if obs.get("absolute", False) or not obs.get("normalize", True):
             raise _err("env_config", obs, "the observation must be relative (absolute=False) and normalised")
-        for name in ("steps", "learning_starts", "train_every"):
+        for name in ("steps", "learning_starts", "train_every", "pretrain_steps"):
             v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name == "learning_starts" else 1)):
-                raise _err(name, v, "must be a non-negative integer" if name == "learning_starts" else
-                           "must be an integer >= 1")
+            low = 0 if name in ("learning_starts", "pretrain_steps") else 1
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= low):
+                raise _err(name, v, "must be a non-negative integer" if low == 0 else "must be an integer >= 1")
         for name in ("eps_start", "eps_end", "eps_fraction"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0):
@@ -176,6 +184,8 @@ UNSAFE_PENALTY = 1.0  # the shielded presets' punishment: highway-env's rewards 
 # the shielded presets' safety cost: the best of the techniques compared at 2,000 steps
 # (benchmarks/RESULTS.md, vehicle-techniques)
 SAFETY_COST = 0.5
+PRETRAIN_STEPS = 2_000  # gradient steps on the logged data when `--pretrain` names no other count
+PRETRAIN_EPS_START = 0.1  # exploration at the start of online fine-tuning after pretraining
 
 
 def vehicle_preset(name: str = "default", *, algo: str = "hybrid", seed: int = 42, steps: int | None = None,

@@ -101,9 +101,10 @@ def _fast_road_class():
         step here). While ``act`` runs (every vehicle picks its action; nobody moves) the
         projections of all vehicles onto each lane are computed once and shared.
 
-        Bit-identical to highway-env's: the same products and sums as ``StraightLane.
-        local_coordinates`` (numpy's 2-vector dot is x0 y0 + x1 y1, tested), the same
-        ``on_lane`` test (margin 1 m) and the same tie-breaking (the last of equal
+        Bit-identical to highway-env's: the same calls as ``StraightLane.local_coordinates``
+        (``np.dot`` of the 2-vectors, which a BLAS may compute with fused multiply-adds, so
+        an elementwise x0 y0 + x1 y1 would differ in the last bit on such a machine), the
+        same ``on_lane`` test (margin 1 m) and the same tie-breaking (the last of equal
         vehicles ahead, the first of equal vehicles behind, in ``vehicles + objects`` order).
         Other lane types and connected-lane search fall back to highway-env's loop.
         """
@@ -122,10 +123,11 @@ def _fast_road_class():
             if cache is not None and lane_index in cache:
                 return cache[lane_index]
             objs = [v for v in self.vehicles + self.objects if not isinstance(v, Landmark)]
-            delta = np.array([v.position for v in objs], dtype=np.float64).reshape(-1, 2) - lane.start
-            d, dl = lane.direction, lane.direction_lateral
-            s_v = delta[:, 0] * d[0] + delta[:, 1] * d[1]
-            lat_v = delta[:, 0] * dl[0] + delta[:, 1] * dl[1]
+            start, d, dl = lane.start, lane.direction, lane.direction_lateral
+            s_v, lat_v = np.empty(len(objs)), np.empty(len(objs))
+            for k, v in enumerate(objs):  # the very operations of StraightLane.local_coordinates
+                delta = v.position - start
+                s_v[k], lat_v[k] = np.dot(delta, d), np.dot(delta, dl)
             on = ((np.abs(lat_v) <= lane.width_at(0.0) / 2 + 1)
                   & (-lane.VEHICLE_LENGTH <= s_v) & (s_v < lane.length + lane.VEHICLE_LENGTH))
             entry = (objs, {id(v): i for i, v in enumerate(objs)}, s_v, on)

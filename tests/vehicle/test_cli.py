@@ -88,3 +88,23 @@ def test_vehicle_collect_then_offline_train(tmp_path):
     bad = CliRunner().invoke(cli, ["vehicle", "train", "--offline", str(tmp_path / "none.safetensors"),
                                    "--out", str(tmp_path)])
     assert bad.exit_code == 2 and "not a cds vehicle transitions file (no such file)" in bad.output
+
+
+def test_vehicle_collect_idm_then_pretrain_and_train_online(tmp_path):
+    data = tmp_path / "idm.safetensors"
+    _run(["vehicle", "collect", "--out", str(data), "--steps", "40", "--behaviour", "idm"])
+    res = _run(["vehicle", "train", "--pretrain", str(data), "--pretrain-steps", "15", "--steps", "30",
+                "--out", str(tmp_path)])
+    run = Path(res.stdout.strip().splitlines()[-1][5:])
+    manifest = json.loads((run / "manifest.json").read_text())
+    cfg = manifest["config"]["vehicle"]
+    assert manifest["config"]["mode"] == "pretrained + online"
+    assert cfg["pretrain_steps"] == 15 and cfg["eps_start"] == 0.1 and cfg["learning_starts"] == 0
+    pre = json.loads((run / "metrics.json").read_text())["train"]["pretrain"]
+    assert pre["transitions"] == 40 and pre["gradient_steps"] == 15 and pre["data"] == str(data)
+    assert pre["data_meta"]["behaviour"] == "idm"
+    for args, msg in ((["--pretrain-steps", "5"], "--pretrain-steps needs --pretrain DATA"),
+                      (["--pretrain", str(data), "--algo", "sb3_dqn"], "--algo sb3_dqn trains online only"),
+                      (["--pretrain", str(data), "--offline", str(data)], "--pretrain: pretraining precedes")):
+        bad = CliRunner().invoke(cli, ["vehicle", "train", *args, "--out", str(tmp_path)])
+        assert bad.exit_code == 2 and msg in bad.output, bad.output

@@ -110,11 +110,43 @@ def test_fast_kinematics_matches_highway_env():
         env.close()
 
 
-def test_dot_of_two_vectors_is_the_elementwise_sum():
-    # FastRoad relies on numpy's 2-vector dot being x0 y0 + x1 y1 exactly (StraightLane.local_coordinates)
+def test_fast_road_projections_are_bit_identical_to_local_coordinates():
+    # the lane projections FastRoad shares between vehicles are highway-env's own numbers, to the last bit
+    env = make_env(vehicle_preset("default"))
+    try:
+        env.reset(seed=5)
+        for t in range(6):
+            road = env.unwrapped.road
+            assert type(road).__name__ == "FastRoad"
+            for lane_index in road.network.lanes_dict():
+                lane = road.network.get_lane(lane_index)
+                objs, _, s_v, on = road._projection(lane_index, lane)
+                for v, s, o in zip(objs, s_v, on):
+                    lon, lat = lane.local_coordinates(v.position)
+                    assert s == lon and o == lane.on_lane(v.position, margin=1)
+            env.step(t % 5)
+    finally:
+        env.close()
+
+
+def test_fast_road_projections_onto_a_slanted_lane_are_bit_identical():
+    # off the axes the products round: FastRoad must make highway-env's own calls, whatever the BLAS does
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from cds.vehicle.env import _fast_road_class
+
+    net = RoadNetwork()
+    lane = StraightLane([3.7, -1.3], [517.3, 191.9], width=4.0)
+    net.add_lane("a", "b", lane)
+    road = _fast_road_class()(network=net)
     rng = np.random.default_rng(0)
-    a, b = rng.normal(size=(2000, 2)) * 300, rng.normal(size=(2000, 2))
-    assert all(float(np.dot(x, y)) == x[0] * y[0] + x[1] * y[1] for x, y in zip(a, b))
+    for x, y in rng.uniform([-50, -80], [600, 260], size=(300, 2)):
+        road.vehicles.append(Vehicle(road, np.array([x, y]), heading=0.35, speed=20.0))
+    objs, _, s_v, on = road._projection(("a", "b", 0), lane)
+    for v, s, o in zip(objs, s_v, on):
+        assert s == lane.local_coordinates(v.position)[0] and o == lane.on_lane(v.position, margin=1)
 
 
 def test_fast_road_neighbours_equal_highway_env_on_every_lane():

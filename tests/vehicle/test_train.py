@@ -1,8 +1,11 @@
 import numpy as np
+import pytest
+
+from cds.errors import CdsInputError
 
 from cds.vehicle.config import vehicle_preset
 from cds.vehicle.safety import unsafe_mask
-from cds.vehicle.train import collect, train_online
+from cds.vehicle.train import collect, shaped_rewards, train_online
 
 
 def test_online_training_smoke():
@@ -60,9 +63,49 @@ def test_unshielded_training_explores_every_action():
 
 def test_collect_logs_consistent_transitions():
     cfg = vehicle_preset("default", steps=10)
-    tr = collect(cfg, steps=40, behaviour="idm", epsilon=0.2, seed=1, progress=False)
-    assert len(tr) == 40 and tr.obs.shape == (40, 25)
+    tr, unsafe = collect(cfg, steps=40, behaviour="idm", epsilon=0.2, seed=1, progress=False)
+    assert len(tr) == 40 and tr.obs.shape == (40, 25) and unsafe.shape == (40,) and unsafe.dtype == bool
+    assert unsafe[tr.terminal == 1].all()  # a crash is an unsafe step
     ends = np.flatnonzero(tr.terminal.astype(bool) | tr.timeout)
     inner = np.setdiff1d(np.arange(39), ends)  # within an episode, s' is the next row's s
     np.testing.assert_array_equal(tr.next_obs[inner], tr.obs[inner + 1])
     assert ((tr.behaviour_prob >= 0.2 / 5 - 1e-6) & (tr.behaviour_prob <= 1)).all()
+
+
+def test_pretraining_fills_the_replay_with_the_shaped_logged_rows_and_the_forbidden_actions_punished():
+    cfg = vehicle_preset("default", algo="hybrid", steps=30, seed=4)
+    tr, unsafe = collect(cfg, steps=60, behaviour="idm", epsilon=0.3, seed=2, progress=False)
+    rewards = shaped_rewards(tr, unsafe, cfg.safety_cost, "data")
+    np.testing.assert_allclose(tr.reward - rewards, 0.5 * unsafe, atol=1e-6)
+    cfg = cfg.replace(pretrain_steps=25, learning_starts=0)
+    _, history, info = train_online(cfg, progress=False, log_every=30, pretrain=(tr, rewards))
+    forbidden = unsafe_mask(tr.obs.reshape(-1, 5, 5), cfg.shield_rules)
+    rows, acts = np.nonzero(forbidden)
+    pre = info["pretrain"]
+    assert pre["transitions"] == 60 and pre["punished"] == len(rows) > 0 and pre["gradient_steps"] == 25
+    assert info["gradient_steps"] == 25 + 30 and np.isfinite(pre["loss"])
+    # the replay holds the logged rows first, as logged but for the safety cost on their rewards ...
+    np.testing.assert_array_equal(info["states"][:60], tr.obs)
+    np.testing.assert_array_equal(info["actions"][:60], tr.action)
+    np.testing.assert_array_equal(info["next_states"][:60], tr.next_obs)
+    np.testing.assert_array_equal(info["rewards"][:60], rewards)
+    np.testing.assert_array_equal(info["terminal"][:60], tr.terminal)
+    assert not info["punished"][:60].any()
+    # ... then each (logged state, action the shield forbids there) once: -penalty, terminal, s' = s
+    n = len(rows)
+    np.testing.assert_array_equal(info["states"][60:60 + n], tr.obs[rows])
+    np.testing.assert_array_equal(info["next_states"][60:60 + n], tr.obs[rows])
+    np.testing.assert_array_equal(info["actions"][60:60 + n], acts)
+    assert (info["rewards"][60:60 + n] == -cfg.unsafe_penalty).all() and (info["terminal"][60:60 + n] == 1).all()
+    assert info["punished"][60:60 + n].all()
+    assert history[0]["epsilon"] == cfg.epsilon(29) and cfg.epsilon(0) == cfg.eps_start
+
+
+def test_pretraining_needs_data_and_the_safety_cost_needs_the_unsafe_flags():
+    cfg = vehicle_preset("default", algo="hybrid", steps=10, seed=4).replace(pretrain_steps=5)
+    with pytest.raises(ValueError, match="needs logged transitions"):
+        train_online(cfg, progress=False)
+    tr, _ = collect(cfg, steps=5, behaviour="random", seed=2, progress=False)
+    with pytest.raises(CdsInputError, match="old.safetensors: the file records no safe/unsafe flag"):
+        shaped_rewards(tr, None, 0.5, "old.safetensors")
+    np.testing.assert_array_equal(shaped_rewards(tr, None, 0.0, "old.safetensors"), tr.reward)

@@ -385,35 +385,9 @@ The point estimate is withheld ("insufficient support") below support {SUPPORT_M
 
 
 
-def mimic_table(n_stays: int, seed: int = 0):
-    """An AI-Clinician MIMICtable: 3-6 blocs per stay, doses that depend on the vitals, 90-day
-    mortality that depends on the first heart rate and the fluids (as tests/evaluate/test_evaluate_offpolicy.py)."""
-    import pandas as pd
-
-    rng = np.random.default_rng(seed)
-    rows = []
-    for i in range(n_stays):
-        n = int(rng.integers(3, 7))
-        hr0 = rng.normal(95, 15)
-        fluids = []
-        for b in range(n):
-            mbp = rng.normal(72, 8)
-            fluid = max(0.0, rng.normal(40 if mbp < 70 else 10, 15)) * (rng.random() < 0.7)
-            vaso = max(0.0, rng.normal(0.1 if mbp < 65 else 0.0, 0.05)) * (rng.random() < 0.5)
-            fluids.append(fluid)
-            rows.append({"bloc": b + 1, "icustayid": 300000 + i, "charttime": 7_000_000 + 14_400 * (i * 10 + b),
-                         "gender": i % 2, "age": float(rng.uniform(30, 85) * 365.25), "HR": hr0 + rng.normal(0, 5) - 3 * b,
-                         "SysBP": mbp + 35, "MeanBP": mbp, "DiaBP": mbp - 15, "RR": rng.normal(18, 3),
-                         "SpO2": float(np.clip(rng.normal(96, 2), 80, 100)), "Temp_C": rng.normal(37.4, 0.5),
-                         "GCS": 15.0, "Creatinine": rng.uniform(0.6, 2.5), "input_4hourly": fluid,
-                         "max_dose_vaso": vaso})
-        died = int(rng.random() < 1 / (1 + np.exp(-(hr0 - 100) / 10 + np.mean(fluids) / 40)))
-        for r in rows[-n:]:
-            r["mortality_90d"] = died
-    return pd.DataFrame(rows)
-
-
 def imported_main(argv) -> None:
+    from cds.cohort.examples import aiclinician_example
+
     """`python benchmarks/bench_ope.py imported --stays 8000 --steps 2000`: `cds evaluate` on an
     AI-Clinician cohort (no simulator), timed."""
     import subprocess
@@ -428,7 +402,7 @@ def imported_main(argv) -> None:
         home = Path(tmp)
         env = {**os.environ, "CDS_COHORTS": str(home / "cohorts")}
         data = home / "MIMICtable.csv"
-        mimic_table(args.stays).to_csv(data, index=False)
+        aiclinician_example(args.stays).to_csv(data, index=False)
 
         def cds(*a):
             t = time.perf_counter()

@@ -57,7 +57,7 @@ from .offpolicy import offpolicy_evaluation
 from .ope import ESTIMATORS, Mixture, ope_estimates
 from .regret import regret_block
 from .report import write_evaluation_pdf, write_offpolicy_pdf
-from .survival import discounted_returns, proportion
+from .survival import discounted_returns
 
 POLICY_NAMES = ("hybrid", "ddqn", "dqn", "clinician", "random", "oracle", "d3rlpy_dqn", "d3rlpy_doubledqn",
                 "d3rlpy_cql", "d3rlpy_bcq", "d3rlpy_bc")
@@ -192,23 +192,16 @@ def rollout_metrics(r, *, gamma: float, horizon: int = HORIZON_BLOCKS) -> dict:
     m = int(steps.sum())
     counts = {k: (int(round(episode[k][0].sum())), n if k in ("tcr", "survival") else m)
               for k in ("tcr", "survival", "ss", "er")}
-    props = {k: proportion(*c) for k, c in counts.items()}
     cap = r.in_icu.shape[1]
     follow = {"cap_blocks": int(cap), "cap_hours": int(4 * cap),
               "died": float(r.died.mean()), "discharged_alive": float(r.discharged.mean()),
               "in_icu_at_cap": float(r.timeout.mean()), "survival": float(1.0 - r.died.mean()),
               "died_after_72h": float((r.died & ~left).mean()),
               "median_exit_block": float(np.median(exit_block)) if n else None}
-    return {"values": {k: p["value"] for k, p in props.items()}, "ci": {k: _clamp(p) for k, p in props.items()},
+    # the intervals come from the patient-clustered statistics (comparison_block), not from these counts
+    return {"values": {k: (num / den if den else float("nan")) for k, (num, den) in counts.items()},
             "counts": counts, "returns": g, "episodes": n, "actions": m, "episode": episode,
             "follow_up": follow}
-
-
-def _clamp(p: dict) -> list[float]:
-    """A Wilson interval made to contain its point estimate despite rounding (e.g. 1 - 1e-16 at p = 1)."""
-    lo, hi = p["ci"]
-    v = p["value"]
-    return [max(0.0, min(lo, v)), min(1.0, max(hi, v))]
 
 
 def measure_latency(fn: Callable[[int], object], n: int, *, warmup: int = 5) -> dict:

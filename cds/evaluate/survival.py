@@ -15,7 +15,6 @@ in the ICU, so a patient with a longer stay weighs more, as in the point estimat
 from __future__ import annotations
 
 import numpy as np
-from statsmodels.stats.proportion import proportion_confint
 
 from ..policy import ModelPolicy, SimulatorPolicy
 from ..prepare.split import Split
@@ -25,11 +24,6 @@ from ..simulator.policies import ClinicianPolicy, OraclePolicy
 from .stats import cluster_totals, paired_cluster_bootstrap
 
 N_BOOT = 1000
-
-
-def proportion(k: int, n: int) -> dict:
-    lo, hi = proportion_confint(k, n, alpha=0.05, method="wilson")
-    return {"value": k / n if n else float("nan"), "ci": [float(lo), float(hi)], "n": int(n)}
 
 
 def replay(policy, adm: Admissions, *, repeats: int = 1, seed: int = 0, config: SimConfig = SimConfig(),

@@ -12,13 +12,16 @@ from ..reports import figure_data_uri, new_figure, render_pdf
 from ..reports.render import safe_filename
 from . import safety
 from .episode import explain_episode
+from .evaluate import rollout
+from .policies import check_vehicle_run, load_run_policy, run_config
 from .spec import ACTION_LABELS
 
 TEMPLATE = "vehicle_episode.html"
 NOTES = (
     "The action is the greedy action of the run's Q-network over highway-env's five meta-actions that its "
     "safety shield allows (a run without a shield: all five). SHIELD marks a step where the network's own first "
-    "choice broke a driving rule; the rule is named.",
+    "choice broke a driving rule; the rule is named. The summary's network-alone row is the same episode (same "
+    "seeds) driven by the network without its shield.",
     "Rule: the decision path of a CART tree distilled from the policy's own actions, over named features "
     "(gaps in m, speeds in m/s). When the tree's leaf disagrees with the network the row says so.",
     "Attention: how much the ego vehicle's query attended to each observed vehicle (heads averaged; "
@@ -56,6 +59,16 @@ def shield_summary(infos) -> list[list[str]]:
             ["what the network wanted", ", ".join(f"{k} {n}" for k, n in wanted.most_common()) or "—"]]
 
 
+def network_alone_outcome(run, episode: int) -> str:
+    """How evaluation episode ``episode`` ends when the run's network drives it without its
+    shield (the same seeds, so the same traffic until the two drivers part)."""
+    run_dir, manifest = check_vehicle_run(run)
+    rec = rollout(load_run_policy(run_dir, shield=False), run_config(manifest), episode)
+    end = f"collision at step {rec.length - 1}" if rec.crashed else (
+        "time limit reached" if rec.time_limit else "ended")
+    return f"{end}, {rec.length} steps, return {rec.ret:.3f}"
+
+
 def episode_report(run, *, episode: int, out: str | Path | None = None) -> Path:
     """Explain evaluation episode ``episode`` of ``run`` and render its PDF; returns the path
     (default: <run>/reports/vehicle-episode-<k>.pdf)."""
@@ -71,6 +84,8 @@ def episode_report(run, *, episode: int, out: str | Path | None = None) -> Path:
                ["safety shield", "on: " + "; ".join(safety.rule_texts(rules).values()) if (rules := res["shield"])
                 else "off"]]
     summary += shield_summary([s.explanation.shield for s in res["steps"]])
+    if res["shield"]:
+        summary.append(["the network alone (same episode, no shield)", network_alone_outcome(run, episode)])
     steps = []
     for s in res["steps"]:
         e = s.explanation

@@ -40,9 +40,7 @@ def test_metrics_of_a_hand_computed_rollout():
     # per-episode numerators and denominators behind the clustered statistics
     assert m["episode"]["ss"][0].tolist() == [1, 3] and m["episode"]["ss"][1].tolist() == [2, 3]
     assert m["episode"]["er"][0].tolist() == [0, 1]
-    for k in ("tcr", "ss", "er"):
-        lo, hi = m["ci"][k]
-        assert 0 <= lo <= v[k] <= hi <= 1
+    assert "ci" not in m  # intervals are patient-clustered (comparison_block), not per episode or step
     f = m["follow_up"]
     assert (f["died"], f["discharged_alive"], f["in_icu_at_cap"]) == (0.5, 0.5, 0.0) and f["cap_blocks"] == 3
 

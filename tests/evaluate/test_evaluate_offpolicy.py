@@ -6,48 +6,21 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 from click.testing import CliRunner
 from pypdf import PdfReader
 
 from cds.cli import cli
+from cds.cohort.examples import aiclinician_example
 from cds.evaluate.offpolicy import POLICIES, THRESHOLDS, select_on_validation
 from cds.evaluate.ope import ESTIMATORS, IS_ESTIMATORS
-
-
-def mimic_table(n_stays: int = 150, seed: int = 0) -> pd.DataFrame:
-    """A MIMICtable in the AI Clinician's layout: 3-6 blocs per stay, doses that depend on the vitals,
-    90-day mortality that depends on the first heart rate and the fluids given."""
-    rng = np.random.default_rng(seed)
-    rows = []
-    for i in range(n_stays):
-        n = int(rng.integers(3, 7))
-        hr0, died = rng.normal(95, 15), 0
-        fluids = []
-        for b in range(n):
-            hr = hr0 + rng.normal(0, 5) - 3 * b
-            mbp = rng.normal(72, 8)
-            fluid = max(0.0, rng.normal(40 if mbp < 70 else 10, 15)) * (rng.random() < 0.7)
-            vaso = max(0.0, rng.normal(0.1 if mbp < 65 else 0.0, 0.05)) * (rng.random() < 0.5)
-            fluids.append(fluid)
-            rows.append({"bloc": b + 1, "icustayid": 300000 + i, "charttime": 7_000_000 + 14_400 * (i * 10 + b),
-                         "gender": i % 2, "age": float(rng.uniform(30, 85) * 365.25), "HR": hr,
-                         "SysBP": mbp + 35, "MeanBP": mbp, "DiaBP": mbp - 15, "RR": rng.normal(18, 3),
-                         "SpO2": float(np.clip(rng.normal(96, 2), 80, 100)), "Temp_C": rng.normal(37.4, 0.5),
-                         "GCS": 15.0, "Creatinine": rng.uniform(0.6, 2.5), "input_4hourly": fluid,
-                         "max_dose_vaso": vaso})
-        died = int(rng.random() < 1 / (1 + np.exp(-(hr0 - 100) / 10 + np.mean(fluids) / 40)))
-        for r in rows[-n:]:
-            r["mortality_90d"] = died
-    return pd.DataFrame(rows)
 
 
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
     home = tmp_path_factory.mktemp("offpolicy")
     data = home / "MIMICtable.csv"
-    mimic_table().to_csv(data, index=False)
+    aiclinician_example().to_csv(data, index=False)
     runner = CliRunner(env={"CDS_COHORTS": str(home / "cohorts")})
     r = runner.invoke(cli, ["cohort", "import", str(data), "--name", "aic", "--format", "aiclinician"])
     assert r.exit_code == 0, r.output

@@ -53,6 +53,11 @@ def test_vehicle_train_evaluate_explain_report(tmp_path):
     assert pdf.is_file() and pdf.parent == run / "reports"
     text = "".join(p.extract_text() for p in PdfReader(pdf).pages)
     assert first["action_label"] in text and "Vehicle episode 0" in text
+    # the same episode driven by the network alone, as `vehicle evaluate` scores hybrid_no_shield's episode 0
+    ev_alone = ev["policies"]["hybrid_no_shield"]
+    alone_line = next(line for line in text.splitlines() if "network alone" in line)
+    assert ("time limit reached" in alone_line) == (ev_alone["tcr"] == 1.0), alone_line
+    assert f"return {ev_alone['return']:.3f}" in alone_line
 
     # a changed model or a missing rules file is refused in one line, naming the file (exit 2)
     model = run / manifest["artifacts"]["model"]

@@ -107,7 +107,8 @@ def techniques(steps: int, episodes: int, out: str, workers: int, seeds=(7,)) ->
     it (the network alone); mean and sd over the seeds."""
     from cds.vehicle.evaluate import metrics, run_episodes
     from cds.vehicle.policies import run_config
-    from cds.vehicle.train import collect_to_file, train_run
+    from cds.vehicle.logged import collect_to_file
+    from cds.vehicle.train import train_run
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -367,7 +367,7 @@ def vehicle_train(env_id, steps, preset, seed, algo, offline, pretrain, pretrain
 @handle_errors
 def vehicle_collect(out, steps, behaviour, epsilon, seed, env_id) -> None:
     """Log transitions with an epsilon-greedy behaviour policy."""
-    from .vehicle.train import collect_to_file
+    from .vehicle.logged import collect_to_file
 
     click.echo(f"data: {collect_to_file(out=out, steps=steps, behaviour=behaviour, epsilon=epsilon, seed=seed, env_id=env_id)}")
 

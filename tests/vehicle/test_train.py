@@ -5,7 +5,8 @@ from cds.errors import CdsInputError
 
 from cds.vehicle.config import vehicle_preset
 from cds.vehicle.safety import unsafe_mask
-from cds.vehicle.train import collect, shaped_rewards, train_online
+from cds.vehicle.logged import collect, shaped_rewards
+from cds.vehicle.train import train_online
 
 
 def test_online_training_smoke():

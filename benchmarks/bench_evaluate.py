@@ -90,6 +90,18 @@ def _f(x, d=3):
 TODAY_S = 2184  # the full `cds evaluate` of the default synth_8000 run before this change (issue 15)
 
 
+def before_seconds(args) -> tuple[float, str]:
+    """The old code's time to compare with: from ``--before EVALUATION_JSON`` (the same
+    evaluation by the code before the change, run in the same session on the same machine:
+    its total minus the training of its baselines, which are not cached there), else ``TODAY_S``."""
+    if not args.before:
+        return float(TODAY_S), f"{TODAY_S} s, as measured when the issue was filed"
+    t = json.loads(Path(args.before).read_text())["timings"]
+    s = float(t["total_s"]) - float(t.get("baselines_s", 0.0))
+    return s, (f"{s:.0f} s measured on this machine in the same session by commit {args.before_commit or '?'} "
+               f"({t['total_s']:.0f} s in all, less {t.get('baselines_s', 0.0):.0f} s training its baselines)")
+
+
 def full(args) -> None:
     from cds.evaluate.evaluate import EvaluateOptions, evaluate_run
 
@@ -161,9 +173,10 @@ def full(args) -> None:
     trained = [n for n, p in pol.items() if p.get("cached") is False]
     cache_txt = ("every baseline read from its cache" if not trained
                  else f"{len(trained)} baselines trained in this run ({', '.join(trained)}), none from the cache")
-    goals.append((f"`cds evaluate` ≤ 300 s on 2 cores with cached baselines (today {TODAY_S} s)",
+    before_s, before_txt = before_seconds(args)
+    goals.append((f"`cds evaluate` ≤ 300 s on 2 cores with cached baselines (before: {before_txt})",
                   wall <= 300 and not trained,
-                  f"{wall:.0f} s, {TODAY_S / wall:.1f}x faster than {TODAY_S} s; {cache_txt}"))
+                  f"{wall:.0f} s, {before_s / wall:.1f}x faster than {before_s:.0f} s; {cache_txt}"))
     hl, dl = nz["tcr_loss"].get("hybrid"), nz["tcr_loss"].get("ddqn")
     noise_txt = (f"TCR loss at {100 * hl['level']:g}% noise: hybrid {100 * hl['points']:.1f} points "
                  f"({100 * hl['relative']:.1f}% relative), DDQN {100 * dl['points']:.1f} points "
@@ -231,6 +244,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=None, help="default: speed 20000, full evaluate's default")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--save", default=None, help="also write the section's text to this JSON file")
+    ap.add_argument("--before", default=None, metavar="EVALUATION_JSON",
+                    help="full: the same evaluation by the code before the change (same machine and session)")
+    ap.add_argument("--before-commit", default=None, help="full: the commit that wrote --before")
     args = ap.parse_args()
     import torch
 

@@ -132,7 +132,7 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
     pre_info = None
     if logged is not None:
         t_pre = time.perf_counter()
-        cols = logged
+        cols = tuple(c[-cap:] for c in logged)  # a replay smaller than the data keeps its last rows
         i = replay.add(len(cols[1]))
         obs_buf[i], act_buf[i], rew_buf[i], next_buf[i], term_buf[i], pun_buf[i] = cols
         with single_thread():

@@ -113,3 +113,11 @@ def test_vehicle_collect_idm_then_pretrain_and_train_online(tmp_path):
                       (["--pretrain", str(data), "--offline", str(data)], "--pretrain: pretraining precedes")):
         bad = CliRunner().invoke(cli, ["vehicle", "train", *args, "--out", str(tmp_path)])
         assert bad.exit_code == 2 and msg in bad.output, bad.output
+    # a file logged before the unsafe flags were recorded: the hybrid's safety cost cannot be charged
+    from cds.vehicle.logged import load_transitions, save_transitions
+
+    tr, meta, _ = load_transitions(data)
+    old = save_transitions(tmp_path / "old.safetensors", tr, meta)
+    bad = CliRunner().invoke(cli, ["vehicle", "train", "--pretrain", str(old), "--steps", "5", "--out", str(tmp_path)])
+    assert bad.exit_code == 2 and bad.output.count("\n") == 1
+    assert bad.output.startswith(f"error: {old}: the file records no safe/unsafe flag per step"), bad.output

@@ -110,3 +110,21 @@ def test_pretraining_needs_data_and_the_safety_cost_needs_the_unsafe_flags():
     with pytest.raises(CdsInputError, match="old.safetensors: the file records no safe/unsafe flag"):
         shaped_rewards(tr, None, 0.5, "old.safetensors")
     np.testing.assert_array_equal(shaped_rewards(tr, None, 0.0, "old.safetensors"), tr.reward)
+
+
+def test_logged_transitions_round_trip_with_their_unsafe_flags(tmp_path):
+    from cds.vehicle.logged import load_transitions, save_transitions
+
+    cfg = vehicle_preset("default", steps=10)
+    tr, unsafe = collect(cfg, steps=25, behaviour="random", seed=3, progress=False)
+    meta = {"behaviour": "random", "observation": cfg.env_config["observation"]}
+    back, meta_back, unsafe_back = load_transitions(save_transitions(tmp_path / "d.safetensors", tr, meta, unsafe))
+    for f in ("obs", "action", "reward", "next_obs", "terminal", "timeout", "behaviour_prob", "stay_id", "step"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(tr, f))
+    np.testing.assert_array_equal(unsafe_back, unsafe)
+    assert meta_back == meta
+    # a file written without the flags (as before they were recorded) reads back with None
+    assert load_transitions(save_transitions(tmp_path / "old.safetensors", tr, meta))[2] is None
+    with pytest.raises(ValueError, match="unsafe: 3 flags for 25 transitions"):
+        save_transitions(tmp_path / "bad.safetensors", tr, meta, unsafe[:3])
+    assert not (tmp_path / "bad.safetensors").exists()

@@ -209,6 +209,119 @@ def full(args) -> None:
     update_section("evaluate-full", "`cds evaluate` of a synth_8000 run", body)
 
 
+BCQ_BETAS = (0.5, 0.05, 0.0)  # d3rlpy's default imitator penalty first
+
+
+def bcq(args) -> None:
+    """Why d3rlpy's discrete BCQ trails our BCQ filter at the same threshold (0.3): the allowed
+    set each leaves, the imitator's sharpness and accuracy on the validation states, and
+    validation rollouts for d3rlpy BCQ trained with each imitator penalty ``beta`` in
+    ``BCQ_BETAS`` (its loss adds beta * mean(logits^2), which flattens the imitator). The beta
+    with the best validation survival is then read once on the test patients, beside d3rlpy's
+    default and our hybrid."""
+    import math
+
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    from cds.evaluate.d3rlpy_baselines import D3rlpyPolicy, fit
+    from cds.evaluate.stats import cluster_totals, paired_cluster_bootstrap
+    from cds.explain.explanation import Explainer
+    from cds.policy import SimulatorPolicy
+    from cds.rl.config import LearnerConfig
+    from cds.runs import load_policy, read_manifest
+    from cds.simulator.admissions import admissions
+    from cds.simulator.env import SimConfig, rollout
+
+    run_dir, cohort, prep = _load(args.run)
+    manifest = read_manifest(run_dir)
+    lcfg = LearnerConfig.from_dict(manifest["config"]["learner"])
+    flex = float(lcfg.bcq_threshold)
+    x, logged = prep.val.obs, prep.val.action
+
+    def outcomes(policy, split) -> dict:
+        adm = admissions(cohort, split)
+        patient = np.tile(np.arange(len(adm)), args.repeats)
+        eps = adm.take(patient)
+        r = rollout(policy, eps.params, eps.state, eps.demographics, np.random.default_rng(0), SimConfig())
+        ones = np.ones(len(patient))
+        return {"survival": float(1 - r.died.mean()), "tcr": float(r.discharged.mean()), "patients": len(adm),
+                "totals": {"survival": cluster_totals((~r.died).astype(float), ones, patient, len(adm)),
+                           "tcr": cluster_totals(r.discharged.astype(float), ones, patient, len(adm))}}
+
+    def filter_stats(probs: np.ndarray, allowed: np.ndarray) -> dict:
+        n = allowed.sum(axis=1)
+        return {"allowed_median": float(np.median(n)), "allowed_mean": float(n.mean()),
+                "max_prob": float(probs.max(axis=1).mean()), "top1": float((probs.argmax(axis=1) == logged).mean())}
+
+    ex = Explainer.from_run(run_dir)
+    ours_probs = ex.behaviour_probs(x)
+    ours = filter_stats(ours_probs, ex.decide(prep.featurizer.unscale(x), x).candidates)
+    rows = {}
+    t0 = time.perf_counter()
+    for beta in BCQ_BETAS:
+        t = time.perf_counter()
+        algo = fit("bcq", prep.train, cohort.n_actions, steps=lcfg.max_steps, seed=lcfg.seed,
+                   batch_size=lcfg.batch_size, learning_rate=lcfg.lr, gamma=lcfg.gamma,
+                   settings={"beta": beta, "action_flexibility": flex})
+        train_s = time.perf_counter() - t
+        with torch.no_grad():
+            logits = algo.impl._modules.imitator(torch.as_tensor(x, dtype=torch.float32)).logits
+            lp = F.log_softmax(logits, dim=1)
+        allowed = (lp - lp.max(dim=1, keepdim=True).values > math.log(flex)).numpy()
+        rows[beta] = {"algo": algo, "train_s": train_s, **filter_stats(lp.exp().numpy(), allowed),
+                      "val": outcomes(D3rlpyPolicy(algo, prep.featurizer), prep.split.val)}
+        print(f"beta {beta}: {rows[beta]['allowed_median']} allowed, val survival {rows[beta]['val']['survival']:.3f}",
+              file=sys.stderr, flush=True)
+    chosen = max(BCQ_BETAS, key=lambda b: rows[b]["val"]["survival"])  # ties: the first listed
+    hybrid, _ = load_policy(run_dir)
+    test = {f"d3rlpy BCQ, beta {chosen:g} (chosen on validation)": outcomes(
+        D3rlpyPolicy(rows[chosen]["algo"], prep.featurizer), prep.split.test)}
+    if chosen != BCQ_BETAS[0]:
+        test[f"d3rlpy BCQ, beta {BCQ_BETAS[0]:g} (d3rlpy's default)"] = outcomes(
+            D3rlpyPolicy(rows[BCQ_BETAS[0]]["algo"], prep.featurizer), prep.split.test)
+    test["hybrid (this run)"] = outcomes(SimulatorPolicy(hybrid), prep.split.test)
+    wall = time.perf_counter() - t0
+
+    lines = [f"`python benchmarks/bench_evaluate.py bcq --run RUN --repeats {args.repeats}` on a default "
+             f"`cds train --cohort synth_8000` run: d3rlpy's DiscreteBCQ trained on the run's {len(prep.train):,} "
+             f"training transitions with the run's batch size, learning rate, gamma, seed and {lcfg.max_steps:,} steps, "
+             f"action_flexibility = our BCQ threshold {flex:g}, and imitator penalty beta in "
+             f"{', '.join(f'{b:g}' for b in BCQ_BETAS)} (d3rlpy's default first). Filter figures on the "
+             f"{len(x):,} validation states: actions the filter allows (probability ≥ {flex:g} × the most likely "
+             "action's), the imitator's mean top probability and its top-1 agreement with the logged action. "
+             f"Rollouts: {args.repeats} episodes per patient from the validation (choice) or test (read once) "
+             "admissions, 72-h outcomes.", "",
+             "| filter | allowed actions: median / mean | imitator top probability | top-1 = logged | "
+             "validation survival | validation TCR | train s |", "|---|---:|---:|---:|---:|---:|---:|",
+             f"| cds hybrid's behaviour model | {ours['allowed_median']:g} / {ours['allowed_mean']:.2f} | "
+             f"{ours['max_prob']:.3f} | {ours['top1']:.3f} | — | — | — |"]
+    for beta, r in rows.items():
+        lines.append(f"| d3rlpy BCQ, beta {beta:g}{' (default)' if beta == BCQ_BETAS[0] else ''} | "
+                     f"{r['allowed_median']:g} / {r['allowed_mean']:.2f} | {r['max_prob']:.3f} | {r['top1']:.3f} | "
+                     f"{r['val']['survival']:.3f} | {r['val']['tcr']:.3f} | {r['train_s']:.0f} |")
+    ref = "hybrid (this run)"
+    boot = {m: paired_cluster_bootstrap({k: v["totals"][m] for k, v in test.items()}, reference=ref, seed=0)
+            for m in ("survival", "tcr")}
+
+    def cell(k: str, m: str) -> str:
+        b = boot[m]["policies"][k]
+        txt = f"{b['value']:.3f} [{b['ci'][0]:.3f}, {b['ci'][1]:.3f}]"
+        if k != ref:
+            d = boot[m]["rows"][k]
+            txt += f"; {d['delta']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}]"
+        return txt
+
+    lines += ["", f"Chosen on validation survival: **beta {chosen:g}**. Test patients ({test[ref]['patients']} × "
+              f"{args.repeats} episodes), read once; 95 % CIs and the paired difference from the hybrid resample the "
+              "test patients (1000 replicates, the same draw for every policy):", "",
+              "| policy | test survival; − hybrid | test TCR; − hybrid |", "|---|---|---|"]
+    lines += [f"| {k} | {cell(k, 'survival')} | {cell(k, 'tcr')} |" for k in test]
+    lines += ["", f"Wall time {wall:.0f} s on the 2-core machine."]
+    update_section("evaluate-bcq", "Why d3rlpy's BCQ trails ours: its imitator penalty", "\n".join(lines))
+
+
 def untrained(args) -> None:
     from cds.evaluate.evaluate import EvaluateOptions, evaluate_run
 
@@ -239,7 +352,7 @@ def untrained(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["speed", "full", "untrained"])
+    ap.add_argument("what", choices=["speed", "full", "untrained", "bcq"])
     ap.add_argument("--run", required=True)
     ap.add_argument("--episodes", type=int, default=None, help="default: speed 20000, full evaluate's default")
     ap.add_argument("--repeats", type=int, default=3)
@@ -256,6 +369,9 @@ def main() -> None:
         speed(args)
     elif args.what == "untrained":
         untrained(args)
+    elif args.what == "bcq":
+        args.repeats = 5 if args.repeats == 3 else args.repeats
+        bcq(args)
     else:
         full(args)
 

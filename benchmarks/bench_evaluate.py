@@ -355,7 +355,8 @@ def main() -> None:
     ap.add_argument("what", choices=["speed", "full", "untrained", "bcq"])
     ap.add_argument("--run", required=True)
     ap.add_argument("--episodes", type=int, default=None, help="default: speed 20000, full evaluate's default")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="speed: timed repeats (default 3); bcq: episodes per patient (default 5)")
     ap.add_argument("--save", default=None, help="also write the section's text to this JSON file")
     ap.add_argument("--before", default=None, metavar="EVALUATION_JSON",
                     help="full: the same evaluation by the code before the change (same machine and session)")
@@ -366,11 +367,12 @@ def main() -> None:
     torch.set_num_threads(1)  # as evaluate_run does: one thread is the fastest on the shared 2-core machine
     if args.what == "speed":
         args.episodes = args.episodes or 20_000
+        args.repeats = args.repeats or 3
         speed(args)
     elif args.what == "untrained":
         untrained(args)
     elif args.what == "bcq":
-        args.repeats = 5 if args.repeats == 3 else args.repeats
+        args.repeats = args.repeats or 5
         bcq(args)
     else:
         full(args)

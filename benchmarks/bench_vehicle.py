@@ -107,6 +107,7 @@ def techniques(steps: int, episodes: int, out: str, workers: int, seeds=(7,)) ->
     it (the network alone); mean and sd over the seeds."""
     from cds.vehicle.evaluate import metrics, run_episodes
     from cds.vehicle.policies import run_config
+    from cds.vehicle.config import PRETRAIN_EPS_START
     from cds.vehicle.logged import collect_to_file
     from cds.vehicle.train import train_run
 
@@ -143,7 +144,8 @@ def techniques(steps: int, episodes: int, out: str, workers: int, seeds=(7,)) ->
              f"{', '.join(map(str, seeds))}; each scored on {episodes} tuning episodes (seeds {100_000 + TUNE_START} + k, "
              "disjoint from the evaluation's 100000 + k). IDM pretraining logs IDM + MOBIL driving with "
              f"`cds vehicle collect --behaviour idm --epsilon {IDM_EPSILON:g}`, takes as many gradient steps on it as it "
-             "logged steps, then trains online from epsilon 0.1 (`cds vehicle train --pretrain DATA`). Cells: mean"
+             f"logged steps, then trains online from epsilon {PRETRAIN_EPS_START:g} (`cds vehicle train --pretrain DATA`). "
+             "Cells: mean"
              + (" ± sd over the seeds." if len(seeds) > 1 else "."), "",
              "| technique | logged steps | online steps | training | TCR | SS | return | shield overrides | "
              "network alone: TCR | SS | return |",
@@ -176,17 +178,14 @@ def time_cli_evaluate(run: str, episodes: int, workers: int) -> tuple[dict, floa
 def merge_compare(first: dict, second: dict) -> dict:
     """One comparison from two ``compare`` documents on the same episodes: the policies, the
     network-alone ablations and the noise tables of both, ``tcr_counts`` against the peer again."""
-    from cds.vehicle.evaluate import PEER
+    from cds.vehicle.evaluate import mark_tcr_counts
 
     out = dict(first)
     out["policies"] = {**first["policies"], **second["policies"]}
     out["network_alone"] = {**first.get("network_alone", {}), **second.get("network_alone", {})}
     out["noise"] = {lv: {**first["noise"].get(lv, {}), **second["noise"].get(lv, {})}
                     for lv in dict.fromkeys([*first["noise"], *second["noise"]])}
-    peer = out["policies"].get(PEER)
-    for name, m in out["policies"].items():
-        m["tcr_counts"] = (None if peer is None or name == PEER else
-                           bool(m["return"] >= peer["return"] and m["speed"] >= peer["speed"]))
+    mark_tcr_counts(out["policies"])
     return out
 
 

@@ -355,10 +355,7 @@ def _compare_into(out: dict, specs: dict, config, episodes: int, noise_levels, n
         if progress:
             progress(f"{name}: {episodes} episodes in {time.perf_counter() - t:.0f} s, "
                      f"TCR {out['policies'][name]['tcr']:.3f}")
-    peer = out["policies"].get(PEER)
-    for name, m in out["policies"].items():
-        m["tcr_counts"] = (None if peer is None or name == PEER else
-                           bool(m["return"] >= peer["return"] and m["speed"] >= peer["speed"]))
+    mark_tcr_counts(out["policies"])
     n_noise = noise_episodes or episodes
     for level in noise_levels:
         if level == 0:
@@ -376,6 +373,16 @@ def _compare_into(out: dict, specs: dict, config, episodes: int, noise_levels, n
                 progress(f"{name} at noise {level:g}: TCR {table[name]['tcr']:.3f}")
         out["noise"][f"{level:g}"] = table
     out["noise_episodes"] = n_noise
+
+
+def mark_tcr_counts(policies: dict) -> None:
+    """Set each policy's ``tcr_counts``: whether its TCR may be claimed against the peer
+    (``PEER``), that is, its mean return and speed are both at least the peer's; None for the
+    peer itself and when the peer is not among ``policies``."""
+    peer = policies.get(PEER)
+    for name, m in policies.items():
+        m["tcr_counts"] = (None if peer is None or name == PEER else
+                           bool(m["return"] >= peer["return"] and m["speed"] >= peer["speed"]))
 
 
 def _brief(m: dict) -> dict:

@@ -101,3 +101,15 @@ def test_worker_pool_gives_the_records_of_one_process():
     finally:
         pool.close()
         pool.join()
+
+
+def test_tcr_counts_only_when_return_and_speed_both_reach_the_peers():
+    from cds.vehicle.evaluate import PEER, mark_tcr_counts
+
+    pol = {PEER: {"return": 20.0, "speed": 22.0}, "faster": {"return": 21.0, "speed": 22.5},
+           "slower": {"return": 21.0, "speed": 21.9}, "equal": {"return": 20.0, "speed": 22.0}}
+    mark_tcr_counts(pol)
+    assert [pol[k]["tcr_counts"] for k in (PEER, "faster", "slower", "equal")] == [None, True, False, True]
+    alone = {"hybrid": {"return": 1.0, "speed": 1.0}}
+    mark_tcr_counts(alone)  # no peer evaluated: nothing to claim against
+    assert alone["hybrid"]["tcr_counts"] is None

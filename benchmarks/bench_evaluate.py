@@ -102,12 +102,44 @@ def before_seconds(args) -> tuple[float, str]:
                f"({t['total_s']:.0f} s in all, less {t.get('baselines_s', 0.0):.0f} s training its baselines)")
 
 
+def tuning_table(pol: dict) -> str:
+    """The validation search of every tuned d3rlpy peer: each candidate's validation figures,
+    the chosen one in bold, and the key fields of the configuration each peer ends with."""
+    rows = ["| peer | candidate settings | validation survival | validation TCR | train s |", "|---|---|---:|---:|---:|"]
+    fields = ("learning_rate", "target_update_interval", "alpha", "action_flexibility", "beta", "batch_size", "gamma")
+    final = ["| peer | chosen | final d3rlpy config (key fields) |", "|---|---|---|"]
+    n_val = reps = None
+    for n, p in pol.items():
+        t = p.get("tuning")
+        if not t:
+            continue
+        n_val, reps = t["patients"], t["repeats"]
+        for k, c in t["candidates"].items():
+            mark = f"**{k} (chosen)**" if k == t["chosen"] else k
+            rows.append(f"| {n} | {mark} | {c['score']['survival']:.4f} | {c['score']['tcr']:.4f} | "
+                        f"{_f(c['train_s'], 0)} |")
+        cfg = p["final_config"]
+        final.append(f"| {n} | {t['chosen']} | " + ", ".join(f"{f} {cfg[f]:g}" if isinstance(cfg[f], float)
+                                                             else f"{f} {cfg[f]}" for f in fields if f in cfg) + " |")
+    if n_val is None:
+        return ""
+    from cds.evaluate.contenders import PEER_GRID
+
+    return ("Peers tuned on validation (`cds evaluate --tune-peers`): each d3rlpy peer trained with each of its "
+            f"{len(next(iter(PEER_GRID.values())))} candidate settings (cds.evaluate.contenders.PEER_GRID; the "
+            "hybrid's constraint strength was chosen from 6 candidates too, \"Constraint strength selected on "
+            f"validation\"), each rolled out from the {n_val} validation patients × {reps} (one simulator seed for "
+            "all), the best 72-h validation survival kept (ties: the first listed, d3rlpy's default). The test "
+            "rows above are the chosen settings, read once.\n\n" + "\n".join(rows) + "\n\n" + "\n".join(final)
+            + "\n\n")
+
+
 def full(args) -> None:
     from cds.evaluate.evaluate import EvaluateOptions, evaluate_run
 
     load0 = os.getloadavg()[0]
     t = time.perf_counter()
-    opts = EvaluateOptions() if args.episodes is None else EvaluateOptions(episodes=args.episodes)
+    opts = EvaluateOptions(tune_peers=args.tune_peers, **({} if args.episodes is None else {"episodes": args.episodes}))
     res = evaluate_run(args.run, options=opts)
     wall = time.perf_counter() - t
     ev = res.evaluation
@@ -153,10 +185,11 @@ def full(args) -> None:
     h, d = pol["hybrid"], pol["ddqn"]
     d3 = [n for n in pol if n.startswith("d3rlpy_")]
     lost = [n for n in d3 if pol[n]["tcr"] > h["tcr"]]
+    tuned_txt = " (each tuned on validation)" if args.tune_peers else " (d3rlpy's defaults)"
     goals = [
         ("hybrid TCR ≥ DDQN TCR", h["tcr"] >= d["tcr"], f"{h['tcr']:.3f} vs {d['tcr']:.3f}"),
         ("hybrid SS > DDQN SS", h["ss"] > d["ss"], f"{h['ss']:.3f} vs {d['ss']:.3f}"),
-        ("hybrid TCR ≥ every d3rlpy baseline", not lost,
+        (f"hybrid TCR ≥ every d3rlpy baseline{tuned_txt}", not lost,
          ", ".join(f"{n} {pol[n]['tcr']:.3f}" for n in d3) + (f"; hybrid below {', '.join(lost)}" if lost else "")),
     ]
     tcr_rows = comp["metrics"].get("tcr", {}).get("rows", {})
@@ -168,9 +201,21 @@ def full(args) -> None:
     for n in d3 + ["ddqn"]:
         r = vs.get(n)
         if r and r["ci"][1] is not None:
-            goals.append((f"hybrid TCR ≥ {n} by a patient-clustered CI that excludes a loss", r["ci"][1] < 0,
+            goals.append((f"hybrid TCR ≥ {n}{tuned_txt if n in d3 else ''} by a patient-clustered CI that "
+                          "excludes a loss", r["ci"][1] < 0,
                           f"{n} − hybrid {r['delta']:+.3f}, 95% CI [{r['ci'][0]:+.3f}, {r['ci'][1]:+.3f}]"))
+    hr = ev.get("headroom")
+    headroom_txt = ""
+    if hr and hr.get("tcr"):
+        cands = ", ".join(f"{n} {c['tcr']:.3f}" for n, c in hr["candidates"].items())
+        headroom_txt = (f"Headroom, from the better upper reference by TCR ({cands}; chosen: {hr['reference']}): " + "; ".join(
+            f"{m.upper() if m == 'tcr' else m} {hr[m]['reference']:.3f} − hybrid {hr[m]['hybrid']:.3f} = "
+            f"{hr[m]['delta']:+.3f} [95% CI {hr[m]['ci'][0]:+.3f}, {hr[m]['ci'][1]:+.3f}]" for m in ("tcr", "survival"))
+            + ".\n\n")
     trained = [n for n, p in pol.items() if p.get("cached") is False]
+    trained += [f"{n} [{k}]" for n, p in pol.items() for k, c in (p.get("tuning") or {}).get("candidates", {}).items()
+                if c["cached"] is False and k != p["tuning"]["chosen"]]
+    tune_txt = tuning_table(pol) if args.tune_peers else ""
     cache_txt = ("every baseline read from its cache" if not trained
                  else f"{len(trained)} baselines trained in this run ({', '.join(trained)}), none from the cache")
     before_s, before_txt = before_seconds(args)
@@ -181,7 +226,7 @@ def full(args) -> None:
     noise_txt = (f"TCR loss at {100 * hl['level']:g}% noise: hybrid {100 * hl['points']:.1f} points "
                  f"({100 * hl['relative']:.1f}% relative), DDQN {100 * dl['points']:.1f} points "
                  f"({100 * dl['relative']:.1f}% relative); the paper reports 1.3% vs 2.3%.") if hl and dl else ""
-    eps_arg = "" if args.episodes is None else f" --episodes {args.episodes}"
+    eps_arg = ("" if args.episodes is None else f" --episodes {args.episodes}") + (" --tune-peers" if args.tune_peers else "")
     body = (f"`python benchmarks/bench_evaluate.py full --run RUN{eps_arg}` — `evaluate_run` with its "
             f"defaults on a default `cds train --cohort synth_8000` run ({sc['steps']:,} gradient steps, shield "
             f"{'on' if sc['shield'] else 'off'}): {sc['episodes']:,} episodes per policy resampled from "
@@ -192,6 +237,7 @@ def full(args) -> None:
             f"(n = patients), paired across policies. Regret on {opts.regret_episodes} episodes.\n\n"
             + "\n".join(lines)
             + "\n\nLatency: hybrid = recommendation plus explanation; the other models = recommendation only.\n\n"
+            + tune_txt
             + "Table 2 (Δ against DDQN + the run's constraint; paired patient bootstrap CI and p, Holm-adjusted "
               "over the policies; Cohen's h):\n\n"
             + "\n".join(t2) + "\n\n"
@@ -199,6 +245,7 @@ def full(args) -> None:
             + "\n".join(nt)
             + f"\n\n{noise_txt}\n\n" + "Off-policy estimates of the test split vs the simulator's true value "
             + f"(discounted return, γ = {sc['gamma']}):\n\n" + "\n".join(ot) + "\n\n"
+            + headroom_txt
             + "\n".join(f"- {g}: **{'met' if ok else 'NOT met'}** ({txt})" for g, ok, txt in goals)
             + f"\n\nWall time of the evaluation: {wall:.0f} s (stages: "
             + ", ".join(f"{k} {v:.0f} s" for k, v in ev["timings"].items())
@@ -357,6 +404,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=None, help="default: speed 20000, full evaluate's default")
     ap.add_argument("--repeats", type=int, default=None,
                     help="speed: timed repeats (default 3); bcq: episodes per patient (default 5)")
+    ap.add_argument("--tune-peers", action="store_true",
+                    help="full: evaluate with --tune-peers (each d3rlpy peer chosen on validation)")
     ap.add_argument("--save", default=None, help="also write the section's text to this JSON file")
     ap.add_argument("--before", default=None, metavar="EVALUATION_JSON",
                     help="full: the same evaluation by the code before the change (same machine and session)")

@@ -9,8 +9,10 @@ through the CLI on the cohort's own timeline.
   command (interpreter start, imports, loading and verifying the run, reading, explaining,
   writing). Beside it, the same work in this process once the run is loaded (the steady
   rate a long input approaches).
+  Each repeat also runs ``--workers 1`` (everything in one process) for comparison.
 * **Memory**: the same command on 10,000, 100,000 and 1,000,000 rows (the timeline tiled
-  with fresh stay ids), peak RSS of the command's process (``ru_maxrss`` from ``wait4``).
+  with fresh stay ids), peak proportional set size of the command and its worker processes
+  together (sampled from /proc every 50 ms).
 
 Writes the "Batch recommendation" section of benchmarks/RESULTS.md.
 """
@@ -51,18 +53,49 @@ def tiled_input(timeline: Path, rows: int, out: Path) -> Path:
     return out
 
 
+def _tree_pss_mb(pid: int) -> float:
+    """Proportional set size (MB) of a process and all its descendants, from /proc: shared
+    pages (the run the forked workers inherit) are split between the processes, not counted
+    once per process as RSS would; 0 where /proc cannot be read."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/smaps_rollup") as f:
+                total += next(int(ln.split()[1]) for ln in f if ln.startswith("Pss:")) / 1024
+            with open(f"/proc/{p}/task/{p}/children") as f:
+                todo += [int(c) for c in f.read().split()]
+        except (OSError, StopIteration, ValueError):
+            continue
+    return total
+
+
 def run_cli(args: list[str]) -> tuple[float, float, str]:
-    """(wall seconds, peak RSS in MB, stderr) of one ``cds`` command in a fresh process."""
+    """(wall seconds, peak memory in MB, stderr) of one ``cds`` command in a fresh process.
+    Peak memory: the largest proportional set size of the command and its worker processes
+    together, sampled every 50 ms (with one process it is close to its peak RSS)."""
+    import threading
+
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     t = time.perf_counter()
     proc = subprocess.Popen([*CLI, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    peak, done = [0.0], threading.Event()
+
+    def sample():
+        while not done.wait(0.05):
+            peak[0] = max(peak[0], _tree_pss_mb(proc.pid))
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     err = proc.stderr.read().decode()
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
+    done.set()
+    sampler.join()
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise SystemExit(f"cds {' '.join(args)} failed ({proc.returncode}): {err}")
-    return wall, usage.ru_maxrss / 1024, err
+    return wall, peak[0] or usage.ru_maxrss / 1024, err  # ru_maxrss: off Linux, one process only
 
 
 def in_process(run: str, inp: Path, out: Path) -> dict:
@@ -111,13 +144,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_recommend.") as d:
         d = Path(d)
         own = tiled_input(Path(args.timeline), args.throughput_rows, d / "own.parquet")
-        walls = []
-        for _ in range(args.repeats):
-            with CpuMeter() as m:
-                wall, rss, _ = run_cli(["recommend", "--run", args.run, "--input", str(own), "--out",
-                                        str(d / "o.parquet")])
-            walls.append((wall, m.cpu, m.steal, rss))
-            print(f"throughput: {args.throughput_rows} rows in {wall:.2f} s, peak {rss:.0f} MB", flush=True)
+        walls, one = [], []
+        for _ in range(args.repeats):  # alternate, so that both see the same machine
+            for workers, into in ((None, walls), (1, one)):
+                extra = [] if workers is None else ["--workers", str(workers)]
+                with CpuMeter() as m:
+                    wall, rss, _ = run_cli(["recommend", "--run", args.run, "--input", str(own), "--out",
+                                            str(d / "o.parquet"), *extra])
+                into.append((wall, m.cpu, m.steal, rss))
+                print(f"throughput{' ' + ' '.join(extra) if extra else ''}: {args.throughput_rows} rows in "
+                      f"{wall:.2f} s, peak {rss:.0f} MB", flush=True)
         steady = in_process(args.run, own, d / "o2.parquet")
         mem = []
         for n in sizes:
@@ -127,12 +163,16 @@ def main() -> None:
                                         str(d / f"out_{n}.parquet")])
             size = (d / f"out_{n}.parquet").stat().st_size / 1e6
             mem.append((n, wall, rss, size, m.steal))
-            print(f"memory: {n} rows in {wall:.1f} s, peak RSS {rss:.0f} MB, output {size:.0f} MB", flush=True)
+            print(f"memory: {n} rows in {wall:.1f} s, peak {rss:.0f} MB, output {size:.0f} MB", flush=True)
             for f in (inp, d / f"out_{n}.parquet"):
                 f.unlink()
     med = statistics.median(w[0] for w in walls)
-    steal = [w[2] for w in walls if w[2] is not None]
+    med1 = statistics.median(w[0] for w in one)
+    steal = [w[2] for w in walls + one if w[2] is not None]
     n = args.throughput_rows
+    from cds.explain.service import default_workers
+
+    nw = default_workers()
     lines = [
         f"`cds recommend --run RUN --input T --out o.parquet`, T = the first {n:,} rows of the run's cohort "
         "timeline as `cds cohort generate` writes it (column `bloc`), each row explained (rule, attention, LRP, "
@@ -141,9 +181,13 @@ def main() -> None:
         "| measure | value |",
         "|---|---|",
         f"| CLI wall time, median of {len(walls)} (whole command: start, imports, verified load, read, explain, "
-        f"write) | {med:.2f} s |",
-        f"| CLI throughput (rows / median wall) | {n / med:,.0f} states/s |",
-        f"| CPU seconds per command, median | {statistics.median(w[1] for w in walls):.2f} s |",
+        f"write), default `--workers` ({nw} here) | {med:.2f} s |",
+        f"| CLI throughput (rows / median wall) | **{n / med:,.0f} states/s** |",
+        f"| the same with `--workers 1` (all in one process), median of {len(one)} | {med1:.2f} s: "
+        f"{n / med1:,.0f} states/s ({med1 / med:.2f}x the default's wall time) |",
+        f"| peak memory, default / `--workers 1` (proportional set size of the command and its workers, "
+        f"median) | {statistics.median(w[3] for w in walls):,.0f} / {statistics.median(w[3] for w in one):,.0f} MB |",
+        f"| CPU seconds per command, median (workers included) | {statistics.median(w[1] for w in walls):.2f} s |",
         f"| CLI states per CPU second (rows / median CPU seconds; what the command gets from a free core) | "
         f"{n / statistics.median(w[1] for w in walls):,.0f} states/s |",
         f"| in-process after loading the run (read, explain, write; 1 torch thread) | "
@@ -154,9 +198,10 @@ def main() -> None:
         f"{statistics.median(steal) * 100:.0f} % |" if steal else "| hypervisor steal | n/a |",
         "",
         "Peak memory against input size: the timeline tiled with fresh stay ids, read and explained in chunks of "
-        "2,000 rows (`CHUNK_ROWS`); peak RSS of the `cds recommend` process (`ru_maxrss`).",
+        "2,000 rows (`CHUNK_ROWS`, at most 2 per worker in flight), default `--workers`; peak memory = the "
+        "largest proportional set size of the `cds recommend` process and its workers together.",
         "",
-        "| rows | wall | peak RSS | output (Parquet) | steal |",
+        "| rows | wall | peak memory | output (Parquet) | steal |",
         "|---|---|---|---|---|",
     ]
     for rows, wall, rss, size, st in mem:

@@ -214,7 +214,7 @@ def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: 
               help="Comma-separated observation-noise levels in [0, 1] (0 is always included).")
 @click.option("--baselines", default=None,
               help="Comma-separated policies to compare with the run's model (default: all of hybrid, ddqn, dqn, "
-                   "clinician, random, oracle, d3rlpy_dqn, d3rlpy_doubledqn, d3rlpy_cql, d3rlpy_bcq, d3rlpy_bc).")
+                   "clinician, random, oracle, online, d3rlpy_dqn, d3rlpy_doubledqn, d3rlpy_cql, d3rlpy_bcq, d3rlpy_bc).")
 @click.option("--sweep", type=click.Path(dir_okay=False), default=None,
               help="A `cds sweep` results.json for the sensitivity section.")
 @click.option("--no-ope", is_flag=True, help="Skip the off-policy estimates (WIS, PDWIS, clipped WIS, FQE, WDR).")
@@ -226,17 +226,22 @@ def audit_cmd(run: str, sensitive: str | None, policy: str, as_json: bool, out: 
               help="Bootstrap resamples (patient-clustered intervals and tests, OPE intervals).")
 @click.option("--latency-states", type=click.IntRange(min=1), default=200, show_default=True,
               help="Test states timed one at a time per policy.")
+@click.option("--tune-peers", is_flag=True,
+              help="Choose each d3rlpy peer's key settings on the validation patients first (6 candidates each, "
+                   "72-h survival of 5 episodes per patient; every candidate cached in the run) and compare the "
+                   "chosen one.")
 @click.option("--json", "as_json", is_flag=True, help="Print the evaluation JSON on stdout.")
 @handle_errors
 def evaluate_cmd(run, episodes, noise_episodes, regret_episodes, follow_up_blocks, noise, baselines, sweep, no_ope,
-                 no_pdf, seed, fqe_boot, n_boot, latency_states, as_json) -> None:
+                 no_pdf, seed, fqe_boot, n_boot, latency_states, tune_peers, as_json) -> None:
     """Evaluate a run against its baselines: simulator rollouts, Table 2 statistics, noise, OPE, PDF."""
     from .evaluate.evaluate import EvaluateOptions, evaluate_run, parse_baselines, parse_noise
 
     opts = EvaluateOptions(episodes=episodes, noise=parse_noise(noise), baselines=parse_baselines(baselines),
                            ope=not no_ope, sweep=sweep, seed=seed, fqe_boot=fqe_boot, n_boot=n_boot,
                            latency_states=latency_states, pdf=not no_pdf, noise_episodes=noise_episodes,
-                           regret_episodes=regret_episodes, follow_up_blocks=follow_up_blocks)
+                           regret_episodes=regret_episodes, follow_up_blocks=follow_up_blocks,
+                           tune_peers=tune_peers)
     result = evaluate_run(run, options=opts)
     if as_json:
         echo_json(result.evaluation)
@@ -271,17 +276,20 @@ def explain_cmd(run: str, stay: int, step: int | None, as_json: bool, no_verify:
               help="CSV or Parquet: stay_id, step (or bloc) and the feature columns.")
 @click.option("--out", default=None,
               help="Output file, .parquet/.pq or .jsonl (default: JSON lines on stdout).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Processes that explain the rows (default: every core this process may use, at most 8; "
+                   "1: all in this process). The output does not depend on it.")
 @click.option("--no-verify", is_flag=True, help=NO_VERIFY_HELP)
 @handle_errors
-def recommend_cmd(run: str, input_file: str, out: str | None, no_verify: bool) -> None:
+def recommend_cmd(run: str, input_file: str, out: str | None, workers: int | None, no_verify: bool) -> None:
     """Recommend, with an explanation, for every row of a table of patient states."""
     from .explain.service import recommend_file, recommend_stdout
 
     with _verifying(not no_verify):
         if out is None:
-            recommend_stdout(run, input_file)
+            recommend_stdout(run, input_file, workers=workers)
         else:
-            click.echo(f"recommendations: {recommend_file(run, input_file, out)}")
+            click.echo(f"recommendations: {recommend_file(run, input_file, out, workers=workers)}")
 
 
 # ----------------------------------------------------------------------------- report

@@ -59,9 +59,10 @@ from .regret import regret_block
 from .report import write_evaluation_pdf, write_offpolicy_pdf
 from .survival import discounted_returns
 
-POLICY_NAMES = ("hybrid", "ddqn", "dqn", "clinician", "random", "oracle", "d3rlpy_dqn", "d3rlpy_doubledqn",
-                "d3rlpy_cql", "d3rlpy_bcq", "d3rlpy_bc")
-TRAINED = OUR_BASELINES + tuple(D3RLPY_NAMES)
+POLICY_NAMES = ("hybrid", "ddqn", "dqn", "clinician", "random", "oracle", "online", "d3rlpy_dqn",
+                "d3rlpy_doubledqn", "d3rlpy_cql", "d3rlpy_bcq", "d3rlpy_bc")
+TRAINED = OUR_BASELINES + ("online",) + tuple(D3RLPY_NAMES)
+UPPER_REFERENCES = ("oracle", "online")  # the headroom is measured from the better of these
 DEFAULT_NOISE = (0.0, 0.05, 0.1, 0.2)
 REFERENCE = "ddqn"
 METRICS = ("tcr", "survival", "ss", "er", "value")  # compared against the reference (Table 2)
@@ -81,6 +82,9 @@ ERR_UNKNOWN_OPTION = "unknown evaluate option(s) {names}; valid: {choices}"
 ERR_SPLIT = "run {run}: the cohort's {what} no longer match the run's {file} (was the cohort regenerated?)"
 ERR_SWEEP_READ = "--sweep {path}: cannot read it as JSON ({reason})"
 ERR_SWEEP_SHAPE = "--sweep {path}: {reason}"
+ERR_TUNE_IMPORTED = ("--tune-peers: cohort {cohort} is imported and has no simulator to roll the validation "
+                     "patients out in; its tuned choices are made by off-policy evaluation (docs/evaluation.md, "
+                     "\"Selection\"): run without --tune-peers")
 
 
 
@@ -135,6 +139,7 @@ class EvaluateOptions:
     follow_up_blocks: int = FOLLOW_UP_BLOCKS  # patients still in the ICU at 72 h are followed to this cap
     fqe_boot: int = 100  # FQE refits on resamples of the training patients (0: no FQE/WDR interval)
     pdf: bool = True
+    tune_peers: bool = False  # choose each d3rlpy peer's settings on validation first (contenders.PEER_GRID)
 
     def __post_init__(self):
         if not isinstance(self.episodes, int) or self.episodes < 1:
@@ -265,6 +270,8 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
     cohort, prep = _load_run_data(run_dir, manifest)
     timings["prepare_s"] = time.perf_counter() - t
     if not cohort.has_simulator:  # an imported cohort: the comparison by off-policy evaluation only
+        if options.tune_peers:
+            raise CdsInputError(ERR_TUNE_IMPORTED.format(cohort=cohort.name))
         evaluation = offpolicy_evaluation(run_dir, manifest, cohort, prep, options=options, gamma=gamma,
                                           timings=timings, t_start=t_all)
         return _write_evaluation(run_dir, evaluation, options=options, json_path=json_path, pdf_path=pdf_path,
@@ -352,6 +359,7 @@ def _evaluate_run(run, *, options: EvaluateOptions, json_path, pdf_path, update_
         "comparison": {k: v for k, v in comparison.items() if k != "policy_ci"},
         "ope": ope,
         "noise": noise,
+        "headroom": headroom_block(policies, comparison),
         "sensitivity": sweep,
         "definitions": "docs/metrics.md §6",
     }
@@ -430,6 +438,24 @@ def comparison_block(per: Mapping[str, dict], msbe: Mapping[str, float | None], 
         r = msbe.get(ref)
         out["msbe_delta"] = {n: (v - r if v is not None and r is not None else None)
                              for n, v in msbe.items() if n != ref}
+    return out
+
+
+def headroom_block(policies: Mapping[str, dict], comparison: Mapping) -> dict | None:
+    """What is left above the hybrid: the better of the planner and the online-trained learner
+    (:data:`UPPER_REFERENCES`, the higher TCR; ties: the planner) minus the hybrid, on TCR and
+    72-h survival, with the paired patient-clustered CI of ``comparison["vs_hybrid"]``; None
+    when neither was evaluated."""
+    refs = [n for n in UPPER_REFERENCES if n in policies]
+    if "hybrid" not in policies or not refs:
+        return None
+    best = max(refs, key=lambda n: (policies[n]["tcr"], -refs.index(n)))
+    out = {"reference": best, "candidates": {n: {"tcr": policies[n]["tcr"], "survival": policies[n]["survival"]}
+                                             for n in refs}}
+    for metric in ("tcr", "survival"):
+        row = comparison.get("vs_hybrid", {}).get(metric, {}).get(best)
+        out[metric] = None if row is None else {"delta": row["delta"], "ci": row["ci"],
+                                                "hybrid": policies["hybrid"][metric], "reference": policies[best][metric]}
     return out
 
 

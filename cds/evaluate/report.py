@@ -263,8 +263,16 @@ def evaluation_context(ev: dict) -> dict:
     if d3:
         beaten = [n for n in d3 if pol["hybrid"]["tcr"] >= pol[n]["tcr"]]
         lost = [n for n in d3 if n not in beaten]
+        tuned = all(pol[n].get("tuning") for n in d3)
         headline.append(f"Hybrid TCR ≥ {len(beaten)} of {len(d3)} d3rlpy baselines"
+                        + (" (each tuned on the validation patients)" if tuned else " (d3rlpy's default settings)")
                         + (f"; below {', '.join(lost)}." if lost else "."))
+    hr = ev.get("headroom")
+    if hr and hr.get("tcr"):
+        t = hr["tcr"]
+        headline.append(f"Headroom above the hybrid, from the better upper reference ({hr['reference']}): TCR "
+                        f"{t['delta']:+.3f} [95% CI {t['ci'][0]:+.3f}, {t['ci'][1]:+.3f}] ({t['reference']:.3f} "
+                        f"against {t['hybrid']:.3f}).")
     return {
         "title": f"Policy evaluation — run {scope['run_id']}",
         "report_id": f"cds evaluation · run {scope['run_id']} · cohort {scope['cohort']['name']}",

@@ -30,16 +30,25 @@ ERR_CRITERION = "select_on_validation: criterion {value!r} is not one of {choice
 ERR_NO_CANDIDATES = "select_on_validation: no candidates given"
 
 
-def validation_score(cohort, prep, policy: ModelPolicy, *, repeats: int, seed: int, gamma: float) -> dict:
-    """72-h survival, TCR and discounted value of ``policy`` rolled out from the validation
-    admissions (``repeats`` episodes per patient, generator seeded with ``seed``)."""
+def validation_score(cohort, prep, policy, *, repeats: int, seed: int, gamma: float) -> dict:
+    """72-h survival, TCR and discounted value of ``policy`` (anything that acts in the
+    simulator: ``reset(view)`` / ``act(view, rng)``, such as a :class:`cds.policy.SimulatorPolicy`
+    or a d3rlpy peer) rolled out from the validation admissions (``repeats`` episodes per
+    patient, generator seeded with ``seed``)."""
     adm = admissions(cohort, prep.split.val)
     eps = adm.take(np.tile(np.arange(len(adm)), repeats))
-    r = rollout(SimulatorPolicy(policy), eps.params, eps.state, eps.demographics, np.random.default_rng(seed),
-                SimConfig())
+    r = rollout(policy, eps.params, eps.state, eps.demographics, np.random.default_rng(seed), SimConfig())
     value = r.rewards @ (gamma ** np.arange(r.rewards.shape[1]))
     return {"survival": float(1.0 - r.died.mean()), "tcr": float(r.discharged.mean()), "value": float(value.mean()),
             "patients": int(len(adm)), "episodes": int(len(r.died))}
+
+
+def best_candidate(rows: Mapping[str, Mapping], criterion: str) -> str:
+    """The candidate with the highest validation ``criterion``; ties go to the first listed."""
+    if criterion not in CRITERIA:
+        raise ValueError(ERR_CRITERION.format(value=criterion, choices=", ".join(CRITERIA)))
+    order = list(rows)
+    return max(order, key=lambda n: (rows[n]["score"][criterion], -order.index(n)))
 
 
 def select_on_validation(cohort, prep, base: LearnerConfig, candidates: Mapping[str, Mapping], *,
@@ -60,11 +69,11 @@ def select_on_validation(cohort, prep, base: LearnerConfig, candidates: Mapping[
         t = time.perf_counter()
         learner, _ = train(prep.train, cfg, val=prep.val, n_actions=cohort.n_actions)
         train_s = time.perf_counter() - t
-        score = validation_score(cohort, prep, ModelPolicy(learner, prep.featurizer, shield=shield),
+        score = validation_score(cohort, prep, SimulatorPolicy(ModelPolicy(learner, prep.featurizer, shield=shield)),
                                  repeats=repeats, seed=seed, gamma=cfg.gamma)
         rows[name] = {"changes": dict(changes), "config": cfg.to_dict(), "score": score, "train_s": round(train_s, 3)}
         if log is not None:
             log(f"  {name}: validation {criterion} {score[criterion]:.4f} ({train_s:.0f} s)")
-    best = max(rows, key=lambda n: (rows[n]["score"][criterion], -list(rows).index(n)))
+    best = best_candidate(rows, criterion)
     return {"chosen": best, "criterion": criterion, "split": "val", "repeats": repeats, "seed": seed,
             "shield": shield, "val_stays": [int(s) for s in np.asarray(prep.split.val)], "candidates": rows}

@@ -12,7 +12,9 @@ row gets its recommendation and explanation, in the input's row order: Parquet (
 .pq) or JSON lines (.jsonl) by the extension of ``out``; without ``out``, JSON lines on
 stdout. The input is read and explained ``CHUNK_ROWS`` rows at a time (Parquet record
 batches, CSV chunks): memory stays flat in the number of rows, since only each stay's last
-carried-forward state is kept between chunks. The output is built under a temporary name
+carried-forward state is kept between chunks. The chunks are explained by worker
+processes forked from this one (``workers``, default every usable core), in input order,
+while this process reads and writes; the output does not depend on their number. The output is built under a temporary name
 and renamed into place (stdout receives it only once all rows passed): bad input raises
 ``CdsInputError`` and leaves nothing written.
 """
@@ -21,10 +23,12 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import multiprocessing as mp
 import os
 import shutil
 import sys
 import tempfile
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -34,6 +38,7 @@ import orjson
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+from threadpoolctl import threadpool_limits
 
 from ..cohort import validate as v
 from ..cohort.catalog import BY_NAME
@@ -268,16 +273,90 @@ def _check_out(out: str | os.PathLike | None) -> None:
 def iter_explained(run, file: str | os.PathLike, *, chunk_rows: int | None = None
                    ) -> Iterator[tuple[pd.DataFrame, list[Explanation]]]:
     """(validated states of one chunk, one explanation per row in input order), chunk by
-    chunk. Torch runs on one thread meanwhile, as in training: these small networks gain
-    nothing from a second thread, which only competes with the rest of the machine."""
+    chunk, in this process. Torch runs on one thread meanwhile, as in training: these small
+    networks gain nothing from a second thread, which only competes with the rest of the machine."""
     _, _, explainer = _run_and_explainer(run)
+    for chunk in iter_states(file, explainer.featurizer, chunk_rows=chunk_rows):
+        yield chunk.states, _explain_chunk(explainer, chunk.states, chunk.clinical)
+
+
+def _explain_chunk(explainer: Explainer, states: pd.DataFrame, clinical: np.ndarray) -> list[Explanation]:
+    """One chunk's explanations, torch and BLAS on one thread each: the explainer's matrix products
+    are small, and a second BLAS thread per process only spins (a quarter more CPU time for the
+    same wall time here), which costs the other workers their core."""
     feat = explainer.featurizer
-    for chunk in iter_states(file, feat, chunk_rows=chunk_rows):
-        attrs = chunk.states[list(feat.sensitive)] if feat.sensitive else None
-        scaled = feat.scale(chunk.clinical, attrs)
-        with single_thread(), gc_paused():  # neither held across the yield: the consumer's settings are its own
-            exps = explainer.explain(chunk.clinical, scaled=scaled)
-        yield chunk.states, exps
+    scaled = feat.scale(clinical, states[list(feat.sensitive)] if feat.sensitive else None)
+    # none of these held across a yield: the consumer's settings are its own
+    with single_thread(), threadpool_limits(limits=1, user_api="blas"), gc_paused():
+        return explainer.explain(clinical, scaled=scaled)
+
+
+# ----------------------------------------------------------------------------- worker processes
+MAX_WORKERS = 8
+ERR_WORKERS = "--workers must be a whole number >= 1, got {value!r}"
+_FORKED: dict = {}  # the explainer the forked workers inherit (set before the fork, never sent)
+
+
+def default_workers() -> int:
+    """Worker processes for ``cds recommend``: the cores this process may run on (at most
+    ``MAX_WORKERS``); 1 where processes cannot be forked (the work then stays in-process)."""
+    if "fork" not in mp.get_all_start_methods():
+        return 1
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(n, MAX_WORKERS))
+
+
+def _render(states: pd.DataFrame, exps: list[Explanation], fmt: str) -> bytes:
+    """One chunk's output: Arrow IPC stream of :func:`flat_arrow` (``parquet``) or JSON lines."""
+    with gc_paused():
+        if fmt == "jsonl":
+            return b"".join(_dumps_bytes(rec) + b"\n" for rec in _records(states, exps))
+        table = flat_arrow(states, exps)
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as w:
+        w.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def _forked_chunk(task: tuple[pd.DataFrame, np.ndarray, str]) -> bytes:
+    states, clinical, fmt = task
+    return _render(states, _explain_chunk(_FORKED["explainer"], states, clinical), fmt)
+
+
+def _rendered(run, file: str | os.PathLike, fmt: str, *, workers: int | None = None,
+              chunk_rows: int | None = None) -> Iterator[tuple[int, bytes]]:
+    """(rows, rendered output) per input chunk, in input order. With ``workers`` > 1 the
+    chunks are explained and rendered by that many forked worker processes while this one
+    reads, validates and writes; at most ``2 * workers`` chunks are in flight, so memory stays
+    bounded. The output does not depend on ``workers`` (each record's ``latency_ms`` is timed
+    where it was computed). A worker that fails fails the command; the pool is then stopped."""
+    workers = default_workers() if workers is None else workers
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise CdsInputError(ERR_WORKERS.format(value=workers))
+    _, _, explainer = _run_and_explainer(run)
+    chunks = iter_states(file, explainer.featurizer, chunk_rows=chunk_rows)
+    if workers == 1 or "fork" not in mp.get_all_start_methods():
+        for c in chunks:
+            yield len(c.states), _render(c.states, _explain_chunk(explainer, c.states, c.clinical), fmt)
+        return
+    _FORKED["explainer"] = explainer
+    try:
+        # forked before the input is read: the children inherit the loaded run and no reader threads
+        with single_thread(), mp.get_context("fork").Pool(workers) as pool:
+            pending: deque = deque()
+            for c in chunks:
+                pending.append((len(c.states), pool.apply_async(_forked_chunk, ((c.states, c.clinical, fmt),))))
+                if len(pending) >= 2 * workers:
+                    rows, res = pending.popleft()
+                    yield rows, res.get()
+            while pending:
+                rows, res = pending.popleft()
+                yield rows, res.get()
+    finally:
+        _FORKED.clear()
 
 
 @contextlib.contextmanager
@@ -317,55 +396,53 @@ def _records(states: pd.DataFrame, exps: list[Explanation]) -> Iterator[dict]:
         }
 
 
-def _write_jsonl(chunks, fh) -> None:
-    for states, exps in chunks:
-        with gc_paused():
-            text = "".join(_dumps(rec) + "\n" for rec in _records(states, exps))
-        fh.write(text)
-
-
 def recommendation_lines(run, file: str | os.PathLike) -> list[str]:
     """JSON lines, one per input row (everything validated and computed first)."""
     states, exps = recommend_table(run, file)
     return [_dumps(rec) for rec in _records(states, exps)]
 
 
-def recommend_stdout(run, file: str | os.PathLike, stream=None) -> int:
+def recommend_stdout(run, file: str | os.PathLike, stream=None, *, workers: int | None = None) -> int:
     """JSON lines on ``stream`` (default stdout), spooled to a temporary file until every row
     passed, so a bad row prints nothing; returns the number of rows."""
     stream = stream or sys.stdout
     rows = 0
-    with tempfile.TemporaryFile("w+", encoding="utf-8") as fh:
-        def counted():
-            nonlocal rows
-            for states, exps in iter_explained(run, file):
-                rows += len(exps)
-                yield states, exps
-        _write_jsonl(counted(), fh)
+    with tempfile.TemporaryFile("w+b") as fh:
+        for n, data in _rendered(run, file, "jsonl", workers=workers):
+            rows += n
+            fh.write(data)
         fh.seek(0)
-        shutil.copyfileobj(fh, stream)
+        out = getattr(stream, "buffer", None)
+        if out is not None:  # a text stream with a byte buffer (stdout): the bytes as they are
+            stream.flush()
+            shutil.copyfileobj(fh, out)
+            out.flush()
+        else:
+            stream.write(fh.read().decode("utf-8"))
     stream.flush()
     return rows
 
 
-def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike) -> Path:
-    """Write the recommendations with their explanations to ``out`` (atomic); returns its path."""
+def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike, *, workers: int | None = None) -> Path:
+    """Write the recommendations with their explanations to ``out`` (atomic); returns its path.
+    ``workers``: processes that explain (default :func:`default_workers`)."""
     _check_out(out)
     out = Path(out)
-    chunks = iter_explained(run, file)
+    fmt = "jsonl" if out.suffix.lower() == ".jsonl" else "parquet"
+    chunks = _rendered(run, file, fmt, workers=workers)
     try:
         with atomic_path(out) as tmp:
-            if out.suffix.lower() == ".jsonl":
-                with open(tmp, "w", encoding="utf-8") as fh:
-                    _write_jsonl(chunks, fh)
+            if fmt == "jsonl":
+                with open(tmp, "wb") as fh:
+                    for _, data in chunks:
+                        fh.write(data)
             else:
                 writer = None
                 try:
-                    for states, exps in chunks:
-                        with gc_paused():
-                            table = flat_arrow(states, exps)
+                    for _, data in chunks:
+                        table = pa.ipc.open_stream(data).read_all()
                         if writer is None:
-                            writer = pq.ParquetWriter(tmp, table.schema)
+                            writer = pq.ParquetWriter(tmp, table.schema, **PARQUET_OPTIONS)
                         writer.write_table(table)
                 finally:
                     if writer is not None:
@@ -373,6 +450,13 @@ def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike) -> Path
     except PermissionError as exc:
         raise CdsInputError(ERR_OUT_WRITE.format(file=out, reason=exc.strerror or "permission denied")) from None
     return out
+
+
+#: how ``cds recommend --out X.parquet`` writes: zstd level 1 (half the size of snappy's file at
+#: the same speed: the explanation JSON dominates) and dictionary pages only for the columns
+#: whose values repeat (the others' unique strings only cost a dictionary that is thrown away)
+PARQUET_OPTIONS = {"compression": "zstd", "compression_level": 1,
+                   "use_dictionary": ["action_label", "rule", "top_relevance", "top_attention"]}
 
 
 def flat_schema(n_actions: int):

@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 from pypdf import PdfReader
@@ -129,6 +130,68 @@ def test_second_run_uses_the_cache(evaluated):
     assert r.exit_code == 0, r.output + str(r.exception)
     assert json.loads(r.stdout)["policies"]["ddqn"]["cached"] is False
     assert "no longer match the sha256" in r.stderr
+
+
+@pytest.mark.slow
+def test_tune_peers_chooses_on_validation_only_and_caches_every_candidate(evaluated, monkeypatch):
+    from cds.evaluate import contenders, selection
+
+    run, out, runner = evaluated
+    grid = ({"target_update_interval": 8000, "alpha": 1.0}, {"target_update_interval": 50, "alpha": 0.5})
+    monkeypatch.setitem(contenders.PEER_GRID, "cql", grid)
+    seen = []
+    real = selection.admissions
+    monkeypatch.setattr(selection, "admissions", lambda c, stay_ids=None: seen.append(stay_ids) or real(c, stay_ids))
+    default = (run / "baselines" / "d3rlpy_cql" / "model.safetensors").stat().st_mtime_ns
+    args = ["evaluate", "--run", str(run), *EVAL, "--baselines", "d3rlpy_cql", "--no-ope", "--no-pdf", "--json"]
+    r = runner.invoke(cli, [*args, "--tune-peers"])
+    assert r.exit_code == 0, r.output + str(r.exception)
+    p = json.loads(r.stdout)["policies"]["d3rlpy_cql"]
+    tuning = p["tuning"]
+    cands = tuning["candidates"]
+    assert list(cands) == ["target_update_interval 8000, alpha 1", "target_update_interval 50, alpha 0.5"]
+    # the validation admissions only, once per candidate; never a test stay
+    split = json.loads((run / "split.json").read_text())
+    assert len(seen) == 2 and all(sorted(np.asarray(s).tolist()) == sorted(split["val"]) for s in seen)
+    assert not set(np.concatenate(seen).tolist()) & set(split["test"])
+    scores = [c["score"]["survival"] for c in cands.values()]
+    assert tuning["chosen"] == list(cands)[int(np.argmax(scores))]  # argmax: ties go to the first listed
+    assert tuning["split"] == "val" and tuning["patients"] == len(split["val"])
+    chosen = cands[tuning["chosen"]]
+    assert p["settings"] == chosen["settings"] and p["artifact"] == chosen["artifact"]
+    assert p["final_config"]["target_update_interval"] == chosen["settings"]["target_update_interval"]
+    assert p["final_config"]["alpha"] == chosen["settings"]["alpha"]
+    assert all((run / c["artifact"]).is_file() and c["cached"] is False for c in cands.values())
+    # the untuned peer's cache is left alone; a second search reads every candidate from its cache
+    assert (run / "baselines" / "d3rlpy_cql" / "model.safetensors").stat().st_mtime_ns == default
+    seen.clear()
+    again = json.loads(runner.invoke(cli, [*args, "--tune-peers"]).stdout)["policies"]["d3rlpy_cql"]["tuning"]
+    assert all(c["cached"] is True for c in again["candidates"].values())
+    assert {k: c["score"] for k, c in again["candidates"].items()} == {k: c["score"] for k, c in cands.items()}
+
+
+@pytest.mark.slow
+def test_online_reference_and_headroom(evaluated, monkeypatch):
+    from cds.evaluate import contenders
+    from cds.evaluate.online import OnlineConfig
+
+    run, _, runner = evaluated
+    monkeypatch.setattr(contenders, "OnlineConfig",
+                        lambda seed: OnlineConfig(transitions=20_000, gradient_steps=200, envs=200, seed=seed))
+    args = ["evaluate", "--run", str(run), *EVAL, "--baselines", "oracle,online", "--no-ope", "--no-pdf", "--json"]
+    r = runner.invoke(cli, args)
+    assert r.exit_code == 0, r.output + str(r.exception)
+    out = json.loads(r.stdout)
+    p = out["policies"]["online"]
+    assert p["cached"] is False and p["online"]["transitions"] == 20_000 and p["steps"] == 200
+    assert (run / p["artifact"]).is_file()
+    h = out["headroom"]
+    best = max(("oracle", "online"), key=lambda n: (out["policies"][n]["tcr"], n == "oracle"))
+    assert h["reference"] == best
+    assert h["tcr"]["delta"] == pytest.approx(out["policies"][best]["tcr"] - out["policies"]["hybrid"]["tcr"])
+    assert h["tcr"]["ci"][0] <= h["tcr"]["delta"] <= h["tcr"]["ci"][1]
+    again = json.loads(runner.invoke(cli, args).stdout)
+    assert again["policies"]["online"]["cached"] is True and again["policies"]["online"]["tcr"] == p["tcr"]
 
 
 @pytest.mark.parametrize("args, line", [

@@ -73,8 +73,8 @@ def test_parse_options():
     assert str(e.value) == "--noise 'abc' is not a number in [0, 1]"
     with pytest.raises(CdsInputError) as e:
         ev.parse_baselines("ddqn,cql")
-    assert str(e.value) == ("--baselines 'cql' is not one of hybrid, ddqn, dqn, clinician, random, oracle, d3rlpy_dqn, "
-                            "d3rlpy_doubledqn, d3rlpy_cql, d3rlpy_bcq, d3rlpy_bc")
+    assert str(e.value) == ("--baselines 'cql' is not one of hybrid, ddqn, dqn, clinician, random, oracle, online, "
+                            "d3rlpy_dqn, d3rlpy_doubledqn, d3rlpy_cql, d3rlpy_bcq, d3rlpy_bc")
     with pytest.raises(CdsInputError, match="unknown evaluate option"):
         ev.EvaluateOptions.from_dict({"episodes": 10, "episdoes": 5})
     with pytest.raises(CdsInputError) as e:

@@ -12,6 +12,7 @@ from pypdf import PdfReader
 
 from cds.cli import cli
 from cds.cohort.examples import aiclinician_example
+from cds.evaluate.evaluate import ERR_TUNE_IMPORTED
 from cds.evaluate.offpolicy import POLICIES, THRESHOLDS, select_on_validation
 from cds.evaluate.ope import ESTIMATORS, IS_ESTIMATORS
 
@@ -29,12 +30,22 @@ def evaluated(tmp_path_factory):
     run = Path(r.output.strip().splitlines()[-1][len("run: "):])
     r = runner.invoke(cli, ["evaluate", "--run", str(run), "--n-boot", "50", "--fqe-boot", "5", "--json"])
     assert r.exit_code == 0, r.output + str(r.exception)
-    return run, json.loads(r.stdout)
+    return run, json.loads(r.stdout), runner
+
+
+@pytest.mark.slow
+def test_tune_peers_is_refused_without_a_simulator(evaluated):
+    run, _, runner = evaluated
+    before = (run / "evaluation.json").read_bytes()
+    r = runner.invoke(cli, ["evaluate", "--run", str(run), "--tune-peers"])
+    assert r.exit_code == 2
+    assert r.stderr.strip() == "error: " + ERR_TUNE_IMPORTED.format(cohort="aic")
+    assert (run / "evaluation.json").read_bytes() == before
 
 
 @pytest.mark.slow
 def test_offpolicy_table_json(evaluated):
-    run, out = evaluated
+    run, out, _ = evaluated
     assert out["scope"]["simulator"] is False and "policies" not in out
     assert list(out["ope"]) == list(POLICIES)
     for name, e in out["ope"].items():
@@ -70,7 +81,7 @@ def test_offpolicy_table_json(evaluated):
 
 @pytest.mark.slow
 def test_offpolicy_pdf_and_manifest(evaluated):
-    run, out = evaluated
+    run, out, _ = evaluated
     m = json.loads((run / "manifest.json").read_text())
     assert m["artifacts"]["evaluation_json"] == "evaluation.json"
     pdf = run / m["artifacts"]["evaluation_pdf"]

@@ -57,6 +57,7 @@ def test_selection_picks_the_best_and_breaks_ties_by_order(data, monkeypatch):
         return L(cfg.bcq_threshold), []
 
     monkeypatch.setattr(selection, "ModelPolicy", lambda learner, feat, shield: learner)
+    monkeypatch.setattr(selection, "SimulatorPolicy", lambda policy: policy)
     base = preset("default", "ddqn", max_steps=10)
     out = selection.select_on_validation(cohort, prep, base, {f"t{t}": {"bcq_threshold": t} for t in fake},
                                          train=train)

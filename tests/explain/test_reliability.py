@@ -285,6 +285,58 @@ def test_bad_row_in_a_late_chunk_writes_nothing(run_dir, timeline, tmp_path, mon
     assert sorted(p.name for p in tmp_path.iterdir()) == ["late.csv", "out.parquet"]
 
 
+def _masked(records: list[dict]) -> list[dict]:
+    """The records without their latency (a timing, the one field that may differ run to run)."""
+    out = []
+    for r in records:
+        e = dict(r["explanation"] if "explanation" in r and isinstance(r["explanation"], dict) else r)
+        e.pop("latency_ms", None)
+        out.append({**r, "explanation": e, "latency_ms": None})
+    return out
+
+
+def test_worker_processes_write_what_one_process_writes(run_dir, timeline, tmp_path, monkeypatch):
+    monkeypatch.setattr(service, "CHUNK_ROWS", 50)  # many chunks in flight at once
+    tl = pd.read_parquet(timeline).head(430)
+    f = tmp_path / "in.parquet"
+    tl.to_parquet(f)
+    tables, lines = {}, {}
+    for w in (1, 2, 3):
+        out = service.recommend_file(run_dir, f, tmp_path / f"w{w}.parquet", workers=w)
+        t = pd.read_parquet(out)
+        t["explanation"] = [json.loads(x) for x in t["explanation"]]
+        tables[w] = _masked(t.drop(columns="latency_ms").to_dict("records"))
+        out = service.recommend_file(run_dir, f, tmp_path / f"w{w}.jsonl", workers=w)
+        lines[w] = _masked([json.loads(x) for x in out.read_text().splitlines()])
+    assert len(tables[1]) == len(lines[1]) == 430
+    assert tables[2] == tables[1] == tables[3] and lines[2] == lines[1] == lines[3]
+    assert [r["stay_id"] for r in lines[2]] == tl["stay_id"].tolist()  # input row order
+    # stdout through the CLI: the same lines
+    res = CliRunner().invoke(cli, ["recommend", "--run", str(run_dir), "--input", str(f), "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    assert _masked([json.loads(x) for x in res.stdout.splitlines()]) == lines[1]
+    res = CliRunner().invoke(cli, ["recommend", "--run", str(run_dir), "--input", str(f), "--workers", "0"])
+    assert res.exit_code == 2 and "Invalid value for '--workers': 0 is not in the range x>=1" in res.stderr
+
+
+def test_a_failing_worker_fails_the_command_and_writes_nothing(run_dir, timeline, tmp_path, monkeypatch):
+    monkeypatch.setattr(service, "CHUNK_ROWS", 50)
+    f = tmp_path / "in.parquet"
+    pd.read_parquet(timeline).head(300).to_parquet(f)
+    real = service._explain_chunk
+
+    def flaky(explainer, states, clinical):
+        if states.index[0] == 200:  # the fifth chunk, in a forked worker
+            raise RuntimeError("worker failed")
+        return real(explainer, states, clinical)
+
+    monkeypatch.setattr(service, "_explain_chunk", flaky)
+    out = tmp_path / "out.parquet"
+    with pytest.raises(RuntimeError, match="worker failed"):
+        service.recommend_file(run_dir, f, out, workers=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.parquet"]
+
+
 def test_steps_going_back_across_chunks(run_dir, timeline, tmp_path):
     tl = pd.read_parquet(timeline)
     stay = tl["stay_id"].iloc[0]

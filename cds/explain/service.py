@@ -12,11 +12,11 @@ row gets its recommendation and explanation, in the input's row order: Parquet (
 .pq) or JSON lines (.jsonl) by the extension of ``out``; without ``out``, JSON lines on
 stdout. The input is read and explained ``CHUNK_ROWS`` rows at a time (Parquet record
 batches, CSV chunks): memory stays flat in the number of rows, since only each stay's last
-carried-forward state is kept between chunks. The chunks are explained by worker
-processes forked from this one (``workers``, default every usable core), in input order,
-while this process reads and writes; the output does not depend on their number. The output is built under a temporary name
-and renamed into place (stdout receives it only once all rows passed): bad input raises
-``CdsInputError`` and leaves nothing written.
+carried-forward state is kept between chunks. The chunks are explained by worker processes
+forked from this one (``workers``, default every usable core) while this process reads and
+writes, in input order; the output does not depend on their number. The output is built
+under a temporary name and renamed into place (stdout receives it only once all rows
+passed): bad input raises ``CdsInputError`` and leaves nothing written.
 """
 
 from __future__ import annotations
@@ -282,8 +282,8 @@ def iter_explained(run, file: str | os.PathLike, *, chunk_rows: int | None = Non
 
 def _explain_chunk(explainer: Explainer, states: pd.DataFrame, clinical: np.ndarray) -> list[Explanation]:
     """One chunk's explanations, torch and BLAS on one thread each: the explainer's matrix products
-    are small, and a second BLAS thread per process only spins (a quarter more CPU time for the
-    same wall time here), which costs the other workers their core."""
+    are small, and a second BLAS thread per process mostly spins (half as much CPU time again
+    here: 4.3 against 2.8 CPU seconds per 20,000 states), which costs the other workers their core."""
     feat = explainer.featurizer
     scaled = feat.scale(clinical, states[list(feat.sensitive)] if feat.sensitive else None)
     # none of these held across a yield: the consumer's settings are its own

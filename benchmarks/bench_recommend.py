@@ -12,7 +12,7 @@ through the CLI on the cohort's own timeline.
   Each repeat also runs ``--workers 1`` (everything in one process) for comparison.
 * **Memory**: the same command on 10,000, 100,000 and 1,000,000 rows (the timeline tiled
   with fresh stay ids), peak proportional set size of the command and its worker processes
-  together (sampled from /proc every 50 ms).
+  together (sampled from /proc every 0.25 s; the throughput runs are not sampled).
 
 Writes the "Batch recommendation" section of benchmarks/RESULTS.md.
 """
@@ -70,32 +70,36 @@ def _tree_pss_mb(pid: int) -> float:
     return total
 
 
-def run_cli(args: list[str]) -> tuple[float, float, str]:
+def run_cli(args: list[str], *, sample_memory: bool = False, root: Path = ROOT) -> tuple[float, float, str]:
     """(wall seconds, peak memory in MB, stderr) of one ``cds`` command in a fresh process.
-    Peak memory: the largest proportional set size of the command and its worker processes
-    together, sampled every 50 ms (with one process it is close to its peak RSS)."""
+    Peak memory: with ``sample_memory``, the largest proportional set size of the command and
+    its worker processes together, sampled every 0.25 s (reading smaps takes the processes'
+    memory locks, so the timed throughput runs do not sample); otherwise the peak RSS of the
+    command's own process (``ru_maxrss``), without its workers."""
     import threading
 
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(root)}
     t = time.perf_counter()
     proc = subprocess.Popen([*CLI, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     peak, done = [0.0], threading.Event()
 
     def sample():
-        while not done.wait(0.05):
+        while not done.wait(0.25):
             peak[0] = max(peak[0], _tree_pss_mb(proc.pid))
 
     sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
+    if sample_memory:
+        sampler.start()
     err = proc.stderr.read().decode()
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
     done.set()
-    sampler.join()
+    if sample_memory:
+        sampler.join()
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise SystemExit(f"cds {' '.join(args)} failed ({proc.returncode}): {err}")
-    return wall, peak[0] or usage.ru_maxrss / 1024, err  # ru_maxrss: off Linux, one process only
+    return wall, peak[0] or usage.ru_maxrss / 1024, err
 
 
 def in_process(run: str, inp: Path, out: Path) -> dict:
@@ -138,29 +142,33 @@ def main() -> None:
     ap.add_argument("--rows", default="10000,100000,1000000")
     ap.add_argument("--throughput-rows", type=int, default=20_000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--before", default=None, metavar="CHECKOUT",
+                    help="also time the same command from this checkout of the code before a change")
+    ap.add_argument("--before-commit", default=None, help="the commit of --before, for the table")
     args = ap.parse_args()
     os.chdir(Path(__file__).resolve().parent.parent)  # the machine line names this checkout's commit
     sizes = [int(x) for x in args.rows.split(",") if x]
     with tempfile.TemporaryDirectory(prefix="bench_recommend.") as d:
         d = Path(d)
         own = tiled_input(Path(args.timeline), args.throughput_rows, d / "own.parquet")
-        walls, one = [], []
-        for _ in range(args.repeats):  # alternate, so that both see the same machine
-            for workers, into in ((None, walls), (1, one)):
+        walls, one, before = [], [], []
+        cases = [(None, walls, ROOT), (1, one, ROOT)] + ([(None, before, Path(args.before))] if args.before else [])
+        for _ in range(args.repeats):  # alternate, so that every case sees the same machine
+            for workers, into, root in cases:
                 extra = [] if workers is None else ["--workers", str(workers)]
                 with CpuMeter() as m:
                     wall, rss, _ = run_cli(["recommend", "--run", args.run, "--input", str(own), "--out",
-                                            str(d / "o.parquet"), *extra])
+                                            str(d / "o.parquet"), *extra], root=root)
                 into.append((wall, m.cpu, m.steal, rss))
-                print(f"throughput{' ' + ' '.join(extra) if extra else ''}: {args.throughput_rows} rows in "
-                      f"{wall:.2f} s, peak {rss:.0f} MB", flush=True)
+                print(f"throughput{' ' + ' '.join(extra) if extra else ''}{' (before)' if into is before else ''}: "
+                      f"{args.throughput_rows} rows in {wall:.2f} s", flush=True)
         steady = in_process(args.run, own, d / "o2.parquet")
         mem = []
         for n in sizes:
             inp = tiled_input(Path(args.timeline), n, d / f"in_{n}.parquet")
             with CpuMeter() as m:
                 wall, rss, _ = run_cli(["recommend", "--run", args.run, "--input", str(inp), "--out",
-                                        str(d / f"out_{n}.parquet")])
+                                        str(d / f"out_{n}.parquet")], sample_memory=True)
             size = (d / f"out_{n}.parquet").stat().st_size / 1e6
             mem.append((n, wall, rss, size, m.steal))
             print(f"memory: {n} rows in {wall:.1f} s, peak {rss:.0f} MB, output {size:.0f} MB", flush=True)
@@ -185,8 +193,11 @@ def main() -> None:
         f"| CLI throughput (rows / median wall) | **{n / med:,.0f} states/s** |",
         f"| the same with `--workers 1` (all in one process), median of {len(one)} | {med1:.2f} s: "
         f"{n / med1:,.0f} states/s ({med1 / med:.2f}x the default's wall time) |",
-        f"| peak memory, default / `--workers 1` (proportional set size of the command and its workers, "
-        f"median) | {statistics.median(w[3] for w in walls):,.0f} / {statistics.median(w[3] for w in one):,.0f} MB |",
+        *([f"| the code before this change (commit {args.before_commit or '?'}, the same command and input, "
+           f"alternating with the rows above), median of {len(before)} | "
+           f"{statistics.median(w[0] for w in before):.2f} s: "
+           f"{n / statistics.median(w[0] for w in before):,.0f} states/s (the default is "
+           f"{statistics.median(w[0] for w in before) / med:.2f}x faster) |"] if before else []),
         f"| CPU seconds per command, median (workers included) | {statistics.median(w[1] for w in walls):.2f} s |",
         f"| CLI states per CPU second (rows / median CPU seconds; what the command gets from a free core) | "
         f"{n / statistics.median(w[1] for w in walls):,.0f} states/s |",
@@ -199,7 +210,8 @@ def main() -> None:
         "",
         "Peak memory against input size: the timeline tiled with fresh stay ids, read and explained in chunks of "
         "2,000 rows (`CHUNK_ROWS`, at most 2 per worker in flight), default `--workers`; peak memory = the "
-        "largest proportional set size of the `cds recommend` process and its workers together.",
+        "largest proportional set size of the `cds recommend` process and its workers together (sampled every "
+        "0.25 s; these runs are not the timed ones above).",
         "",
         "| rows | wall | peak memory | output (Parquet) | steal |",
         "|---|---|---|---|---|",
@@ -209,9 +221,10 @@ def main() -> None:
                      f"{'n/a' if st is None else f'{st * 100:.0f} %'} |")
     if not sizes:  # --rows "": throughput only; the memory rows of the previous run stay as they were
         lines += previous_memory_rows()
-    lines += ["", f"Reproduce: `nice -n 10 python benchmarks/bench_recommend.py --run RUN --timeline "
-                  f"COHORT/timeline.parquet --rows '{args.rows}' --repeats {args.repeats}` (RUN: a default "
-                  "`cds train --cohort synth_8000` run)."]
+    before_arg = f" --before OLD --before-commit {args.before_commit}" if args.before else ""
+    lines += ["", f"Reproduce: `python benchmarks/bench_recommend.py --run RUN --timeline "
+                  f"COHORT/timeline.parquet --rows '{args.rows}' --repeats {args.repeats}{before_arg}` (RUN: a default "
+                  "`cds train --cohort synth_8000` run; OLD: `git worktree add OLD COMMIT`)."]
     update_section("recommend", "Batch recommendation", "\n".join(lines))
 
 

@@ -281,12 +281,14 @@ def iter_explained(run, file: str | os.PathLike, *, chunk_rows: int | None = Non
 
 
 def _explain_chunk(explainer: Explainer, states: pd.DataFrame, clinical: np.ndarray) -> list[Explanation]:
-    """One chunk's explanations, torch and BLAS on one thread each: the explainer's matrix products
-    are small, and a second BLAS thread per process mostly spins (half as much CPU time again
-    here: 4.3 against 2.8 CPU seconds per 20,000 states), which costs the other workers their core."""
+    """One chunk's explanations, torch and BLAS on one thread each (none of the settings held
+    across a yield: the consumer's are its own). One BLAS thread keeps the records the same
+    to the last bit however many workers there are (a second thread splits some of the
+    explainer's matrix products differently, and their sums round differently); beside other
+    workers a second thread also mostly spins (half as much CPU time again: 4.3 against 2.8
+    CPU seconds per 20,000 states here) and takes their core."""
     feat = explainer.featurizer
     scaled = feat.scale(clinical, states[list(feat.sensitive)] if feat.sensitive else None)
-    # none of these held across a yield: the consumer's settings are its own
     with single_thread(), threadpool_limits(limits=1, user_api="blas"), gc_paused():
         return explainer.explain(clinical, scaled=scaled)
 
@@ -309,12 +311,15 @@ def default_workers() -> int:
     return max(1, min(n, MAX_WORKERS))
 
 
-def _render(states: pd.DataFrame, exps: list[Explanation], fmt: str) -> bytes:
-    """One chunk's output: Arrow IPC stream of :func:`flat_arrow` (``parquet``) or JSON lines."""
+def _render(states: pd.DataFrame, exps: list[Explanation], fmt: str, *, ipc: bool = False) -> bytes | pa.Table:
+    """One chunk's output: JSON lines (``jsonl``), or the :func:`flat_arrow` table (``parquet``;
+    with ``ipc``, as the bytes of an Arrow IPC stream, to send from a worker)."""
     with gc_paused():
         if fmt == "jsonl":
             return b"".join(_dumps_bytes(rec) + b"\n" for rec in _records(states, exps))
         table = flat_arrow(states, exps)
+    if not ipc:
+        return table
     sink = pa.BufferOutputStream()
     with pa.ipc.new_stream(sink, table.schema) as w:
         w.write_table(table)
@@ -323,11 +328,11 @@ def _render(states: pd.DataFrame, exps: list[Explanation], fmt: str) -> bytes:
 
 def _forked_chunk(task: tuple[pd.DataFrame, np.ndarray, str]) -> bytes:
     states, clinical, fmt = task
-    return _render(states, _explain_chunk(_FORKED["explainer"], states, clinical), fmt)
+    return _render(states, _explain_chunk(_FORKED["explainer"], states, clinical), fmt, ipc=True)
 
 
 def _rendered(run, file: str | os.PathLike, fmt: str, *, workers: int | None = None,
-              chunk_rows: int | None = None) -> Iterator[tuple[int, bytes]]:
+              chunk_rows: int | None = None) -> Iterator[tuple[int, bytes | pa.Table]]:
     """(rows, rendered output) per input chunk, in input order. With ``workers`` > 1 the
     chunks are explained and rendered by that many forked worker processes while this one
     reads, validates and writes; at most ``2 * workers`` chunks are in flight, so memory stays
@@ -440,7 +445,7 @@ def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike, *, work
                 writer = None
                 try:
                     for _, data in chunks:
-                        table = pa.ipc.open_stream(data).read_all()
+                        table = data if isinstance(data, pa.Table) else pa.ipc.open_stream(data).read_all()
                         if writer is None:
                             writer = pq.ParquetWriter(tmp, table.schema, **PARQUET_OPTIONS)
                         writer.write_table(table)

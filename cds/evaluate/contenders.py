@@ -181,21 +181,22 @@ def _train_online_reference(folder: Path, cohort, prep, lcfg, data_sha: str):
     """The run's learner trained online in the simulator (cds.evaluate.online); cached like the
     other baselines (its cache key: the learner and online settings and the training split)."""
     ocfg = OnlineConfig(seed=lcfg.seed)
+    trained: dict = {}  # what train_online reports, for the saved metadata
 
     def fit_online(bar):
         learner, info = train_online(cohort, prep, lcfg, ocfg, progress=lambda g: bar.update(g - bar.n))
-        fit_online.info = info
+        trained.update(info)
         return learner, info["gradient_steps"]
 
     def save(path, learner):
-        save_model(path, learner, {"baseline": "online", "online": {k: v for k, v in fit_online.info.items()
-                                                                     if k != "learner"}})
+        save_model(path, learner, {"baseline": "online", "online": {k: v for k, v in trained.items() if k != "learner"}})
         return load_model(path).learner
 
     settings = {"online": ocfg.to_dict(), "learner": lcfg.to_dict()}
-    return cached_baseline("online", folder, settings=settings, data_sha=data_sha, kind="cds-online",
-                           steps=ocfg.gradient_steps, transitions=ocfg.transitions, fit=fit_online, save=save,
-                           load=lambda path: load_model(path).learner)
+    model, info = cached_baseline("online", folder, settings=settings, data_sha=data_sha, kind="cds-online",
+                                  steps=ocfg.gradient_steps, transitions=ocfg.transitions, fit=fit_online, save=save,
+                                  load=lambda path: load_model(path).learner)
+    return model, {"online": ocfg.to_dict(), **info}
 
 
 def settings_label(settings: dict) -> str:
@@ -234,6 +235,14 @@ def _train_info(meta: dict, artifact: str) -> dict:
             "artifact": artifact}
 
 
+def _learner_contender(name: str, learner, prep, *, info: dict) -> Contender:
+    """One of our learners, without the shield, as a contender (simulator, logged states, MSBE, latency)."""
+    pol = ModelPolicy(learner, prep.featurizer, shield=False)
+    return Contender(name, SimulatorPolicy(pol), decide=lambda c, s: pol.decide(c, s).actions,
+                     msbe=lambda: learner.msbe(prep.test), latency=lambda c, s: pol.decide(c, s).actions,
+                     latency_measures=LATENCY_NOTE["learned"], info=info)
+
+
 def _d3rlpy_decide(algo):
     def decide(clinical, scaled):
         return np.asarray(algo.predict(np.asarray(scaled, np.float32)), dtype=np.int64)
@@ -261,13 +270,9 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts) -> list[
         folder = run_dir / BASELINES_DIR / name
         if name in OUR_BASELINES:
             learner, info = _train_ours(name, folder, prep, lcfg, train_opts, n_actions, data_sha)
-            pol = ModelPolicy(learner, prep.featurizer, shield=False)
-            out.append(Contender(
-                name, SimulatorPolicy(pol), decide=lambda c, s, p=pol: p.decide(c, s).actions,
-                msbe=lambda lr=learner: lr.msbe(test), latency=lambda c, s, p=pol: p.decide(c, s).actions,
-                latency_measures=LATENCY_NOTE["learned"],
-                info={"kind": "cds baseline (same data, step budget and behaviour constraint; MLP, uniform "
-                              "replay, no shield)", "constraint": constraint_of(learner.config), **info}))
+            out.append(_learner_contender(name, learner, prep, info={
+                "kind": "cds baseline (same data, step budget and behaviour constraint; MLP, uniform replay, no "
+                        "shield)", "constraint": constraint_of(learner.config), **info}))
         elif name in D3RLPY_NAMES:
             if opts.tune_peers:
                 algo, info = _tune_d3rlpy(name, run_dir, cohort, prep, lcfg, n_actions, data_sha, seed=opts.seed)
@@ -285,14 +290,9 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts) -> list[
                       **({} if has_q else {"msbe_note": "behaviour cloning has no Q-function"})}))
         elif name == "online":
             learner, info = _train_online_reference(folder, cohort, prep, lcfg, data_sha)
-            pol = ModelPolicy(learner, prep.featurizer, shield=False)
-            out.append(Contender(
-                name, SimulatorPolicy(pol), decide=lambda c, s, p=pol: p.decide(c, s).actions,
-                msbe=lambda lr=learner: lr.msbe(test), latency=lambda c, s, p=pol: p.decide(c, s).actions,
-                latency_measures=LATENCY_NOTE["learned"],
-                info={"kind": "the run's learner trained online in the simulator (training patients, no behaviour "
-                              "constraint, no shield): the near-optimal reference", "online": OnlineConfig(
-                                  seed=lcfg.seed).to_dict(), **info}))
+            out.append(_learner_contender(name, learner, prep, info={
+                "kind": "the run's learner trained online in the simulator (training patients, no behaviour "
+                        "constraint, no shield): the near-optimal reference", **info}))
         elif name == "clinician":
             out.append(Contender(name, ClinicianPolicy(), info={
                 "kind": "the simulator's clinician (the behaviour policy of the cohort)",

@@ -33,7 +33,7 @@ import pandas as pd
 from ..cohort.catalog import VARIABLE_NAMES
 from ..rl.config import LearnerConfig
 from ..rl.learner import Learner
-from ..rl.replay import PrioritizedReplay, UniformReplay
+from ..rl.replay import online_replay, replay_step
 from ..simulator.admissions import admissions
 from ..simulator.env import SimConfig, VectorSepsisSim
 
@@ -89,11 +89,7 @@ def train_online(cohort, prep, lcfg: LearnerConfig, ocfg: OnlineConfig = OnlineC
     n_features = feat.n_features
     learner = Learner(cfg, n_features, n_actions)
     cap = min(cfg.replay_capacity, ocfg.transitions + ocfg.envs * SimConfig().max_steps)
-    if cfg.prioritized:
-        replay = PrioritizedReplay(cap, alpha=cfg.per_alpha, beta0=cfg.per_beta0, beta_steps=cfg.max_steps,
-                                   eps=cfg.per_eps, capacity=cap, size=0, rng=np.random.default_rng(cfg.seed))
-    else:
-        replay = UniformReplay(cap, capacity=cap, size=0, rng=np.random.default_rng(cfg.seed))
+    replay = online_replay(cfg, cap)
     obs_buf = np.zeros((cap, n_features), np.float32)
     next_buf = np.zeros_like(obs_buf)
     act_buf = np.zeros(cap, np.int64)
@@ -136,10 +132,7 @@ def train_online(cohort, prep, lcfg: LearnerConfig, ocfg: OnlineConfig = OnlineC
         target = ocfg.gradient_steps * min(collected, ocfg.transitions) // ocfg.transitions
         losses = []
         while grad < target:
-            bi, w = replay.sample(cfg.batch_size)
-            out = learner.update(obs_buf[bi], act_buf[bi], rew_buf[bi], next_buf[bi], term_buf[bi], w)
-            replay.update_priorities(bi, out["td_abs"])
-            losses.append(out["loss"])
+            losses.append(replay_step(learner, replay, (obs_buf, act_buf, rew_buf, next_buf, term_buf), cfg.batch_size))
             grad += 1
             if grad % cfg.steps_per_epoch == 0:
                 learner.scheduler.step()

@@ -193,3 +193,26 @@ def _ring_slots(replay, k: int) -> np.ndarray:
     replay.next = int((replay.next + k) % replay.n)
     replay.size = min(replay.size + k, replay.n)
     return idx
+
+
+def online_replay(config, capacity: int):
+    """An empty replay of ``capacity`` slots for transitions collected online, of the kind
+    ``config`` (a :class:`cds.rl.config.LearnerConfig`) asks for: prioritized with its alpha,
+    beta schedule (over ``config.max_steps`` samples) and epsilon, or uniform; seeded with
+    ``config.seed``. Fill it with ``add(k)``."""
+    rng = np.random.default_rng(config.seed)
+    capacity = max(int(capacity), 1)
+    if config.prioritized:
+        return PrioritizedReplay(capacity, alpha=config.per_alpha, beta0=config.per_beta0,
+                                 beta_steps=config.max_steps, eps=config.per_eps, capacity=capacity, size=0, rng=rng)
+    return UniformReplay(capacity, capacity=capacity, size=0, rng=rng)
+
+
+def replay_step(learner, replay, columns, batch_size: int) -> float:
+    """One gradient step of ``learner`` on a batch drawn from ``replay`` over the arrays
+    ``columns`` = (obs, action, reward, next_obs, terminal), the batch's priorities updated
+    with its TD errors; returns the batch loss."""
+    idx, w = replay.sample(batch_size)
+    out = learner.update(*(c[idx] for c in columns), w)
+    replay.update_priorities(idx, out["td_abs"])
+    return out["loss"]

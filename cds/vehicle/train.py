@@ -55,7 +55,7 @@ from ..io import write_json
 from ..rl.learner import Learner
 from ..rl.loop import train_offline
 from ..rl.model_io import save_model
-from ..rl.replay import PrioritizedReplay, UniformReplay
+from ..rl.replay import online_replay, replay_step
 from ..rl.transitions import Transitions
 from ..progress import StepProgress, log
 from ..progress import progress as progress_bar
@@ -108,8 +108,7 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
         raise ValueError("VehicleConfig.pretrain_steps > 0 needs logged transitions to pretrain on")
     # with punishment a step can store two transitions (the unsafe first choice and the executed one)
     cap = min(lc.replay_capacity, config.steps * (2 if punish else 1) + (0 if logged is None else len(logged[1])))
-    sampler = PrioritizedReplay if lc.prioritized else UniformReplay
-    replay = sampler(max(cap, 1), **_replay_kwargs(lc), size=0, rng=np.random.default_rng(lc.seed))
+    replay = online_replay(lc, cap)
     obs_buf = np.zeros((cap, n_features), dtype=np.float32)
     next_buf = np.zeros_like(obs_buf)
     act_buf = np.zeros(cap, dtype=np.int64)
@@ -121,10 +120,7 @@ def train_online(config: VehicleConfig, *, progress: bool = True, log_every: int
 
     def gradient_step() -> None:
         nonlocal grad_steps
-        idx, w = replay.sample(lc.batch_size)
-        out = learner.update(obs_buf[idx], act_buf[idx], rew_buf[idx], next_buf[idx], term_buf[idx], w)
-        replay.update_priorities(idx, out["td_abs"])
-        losses.append(out["loss"])
+        losses.append(replay_step(learner, replay, (obs_buf, act_buf, rew_buf, next_buf, term_buf), lc.batch_size))
         grad_steps += 1
         if grad_steps % lc.steps_per_epoch == 0:
             learner.scheduler.step()
@@ -260,11 +256,6 @@ def _logged_rows(pretrain: tuple[Transitions, np.ndarray], rules, obs_config: di
                  np.ones(len(rows), dtype=np.float32), np.ones(len(rows), dtype=bool)]
         cols = [np.concatenate([c, e]) for c, e in zip(cols, extra)]
     return tuple(cols)
-
-
-def _replay_kwargs(lc) -> dict:
-    return dict(alpha=lc.per_alpha, beta0=lc.per_beta0, beta_steps=lc.max_steps, eps=lc.per_eps,
-                capacity=lc.replay_capacity) if lc.prioritized else dict(capacity=lc.replay_capacity)
 
 
 def _fmt(v) -> str:

@@ -178,7 +178,7 @@ def main() -> None:
     med1 = statistics.median(w[0] for w in one)
     steal = [w[2] for w in walls + one if w[2] is not None]
     n = args.throughput_rows
-    from cds.explain.service import default_workers
+    from cds.explain.workers import default_workers
 
     nw = default_workers()
     lines = [

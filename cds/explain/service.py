@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import multiprocessing as mp
 import os
 import shutil
 import sys
@@ -49,6 +48,7 @@ from ..prepare.featurizer import carry_forward
 from ..runs import read_manifest, resolve_run
 from ..threads import single_thread
 from .explanation import Explainer, Explanation
+from .workers import can_fork, check_workers, forked_map
 
 OUT_SUFFIXES = (".parquet", ".pq", ".jsonl")
 EXTRA_OK = ("action", "reward", "terminal", "timeout", "behaviour_prob")  # ignored if present
@@ -293,24 +293,6 @@ def _explain_chunk(explainer: Explainer, states: pd.DataFrame, clinical: np.ndar
         return explainer.explain(clinical, scaled=scaled)
 
 
-# ----------------------------------------------------------------------------- worker processes
-MAX_WORKERS = 8
-ERR_WORKERS = "--workers must be a whole number >= 1, got {value!r}"
-_FORKED: dict = {}  # the explainer the forked workers inherit (set before the fork, never sent)
-
-
-def default_workers() -> int:
-    """Worker processes for ``cds recommend``: the cores this process may run on (at most
-    ``MAX_WORKERS``); 1 where processes cannot be forked (the work then stays in-process)."""
-    if "fork" not in mp.get_all_start_methods():
-        return 1
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        n = os.cpu_count() or 1
-    return max(1, min(n, MAX_WORKERS))
-
-
 def _render(states: pd.DataFrame, exps: list[Explanation], fmt: str, *, ipc: bool = False) -> bytes | pa.Table:
     """One chunk's output: JSON lines (``jsonl``), or the :func:`flat_arrow` table (``parquet``;
     with ``ipc``, as the bytes of an Arrow IPC stream, to send from a worker)."""
@@ -326,42 +308,34 @@ def _render(states: pd.DataFrame, exps: list[Explanation], fmt: str, *, ipc: boo
     return sink.getvalue().to_pybytes()
 
 
-def _forked_chunk(task: tuple[pd.DataFrame, np.ndarray, str]) -> bytes:
+def _forked_chunk(explainer: Explainer, task: tuple[pd.DataFrame, np.ndarray, str]) -> bytes:
     states, clinical, fmt = task
-    return _render(states, _explain_chunk(_FORKED["explainer"], states, clinical), fmt, ipc=True)
+    return _render(states, _explain_chunk(explainer, states, clinical), fmt, ipc=True)
 
 
 def _rendered(run, file: str | os.PathLike, fmt: str, *, workers: int | None = None,
               chunk_rows: int | None = None) -> Iterator[tuple[int, bytes | pa.Table]]:
     """(rows, rendered output) per input chunk, in input order. With ``workers`` > 1 the
-    chunks are explained and rendered by that many forked worker processes while this one
-    reads, validates and writes; at most ``2 * workers`` chunks are in flight, so memory stays
-    bounded. The output does not depend on ``workers`` (each record's ``latency_ms`` is timed
-    where it was computed). A worker that fails fails the command; the pool is then stopped."""
-    workers = default_workers() if workers is None else workers
-    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-        raise CdsInputError(ERR_WORKERS.format(value=workers))
+    chunks are explained and rendered by that many forked worker processes
+    (:func:`cds.explain.workers.forked_map`) while this one reads, validates and writes. The
+    output does not depend on ``workers`` (each record's ``latency_ms`` is timed where it was
+    computed)."""
+    workers = check_workers(workers)
     _, _, explainer = _run_and_explainer(run)
     chunks = iter_states(file, explainer.featurizer, chunk_rows=chunk_rows)
-    if workers == 1 or "fork" not in mp.get_all_start_methods():
+    if workers == 1 or not can_fork():
         for c in chunks:
             yield len(c.states), _render(c.states, _explain_chunk(explainer, c.states, c.clinical), fmt)
         return
-    _FORKED["explainer"] = explainer
-    try:
-        # forked before the input is read: the children inherit the loaded run and no reader threads
-        with single_thread(), mp.get_context("fork").Pool(workers) as pool:
-            pending: deque = deque()
-            for c in chunks:
-                pending.append((len(c.states), pool.apply_async(_forked_chunk, ((c.states, c.clinical, fmt),))))
-                if len(pending) >= 2 * workers:
-                    rows, res = pending.popleft()
-                    yield rows, res.get()
-            while pending:
-                rows, res = pending.popleft()
-                yield rows, res.get()
-    finally:
-        _FORKED.clear()
+    sizes: deque = deque()
+
+    def tasks():
+        for c in chunks:
+            sizes.append(len(c.states))
+            yield c.states, c.clinical, fmt
+
+    for data in forked_map(_forked_chunk, tasks(), workers=workers, shared=explainer):
+        yield sizes.popleft(), data
 
 
 @contextlib.contextmanager
@@ -430,7 +404,7 @@ def recommend_stdout(run, file: str | os.PathLike, stream=None, *, workers: int 
 
 def recommend_file(run, file: str | os.PathLike, out: str | os.PathLike, *, workers: int | None = None) -> Path:
     """Write the recommendations with their explanations to ``out`` (atomic); returns its path.
-    ``workers``: processes that explain (default :func:`default_workers`)."""
+    ``workers``: processes that explain (default :func:`cds.explain.workers.default_workers`)."""
     _check_out(out)
     out = Path(out)
     fmt = "jsonl" if out.suffix.lower() == ".jsonl" else "parquet"

@@ -1,0 +1,71 @@
+"""Forked worker processes for batch work (``cds recommend --workers``).
+
+:func:`forked_map` runs ``fn(shared, item)`` for every item of an iterator in worker
+processes forked from this one, and yields the results in input order. ``shared`` (for
+``cds recommend``, the loaded explainer) is inherited through the fork, never pickled: a
+worker starts with the run already in memory. At most ``2 * workers`` items are in flight,
+so a long input keeps memory bounded, and the items are drawn from the iterator only as
+they are submitted, in this process: reading and validation stay here, in order. A worker
+that raises fails the map (its exception is re-raised here) and the pool is stopped.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+
+from ..errors import CdsInputError
+from ..threads import single_thread
+
+MAX_WORKERS = 8
+ERR_WORKERS = "--workers must be a whole number >= 1, got {value!r}"
+_SHARED: dict = {}  # what the forked workers inherit (set before the fork, never sent)
+
+
+def can_fork() -> bool:
+    return "fork" in mp.get_all_start_methods()
+
+
+def default_workers() -> int:
+    """The cores this process may run on (at most ``MAX_WORKERS``); 1 where processes
+    cannot be forked (the work then stays in-process)."""
+    if not can_fork():
+        return 1
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(n, MAX_WORKERS))
+
+
+def check_workers(workers: int | None) -> int:
+    """``workers`` checked (None: :func:`default_workers`)."""
+    workers = default_workers() if workers is None else workers
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise CdsInputError(ERR_WORKERS.format(value=workers))
+    return workers
+
+
+def _call(fn: Callable, item):
+    return fn(_SHARED["obj"], item)
+
+
+def forked_map(fn: Callable, items: Iterable, *, workers: int, shared) -> Iterator:
+    """``fn(shared, item)`` for every item, in ``workers`` forked processes, in input order.
+    ``fn`` must be a module-level function (it is sent by name). Torch is set to one thread
+    before the fork, so the workers start with one."""
+    _SHARED["obj"] = shared
+    try:
+        # forked before the first item is drawn: the children inherit no reader threads
+        with single_thread(), mp.get_context("fork").Pool(workers) as pool:
+            pending: deque = deque()
+            for item in items:
+                pending.append(pool.apply_async(_call, (fn, item)))
+                if len(pending) >= 2 * workers:
+                    yield pending.popleft().get()
+            while pending:
+                yield pending.popleft().get()
+    finally:
+        _SHARED.clear()

@@ -276,7 +276,8 @@ def build_contenders(run_dir: Path, manifest: dict, cohort, prep, opts) -> list[
         elif name in D3RLPY_NAMES:
             if opts.tune_peers:
                 algo, info = _tune_d3rlpy(name, run_dir, cohort, prep, lcfg, n_actions, data_sha, seed=opts.seed)
-                kind = "d3rlpy baseline (same data, batch and step budget; settings chosen on validation)"
+                kind = ("d3rlpy baseline (same data, batch and step budget; settings chosen on validation: "
+                        f"{info['tuning']['chosen']})")
             else:
                 algo, info = _train_d3rlpy(name, folder, prep, lcfg, n_actions, data_sha)
                 kind = "d3rlpy baseline (same data, batch, learning rate and step budget; d3rlpy's defaults)"

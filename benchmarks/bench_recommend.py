@@ -103,7 +103,8 @@ def run_cli(args: list[str], *, sample_memory: bool = False, root: Path = ROOT) 
 
 
 def in_process(run: str, inp: Path, out: Path) -> dict:
-    """Load the run once, then time reading, explaining and writing ``inp``."""
+    """Load the run once, then time reading, explaining and writing ``inp`` (default workers:
+    their CPU time is counted, since the pool has joined them when the call returns)."""
     import torch
 
     from cds.explain import service
@@ -201,7 +202,7 @@ def main() -> None:
         f"| CPU seconds per command, median (workers included) | {statistics.median(w[1] for w in walls):.2f} s |",
         f"| CLI states per CPU second (rows / median CPU seconds; what the command gets from a free core) | "
         f"{n / statistics.median(w[1] for w in walls):,.0f} states/s |",
-        f"| in-process after loading the run (read, explain, write; 1 torch thread) | "
+        f"| `recommend_file` called in Python once the run is loaded (read, explain, write; default workers, their CPU included) | "
         f"{n / steady['wall']:,.0f} states/s ({steady['wall']:.2f} s wall, {steady['cpu']:.2f} s CPU: "
         f"{n / steady['cpu']:,.0f} states per CPU second) |",
         f"| loading and verifying the run in-process (modules already imported) | {steady['load_s']:.2f} s |",

@@ -214,7 +214,8 @@ def main() -> None:
     lo_hi = est[names[0]]["return_range"]
     per = {n: {"truth": tv[n], "truth_se": truth[n][1], "fqe": est[n]["raw"]["fqe"], "fit_ci": est[n]["fqe_ci_raw"],
                "bias": {k: est[n]["fqe_bias"][k] for k in ("bias", "se", "unobserved", "worst_part")},
-               "support": est[n]["support"], "default_ci": est[n]["default"]["ci"]} for n in names}
+               "support": est[n]["support"], "default_ci": est[n]["default"]["ci"],
+               "lower_bound": est[n]["default"]["lower_bound"]} for n in names}
     if args.json_out:
         Path(args.json_out).write_text(json.dumps({"run": run.name, "return_range": lo_hi, "policies": per}, indent=1))
 

@@ -105,11 +105,8 @@ def run_cli(args: list[str], *, sample_memory: bool = False, root: Path = ROOT) 
 def in_process(run: str, inp: Path, out: Path) -> dict:
     """Load the run once, then time reading, explaining and writing ``inp`` (default workers:
     their CPU time is counted, since the pool has joined them when the call returns)."""
-    import torch
-
     from cds.explain import service
 
-    torch.set_num_threads(1)
     t = time.perf_counter()
     service._run_and_explainer(run)  # imports and the first load
     load_s = time.perf_counter() - t

@@ -19,7 +19,7 @@ import numpy as np
 
 from .cohort.catalog import N_ACTIONS, VARIABLE_NAMES
 from .errors import CdsInputError
-from .rl.targets import bcq_mask
+from .rl.bcq import bcq_mask
 from .simulator.safety import RULE_NAMES, violations
 
 ERR_Q_SHAPE = "decide_from_q: expected Q-values of shape ({n}, {a}), got {shape}"

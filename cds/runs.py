@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import importlib
 import json
 import os
 import re
@@ -26,7 +27,6 @@ from .errors import CdsInputError
 from .io import sha256_file, write_json
 from .policy import ModelPolicy
 from .prepare import Featurizer
-from .rl.model_io import load_model
 
 DEFAULT_RUNS = Path("runs")
 ERR_NO_RUN = "run {run!r} not found: no manifest.json in {path}"
@@ -193,11 +193,22 @@ def finish_run(run_dir: Path, *, seed: int, config: dict, timings: dict[str, flo
     return write_manifest(run_dir, manifest)
 
 
-def load_policy(run_dir: Path, *, shield: bool | None = None) -> tuple[ModelPolicy, dict]:
-    """The trained policy of a run, from its safetensors model and featurizer JSON."""
+#: how ``load_policy`` reads a model file: (module, function) by ``weights``
+WEIGHT_LOADERS = {"torch": (".rl.model_io", "load_model"), "numpy": (".rl.arrays", "load_arrays")}
+
+
+def load_policy(run_dir: Path, *, shield: bool | None = None, weights: str = "torch") -> tuple[ModelPolicy, dict]:
+    """The trained policy of a run, from its safetensors model and featurizer JSON.
+
+    ``weights``: "torch" (the learner's torch modules) or "numpy" (``cds.rl.arrays``: the same
+    weights for inference and explanation, without importing torch; attention and MLP networks)."""
     manifest = read_manifest(run_dir)
     paths = verify_artifacts(run_dir, manifest, ("model", "featurizer"))
-    model = load_model(paths["model"])
+    if weights not in WEIGHT_LOADERS:
+        raise ValueError(f"load_policy: invalid weights {weights!r}; valid choices: {', '.join(WEIGHT_LOADERS)}")
+    module, name = WEIGHT_LOADERS[weights]
+    # lazy: the torch loader imports torch (~2 s), which serving from numpy weights never needs
+    model = getattr(importlib.import_module(module, __package__), name)(paths["model"])
     feat = Featurizer.load(paths["featurizer"]).check_model(model, path=paths["featurizer"])
     use_shield = manifest["config"]["train"]["shield"] if shield is None else shield
     return ModelPolicy(model.learner, feat, shield=use_shield), manifest

@@ -9,15 +9,19 @@ other cores.
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Iterator
-
-import torch
 
 
 @contextlib.contextmanager
 def single_thread() -> Iterator[None]:
     """Run the block with ``torch.set_num_threads(1)``; the previous count is restored after,
-    also when the block raises."""
+    also when the block raises. Without torch imported (serving from numpy weights) there is
+    nothing to set."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -61,6 +61,25 @@ def _module_level(tree: ast.Module) -> set[int]:
     return ids
 
 
+def _lazy_targets(mod: str, tree: ast.Module, is_pkg: bool) -> list[str]:
+    """Modules loaded later by ``importlib.import_module``: the relative module names (".x.y")
+    among the values of module-level dict constants (a package's lazy ``_WHERE``,
+    ``runs.WEIGHT_LOADERS``) that name a cds module."""
+    out = []
+    base = mod.split(".") if is_pkg else mod.split(".")[:-1]
+    for node in tree.body:
+        if isinstance(node, (ast.Assign, ast.AnnAssign)) and isinstance(node.value, ast.Dict):
+            for v in node.value.values:
+                for c in ast.walk(v):
+                    if isinstance(c, ast.Constant) and isinstance(c.value, str) and c.value.startswith("."):
+                        rest = c.value.lstrip(".")
+                        up = base[:len(base) - (len(c.value) - len(rest) - 1)]
+                        name = ".".join(up + [rest])
+                        if name in MODULES and name != mod:
+                            out.append(name)
+    return out
+
+
 def parse_all():
     graph: dict[str, set[str]] = {m: set() for m in MODULES}
     local: list[tuple[str, int, ast.AST, list[str]]] = []
@@ -68,6 +87,7 @@ def parse_all():
         src = path.read_text()
         tree = ast.parse(src)
         top = _module_level(tree)
+        graph[mod].update(_lazy_targets(mod, tree, path.name == "__init__.py"))
         for node in ast.walk(tree):
             if isinstance(node, (ast.Import, ast.ImportFrom)):
                 targets = _targets(mod, node, path.name == "__init__.py")

@@ -1,14 +1,36 @@
 """Explanations with every recommendation: rule (CART path) ∪ attention ∪ LRP.
 
 See docs/explanations.md for what each part means and how to read it.
+
+The names below load on first use (PEP 562), so that ``cds recommend`` and ``cds explain``
+import only what they use (no torch, no training code).
 """
 
-from .explanation import RECORD_KEYS, Explainer, Explanation
-from .faithfulness import alignment, conditional_impute, deletion_curves
-from .lrp import EPSILON, LRPNet, LRPResult, lrp_epsilon, zero_biases
-from .ood import OODModel
-from .pipeline import ExplainOptions, ExplainResult, explain_run
-from .rules import Rule, RuleSet, fidelity, fidelity_by_depth, fit_rules, load_rules
+import importlib
+
+_WHERE = {
+    "RECORD_KEYS": ".explanation",
+    "Explainer": ".explanation",
+    "Explanation": ".explanation",
+    "alignment": ".faithfulness",
+    "conditional_impute": ".faithfulness",
+    "deletion_curves": ".faithfulness",
+    "EPSILON": ".lrp",
+    "LRPNet": ".lrp",
+    "LRPResult": ".lrp",
+    "lrp_epsilon": ".lrp",
+    "zero_biases": ".lrp",
+    "OODModel": ".ood",
+    "ExplainOptions": ".pipeline",
+    "ExplainResult": ".pipeline",
+    "explain_run": ".pipeline",
+    "Rule": ".rules",
+    "RuleSet": ".rules",
+    "fidelity": ".rules",
+    "fidelity_by_depth": ".rules",
+    "fit_rules": ".rules",
+    "load_rules": ".rules",
+}
 
 __all__ = [
     "RECORD_KEYS",
@@ -33,3 +55,15 @@ __all__ = [
     "fit_rules",
     "load_rules",
 ]
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_WHERE[name], __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -623,10 +623,13 @@ class Explainer:
         return self.policy.decide_from_q(clinical, scaled, q, behaviour_probs=self.behaviour_probs(scaled))
 
     @classmethod
-    def from_run(cls, run_dir: str | Path, *, shield: bool | None = None, top_k: int = TOP_K) -> "Explainer":
-        """The explainer of a run: its policy, and ``rules.json`` / ``ood.json`` if the run has them."""
+    def from_run(cls, run_dir: str | Path, *, shield: bool | None = None, top_k: int = TOP_K,
+                 weights: str = "torch") -> "Explainer":
+        """The explainer of a run: its policy, and ``rules.json`` / ``ood.json`` if the run has them.
+        ``weights="numpy"``: the model's weights as numpy arrays (``cds.rl.arrays``), torch never
+        imported (what ``cds recommend`` and ``cds explain`` use); the explanations are the same."""
         run_dir = Path(run_dir)
-        policy, manifest = load_policy(run_dir, shield=shield)
+        policy, manifest = load_policy(run_dir, shield=shield, weights=weights)
         paths = verify_artifacts(run_dir, manifest, ("rules", "ood"))  # missing or changed: refused
         rules, ood = load_rules(paths["rules"]), OODModel.load(paths["ood"])
         labels = _model_action_labels(run_dir / manifest["artifacts"]["model"])

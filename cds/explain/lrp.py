@@ -59,11 +59,10 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, field
 
-import numpy as np
-import torch
-from torch import nn
+import contextlib
+import sys
 
-from ..rl.networks import AttentionQNetwork, MLPQNetwork
+import numpy as np
 
 EPSILON = 1e-6
 ERR_UNSUPPORTED = "LRP supports the attention and MLP Q-networks, not {name}"
@@ -76,14 +75,33 @@ ERR_ATTENTION_RULE = "LRP: unknown attention_rule {got!r}; expected one of {vali
 
 
 # The same code runs on numpy arrays (little overhead per call: one state) and on torch
-# tensors (fast kernels: large batches); these helpers dispatch on the array type.
+# tensors (fast kernels: large batches); these helpers dispatch on the array type. Torch is
+# imported only where a torch tensor or module is given: serving from numpy weights
+# (cds.rl.arrays) never imports it.
 def _is_np(x) -> bool:
     return isinstance(x, np.ndarray)
 
 
+def _torch():
+    # lazy: torch takes ~2 s to import; a torch tensor or module given means it is imported already
+    import torch
+
+    return torch
+
+
+def _kind_of(layer) -> str:
+    """'Linear', 'ReLU', 'Dropout', 'Identity', ... for a torch module and its cds.rl.arrays twin
+    (the same class names), without importing either."""
+    return type(layer).__name__
+
+
+# the Q-networks LRP supports: cds.rl.networks' torch modules and cds.rl.arrays' numpy twins
+NETWORK_KINDS = {"AttentionQNetwork": "attention", "MLPQNetwork": "mlp", "AttentionNet": "attention", "MLPNet": "mlp"}
+
+
 def stabilize(z, eps: float = EPSILON):
     """z + eps * sign(z), with sign(0) = +1 (as zennit's ``stabilize``)."""
-    return (np.where if _is_np(z) else torch.where)(z >= 0, z + eps, z - eps)
+    return (np.where if _is_np(z) else _torch().where)(z >= 0, z + eps, z - eps)
 
 
 def _ratio(z, g, eps):
@@ -109,7 +127,7 @@ class _Factors:
 
 
 def _relu(x):
-    return np.maximum(x, 0) if _is_np(x) else torch.relu(x)
+    return np.maximum(x, 0) if _is_np(x) else _torch().relu(x)
 
 
 def _amax(x, axis: int):
@@ -154,24 +172,31 @@ def lrp_linear(
 
 
 class _Param:
-    """One weight as a numpy array and a torch tensor sharing its memory."""
+    """One weight (a torch tensor or a numpy array) copied as a numpy array, and as a torch
+    tensor sharing its memory once a torch input asks for it."""
 
-    __slots__ = ("n", "t")
+    __slots__ = ("n", "_t")
 
-    def __init__(self, t: torch.Tensor | None, dtype, transpose: bool = False):
+    def __init__(self, t, dtype, transpose: bool = False):
+        self._t = None
         if t is None:
-            self.n = self.t = None
+            self.n = None
             return
-        a = t.detach().cpu().numpy().astype(dtype, copy=True)
+        a = np.array(t, dtype=dtype) if _is_np(t) else t.detach().cpu().numpy().astype(dtype, copy=True)
         self.n = np.ascontiguousarray(a.T) if transpose else a
-        self.t = torch.from_numpy(self.n)
+
+    @property
+    def t(self):
+        if self._t is None and self.n is not None:
+            self._t = _torch().from_numpy(self.n)
+        return self._t
 
     def of(self, x):
         return self.n if _is_np(x) else self.t
 
 
 class _Linear:
-    def __init__(self, m: nn.Linear, dtype):
+    def __init__(self, m, dtype):
         self.w, self.wt, self.b = (
             _Param(m.weight, dtype),
             _Param(m.weight, dtype, True),
@@ -191,8 +216,8 @@ class _Linear:
 
 
 class _LayerNorm:
-    def __init__(self, m: nn.Module, dtype):
-        self.identity = isinstance(m, nn.Identity)
+    def __init__(self, m, dtype):
+        self.identity = _kind_of(m) == "Identity"
         if not self.identity:
             self.gamma, self.beta, self.eps = _Param(m.weight, dtype), _Param(m.bias, dtype), float(m.eps)
 
@@ -219,14 +244,15 @@ class _LayerNorm:
         return (u - u.mean(axis=-1, keepdims=True)) * inv
 
 
-def _mlp(layers: nn.Sequential, dtype, where: str) -> list:
+def _mlp(layers, dtype, where: str) -> list:
     out = []
     for layer in layers:
-        if isinstance(layer, nn.Linear):
+        kind = _kind_of(layer)
+        if kind == "Linear":
             out.append(_Linear(layer, dtype))
-        elif isinstance(layer, nn.ReLU):
+        elif kind == "ReLU":
             out.append("relu")
-        elif not isinstance(layer, nn.Dropout):  # dropout: identity in eval mode
+        elif kind != "Dropout":  # dropout: identity in eval mode
             raise TypeError(ERR_LAYER.format(name=type(layer).__name__, where=where))
     return out
 
@@ -250,8 +276,8 @@ def _mlp_backward(layers: list, trace: list, g, eps: float, acc=None):
 
 
 class _Block:
-    def __init__(self, blk: nn.Module, dtype):
-        if not isinstance(blk.act, nn.ReLU):
+    def __init__(self, blk, dtype):
+        if _kind_of(blk.act) != "ReLU":
             raise TypeError(ERR_LAYER.format(name=type(blk.act).__name__, where="the feed-forward block"))
         att = blk.attn
         self.pre_ln = bool(blk.pre_ln)
@@ -403,28 +429,38 @@ class LRPResult:
             return np.where(self.target != 0, self.bias_relevance / self.target, np.nan)
 
 
+def _network_kind(net) -> str:
+    """'attention' or 'mlp' for the Q-networks LRP supports (:data:`NETWORK_KINDS`); else TypeError."""
+    kind = next((NETWORK_KINDS[c.__name__] for c in type(net).__mro__ if c.__name__ in NETWORK_KINDS), None)
+    if kind is None:
+        raise TypeError(ERR_UNSUPPORTED.format(name=type(net).__name__))
+    return kind
+
+
 class LRPNet:
     """A snapshot of a Q-network's weights that runs the forward pass and the epsilon-LRP
-    backward pass (see the module docstring). Batches of up to ``NUMPY_MAX_BATCH`` states
-    run in numpy (low overhead per call), larger ones in torch in chunks of ``CHUNK``
-    (faster kernels); both give the same numbers up to float rounding. Take a new
-    snapshot after the weights change."""
+    backward pass (see the module docstring). ``net``: a torch Q-network of
+    ``cds.rl.networks`` or its numpy twin of ``cds.rl.arrays``. Of a torch network, batches of
+    up to ``NUMPY_MAX_BATCH`` states run in numpy (low overhead per call), larger ones in torch
+    in chunks of ``CHUNK`` (faster kernels); both give the same numbers up to float rounding.
+    Of a numpy network, every batch runs in numpy, in chunks of ``CHUNK``, and torch is never
+    imported. Take a new snapshot after the weights change."""
 
     NUMPY_MAX_BATCH = 16
     CHUNK = 2048
 
-    def __init__(self, net: nn.Module, *, eps: float = EPSILON, dtype=None, attention_rule: str = "constant"):
+    def __init__(self, net, *, eps: float = EPSILON, dtype=None, attention_rule: str = "constant"):
         if attention_rule not in ATTENTION_RULES:
             raise ValueError(ERR_ATTENTION_RULE.format(got=attention_rule, valid=", ".join(ATTENTION_RULES)))
         self.attention_rule = attention_rule
-        first = next(net.parameters())
-        self.dtype = (
-            np.dtype(dtype)
-            if dtype is not None
-            else (np.float64 if first.dtype == torch.float64 else np.float32)
-        )
+        kind = _network_kind(net)
+        self.torch_backend = not getattr(net, "numpy_weights", False)  # cds.rl.arrays' networks: numpy only
+        if dtype is None:
+            dtype = net.dtype if not self.torch_backend else (
+                np.float64 if str(next(net.parameters()).dtype) == "torch.float64" else np.float32)
+        self.dtype = np.dtype(dtype)
         self.eps = float(eps)
-        if isinstance(net, AttentionQNetwork):
+        if kind == "attention":
             enc = net.encoder
             self.kind = "attention"
             self.w_tok, self.b_tok = (
@@ -438,7 +474,7 @@ class LRPNet:
                 b.attnlrp = attention_rule == "attnlrp"
             self.final_ln = _LayerNorm(enc.final_ln, self.dtype)
             self.n_features = self.w_tok.n.shape[0]
-        elif isinstance(net, MLPQNetwork):
+        elif kind == "mlp":
             self.kind = "mlp"
             self.n_features = net.head.layers[0].in_features
         else:
@@ -456,16 +492,18 @@ class LRPNet:
         """The forward pass alone (Q-values in ``.q_values``), kept for ``relevance``."""
         x = self._x(x)
         B = len(x)
-        if backend == "numpy" or (backend == "auto" and B <= self.NUMPY_MAX_BATCH):
-            chunks = [(x, self._forward(x))]
+        if backend == "numpy" or (backend == "auto" and (B <= self.NUMPY_MAX_BATCH or not self.torch_backend)):
+            chunks = [(x[i : i + self.CHUNK], self._forward(x[i : i + self.CHUNK]))
+                      for i in range(0, B, self.CHUNK)] if B > self.CHUNK else [(x, self._forward(x))]
         else:
+            torch = _torch()
             with torch.inference_mode():
                 chunks = []
                 for i in range(0, max(B, 1), self.CHUNK):
                     xt = torch.from_numpy(x[i : i + self.CHUNK])
                     chunks.append((xt, self._forward(xt)))
         q = [c[1][0] for c in chunks]
-        q = q[0] if _is_np(q[0]) else np.concatenate([t.numpy() for t in q])
+        q = q[0] if len(q) == 1 and _is_np(q[0]) else np.concatenate([t if _is_np(t) else t.numpy() for t in q])
         return Forward(q, chunks)
 
     def relevance(
@@ -482,7 +520,8 @@ class LRPNet:
         )
         vs = None if against is None else np.asarray(against, dtype=np.int64).reshape(B)
         parts, start = [], 0
-        with torch.inference_mode():
+        numpy_only = all(_is_np(x) for x, _ in fwd.chunks)
+        with contextlib.nullcontext() if numpy_only else _torch().inference_mode():
             for x, (q, trace) in fwd.chunks:
                 n = x.shape[0]
                 b = None if vs is None else vs[start : start + n]
@@ -505,7 +544,7 @@ class LRPNet:
         return self.forward(x).q_values
 
     def _x(self, x) -> np.ndarray:
-        if isinstance(x, torch.Tensor):
+        if "torch" in sys.modules and isinstance(x, sys.modules["torch"].Tensor):
             x = x.detach().cpu().numpy()
         x = np.ascontiguousarray(x, dtype=self.dtype)
         if x.ndim != 2 or x.shape[1] != self.n_features:
@@ -565,7 +604,7 @@ class LRPNet:
         elif _is_np(x):
             h = np.concatenate([np.broadcast_to(cls, (B, 1, cls.shape[-1])), e], axis=1)
         else:
-            h = torch.cat([cls.expand(B, 1, cls.shape[-1]), e], dim=1)
+            h = _torch().cat([cls.expand(B, 1, cls.shape[-1]), e], dim=1)
         last = len(self.blocks) - 1
         states, rows, maps = [], [], []
         for i, blk in enumerate(self.blocks):
@@ -617,7 +656,7 @@ def _feature_attention(
     row = cls_rows[-1]  # (B, T)
     if len(cls_rows) > 1:
         T = row.shape[1]
-        eye = np.eye(T, dtype=row.dtype) if _is_np(row) else torch.eye(T, dtype=row.dtype)
+        eye = np.eye(T, dtype=row.dtype) if _is_np(row) else _torch().eye(T, dtype=row.dtype)
         row = 0.5 * (row + eye[0])
         row = row / row.sum(axis=1, keepdims=True)
         roll = None
@@ -631,18 +670,18 @@ def _feature_attention(
 
 
 def lrp_epsilon(
-    net: nn.Module, x, actions=None, *, eps: float = EPSILON, attention: bool = True
+    net, x, actions=None, *, eps: float = EPSILON, attention: bool = True
 ) -> LRPResult:
     """One-off epsilon-LRP of ``net`` (snapshots its weights; keep an ``LRPNet`` to reuse)."""
     return LRPNet(net, eps=eps)(x, actions, attention=attention)
 
 
-def zero_biases(net: nn.Module) -> nn.Module:
+def zero_biases(net):
     """A copy of ``net`` with every bias set to 0: Linear and LayerNorm biases, the token
     biases b_i and the [CLS] token (a learned constant input). Its input relevance sums
     to Q(s, a) up to the eps leak (the conservation check)."""
     out = copy.deepcopy(net)
-    with torch.no_grad():
+    with _torch().no_grad():
         for name, p in out.named_parameters():
             if name.endswith("bias") or name.split(".")[-1] == "cls":
                 p.zero_()

@@ -26,7 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-import torch
 
 STEPS = 16
 
@@ -65,7 +64,7 @@ class ReferenceAttribution:
 
     CHUNK = 4096  # path points per autograd pass
 
-    def __init__(self, net: torch.nn.Module, reference: np.ndarray, *, n_clinical: int, steps: int = STEPS):
+    def __init__(self, net, reference: np.ndarray, *, n_clinical: int, steps: int = STEPS):
         self.net = copy.deepcopy(net).double().eval()
         if hasattr(self.net, "fast"):
             self.net.fast = False  # the autograd path
@@ -87,6 +86,9 @@ class ReferenceAttribution:
 
     def __call__(self, x, a, b) -> MarginAttribution:
         """Attribution of m = Q(., a) - Q(., b) for states ``x`` (B, F, scaled), actions (B,)."""
+        # lazy: autograd of a torch network (given, so torch is imported already); numpy serving never gets here
+        import torch
+
         x = np.asarray(x, dtype=np.float64)
         a = np.asarray(a, dtype=np.int64)
         b = np.asarray(b, dtype=np.int64)

@@ -1,23 +1,39 @@
-"""The learner core: transitions, targets, replay, networks, config and the offline learner."""
+"""The learner core: transitions, targets, replay, networks, config and the offline learner.
 
-from .config import PRESETS, LearnerConfig, NetworkConfig
-from .learner import Learner
-from .loop import TrainResult, train_offline
-from .model_io import LoadedModel, load_model, save_model
-from .networks import (
-    AttentionQNetwork,
-    ConvTrunk,
-    FeatureTokenAttention,
-    MLPQNetwork,
-    attention_rollout,
-    build_network,
-    feature_attention,
-    feature_rollout,
-)
-from .replay import PrioritizedReplay, UniformReplay
-from .sumtree import SumTree
-from .targets import bcq_mask, cql_penalty, double_dqn_target, dqn_target, per_importance_weights
-from .transitions import Transitions
+The names below load on first use (PEP 562): serving from numpy weights (``arrays``)
+imports this package without torch.
+"""
+
+import importlib
+
+_WHERE = {
+    "PRESETS": ".config",
+    "LearnerConfig": ".config",
+    "NetworkConfig": ".config",
+    "Learner": ".learner",
+    "TrainResult": ".loop",
+    "train_offline": ".loop",
+    "LoadedModel": ".model_io",
+    "load_model": ".model_io",
+    "save_model": ".model_io",
+    "AttentionQNetwork": ".networks",
+    "ConvTrunk": ".networks",
+    "FeatureTokenAttention": ".networks",
+    "MLPQNetwork": ".networks",
+    "attention_rollout": ".networks",
+    "build_network": ".networks",
+    "feature_attention": ".networks",
+    "feature_rollout": ".networks",
+    "PrioritizedReplay": ".replay",
+    "UniformReplay": ".replay",
+    "SumTree": ".sumtree",
+    "bcq_mask": ".targets",
+    "cql_penalty": ".targets",
+    "double_dqn_target": ".targets",
+    "dqn_target": ".targets",
+    "per_importance_weights": ".targets",
+    "Transitions": ".transitions",
+}
 
 __all__ = [
     "PRESETS",
@@ -47,3 +63,15 @@ __all__ = [
     "save_model",
     "train_offline",
 ]
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_WHERE[name], __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -11,6 +11,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .bcq import bcq_mask  # noqa: F401  (part of this module's interface)
+
 ERR_EMPTY_MASK = "next-action mask allows no action in {n} row(s) (first: row {row})"
 
 
@@ -112,17 +114,3 @@ def cql_penalty(q_all: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     """mean_i( logsumexp_a Q(s_i, a) - Q(s_i, a_i) ) — the CQL(H) regulariser (Kumar 2020)."""
     q_data = q_all.gather(1, actions.long().unsqueeze(1)).squeeze(1)
     return (torch.logsumexp(q_all, dim=1) - q_data).mean()
-
-
-def bcq_mask(behaviour_probs, threshold: float):
-    """pi_b(a|s) / max_a pi_b(a|s) >= threshold (discrete BCQ, Fujimoto et al. 2019).
-
-    Works on a torch tensor or a numpy array of shape (B, A); returns a bool of the same
-    kind. The most likely action is always allowed (its ratio is 1).
-    """
-    if isinstance(behaviour_probs, torch.Tensor):
-        ratio = behaviour_probs / behaviour_probs.max(dim=1, keepdim=True).values
-        return ratio >= threshold
-    probs = np.asarray(behaviour_probs)
-    ratio = probs / probs.max(axis=1, keepdims=True)
-    return ratio >= threshold

@@ -227,7 +227,10 @@ def test_recommend_reads_the_cohorts_own_timeline_in_chunks(run_dir, timeline, t
         states.append(s)
         exps.extend(e)
     assert [e.action for e in exps] == [e.action for e in one[1]]
-    np.testing.assert_array_equal(np.stack([e.q_values for e in exps]), np.stack([e.q_values for e in one[1]]))
+    # the same numbers up to float32 rounding: BLAS may sum a row's products in another order when
+    # it sits elsewhere in a batch (a 37-row chunk's last rows fall in a partial block)
+    np.testing.assert_allclose(np.stack([e.q_values for e in exps]), np.stack([e.q_values for e in one[1]]),
+                               rtol=0, atol=2e-6)
     # the same as training's recommendations for the test stays (same carry-forward)
     recs = pd.read_parquet(run_dir / "recommendations.parquet")
     got = pd.DataFrame({"stay_id": one[0]["stay_id"], "step": one[0]["step"], "a": [e.action for e in one[1]]})

@@ -1,0 +1,79 @@
+"""``cds recommend`` and ``cds explain`` serve from numpy weights: torch is never imported, and
+the explanations are those of the torch weights (the same float32 weights; the numbers agree up
+to float rounding, the decisions exactly)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cds.explain import Explainer
+from cds.explain.pipeline import split_states
+from cds.prepare import prepare
+from cds.cohort.store import load_cohort
+
+
+def _cli_without_torch(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    code = (
+        "import sys\n"
+        "from cds.cli import cli\n"
+        "try:\n"
+        f"    cli.main({args!r}, standalone_mode=False)\n"
+        "finally:\n"
+        "    print('TORCH' if 'torch' in sys.modules else 'NO TORCH', file=sys.stderr)\n"
+    )
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, check=True)
+
+
+def test_recommend_and_explain_never_import_torch(run_dir, tmp_path):
+    m = json.loads((run_dir / "manifest.json").read_text())
+    tl = pd.read_parquet(Path(m["cohort"]["path"]) / "timeline.parquet").head(50)
+    tl.to_parquet(tmp_path / "in.parquet")
+    out = tmp_path / "out.parquet"
+    res = _cli_without_torch(["recommend", "--run", str(run_dir), "--input", str(tmp_path / "in.parquet"),
+                              "--out", str(out), "--workers", "2"], tmp_path)
+    assert res.stderr.strip().splitlines()[-1] == "NO TORCH", res.stderr
+    assert len(pd.read_parquet(out)) == 50
+    res = _cli_without_torch(["explain", "--run", str(run_dir), "--stay", str(tl["stay_id"].iloc[0]), "--step", "0",
+                              "--json"], tmp_path)
+    assert res.stderr.strip().splitlines()[-1] == "NO TORCH", res.stderr
+    rec = json.loads(res.stdout)
+    rec = rec[0] if isinstance(rec, list) else rec
+    assert rec["step"] == 0 and rec["action"] >= 0
+
+
+@pytest.fixture(scope="module")
+def both(run_dir):
+    m = json.loads((run_dir / "manifest.json").read_text())
+    cohort = load_cohort(m["cohort"]["path"])
+    test = split_states(cohort, prepare(cohort, seed=int(m["seed"])), "test")
+    return Explainer.from_run(run_dir, weights="numpy"), Explainer.from_run(run_dir, weights="torch"), test
+
+
+def test_numpy_weights_explain_what_the_torch_weights_explain(both):
+    ex_np, ex_t, test = both
+    assert "torch" in sys.modules  # the torch explainer is real (the serving one never imports it: above)
+    assert not ex_np.lrp.torch_backend and ex_t.lrp.torch_backend
+    a = ex_np.explain(test.clinical, scaled=test.scaled)
+    b = ex_t.explain(test.clinical, scaled=test.scaled)
+    assert len(a) == len(b) > 100
+    assert [e.action for e in a] == [e.action for e in b]
+    assert [e.rule.rule.leaf for e in a] == [e.rule.rule.leaf for e in b]
+    np.testing.assert_allclose(np.stack([e.q_values for e in a]), np.stack([e.q_values for e in b]), atol=2e-5)
+    np.testing.assert_allclose(np.stack([e.relevance.values for e in a]), np.stack([e.relevance.values for e in b]),
+                               atol=2e-5)
+    np.testing.assert_allclose(np.stack([e.attention.weights for e in a]), np.stack([e.attention.weights for e in b]),
+                               atol=1e-6)
+    assert [sorted(e.to_dict()) for e in a[:20]] == [sorted(e.to_dict()) for e in b[:20]]
+    # one state at a time both run the same numpy code on the same float32 weights: identical
+    one_a = ex_np.explain(test.clinical[:3], scaled=test.scaled[:3])
+    one_b = ex_t.explain(test.clinical[:3], scaled=test.scaled[:3])
+    for x, y in zip(one_a, one_b):
+        np.testing.assert_array_equal(x.relevance.values, y.relevance.values)
+        np.testing.assert_array_equal(x.q_values, y.q_values)

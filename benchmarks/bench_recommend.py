@@ -35,7 +35,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks._results import CpuMeter, update_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-CLI = [sys.executable, "-c", "from cds.cli import main; main()"]
+# -P: the code comes from PYTHONPATH (this checkout, or --before's), never from the working directory
+CLI = [sys.executable, "-P", "-c", "from cds.cli import main; main()"]
+
+
+def check_code_root(root: Path) -> None:
+    """Refuse to time a checkout other than ``root`` (a stray ``cds`` on the path would be timed instead)."""
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    got = subprocess.run([sys.executable, "-P", "-c", "import cds; print(cds.__file__)"], env=env, text=True,
+                         capture_output=True, check=True).stdout.strip()
+    if not Path(got).resolve().is_relative_to(root.resolve()):
+        raise SystemExit(f"bench_recommend: PYTHONPATH={root} imports cds from {got}, not from {root}")
 
 
 def tiled_input(timeline: Path, rows: int, out: Path) -> Path:
@@ -151,6 +161,8 @@ def main() -> None:
         own = tiled_input(Path(args.timeline), args.throughput_rows, d / "own.parquet")
         walls, one, before = [], [], []
         cases = [(None, walls, ROOT), (1, one, ROOT)] + ([(None, before, Path(args.before))] if args.before else [])
+        for _, _, root in cases:
+            check_code_root(root)
         for _ in range(args.repeats):  # alternate, so that every case sees the same machine
             for workers, into, root in cases:
                 extra = [] if workers is None else ["--workers", str(workers)]

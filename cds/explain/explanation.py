@@ -153,6 +153,7 @@ class AttentionWeights:
     values: np.ndarray = field(repr=False)  # the state (clinical units; one-hot columns 0/1)
     ctx: _Context = field(repr=False)
     order: list[int] | None = field(default=None, repr=False)  # the top-k columns, largest first
+    uniform: bool | None = field(default=None, repr=False)  # nearly_uniform, when the batch computed it
 
     def top(self) -> list[dict]:
         """The top-k features by weight (built once)."""
@@ -169,6 +170,8 @@ class AttentionWeights:
     @property
     def nearly_uniform(self) -> bool:
         """No feature gets ``ATTENTION_UNIFORM_RATIO`` times the uniform share 1 / F."""
+        if self.uniform is not None:
+            return self.uniform
         return bool(self.weights.max() < ATTENTION_UNIFORM_RATIO / len(self.weights))
 
     def to_dict(self) -> dict:
@@ -245,11 +248,12 @@ class BehaviourInfo:
     probs: np.ndarray  # (A,) pi_hat_b(a | s)
     allowed: tuple[int, ...]  # the actions it kept
     ctx: _Context = field(repr=False)
+    ratio_row: np.ndarray | None = field(default=None, repr=False)  # ``ratio``, when the batch computed it
 
     @property
     def ratio(self) -> np.ndarray:
         """(A,) pi_hat_b(a | s) / max_a' pi_hat_b(a' | s): compared with the threshold."""
-        return self.probs / self.probs.max()
+        return self.probs / self.probs.max() if self.ratio_row is None else self.ratio_row
 
     @property
     def removed(self) -> tuple[int, ...]:
@@ -718,11 +722,20 @@ class Explainer:
             top_order(lrp.attention, ctx.top_k, by_abs=False).tolist() if lrp.attention is not None else None
         )
         leaves = tree_leaf.tolist() if tree_leaf is not None else None
+        # per-row reductions done once for the batch (the same floats as each row's own)
+        b_probs = b_ratio = None
+        if allowed is not None:
+            b_probs = np.asarray(dec.behaviour_probs, dtype=np.float64)
+            b_ratio = b_probs / b_probs.max(axis=1, keepdims=True)
+        uniform = None
+        if lrp.attention is not None:
+            uniform = (lrp.attention.max(axis=1) < ATTENTION_UNIFORM_RATIO / lrp.attention.shape[1]).tolist()
         ood_d = ood_d.tolist() if ood_d is not None else None
         out = []
         for i in range(n):
             a = actions[i]
-            rule, att = rule_and_attention(self.rules, leaves, lrp, i, a, self.method, state[i], ctx, att_order)
+            rule, att = rule_and_attention(self.rules, leaves, lrp, i, a, self.method, state[i], ctx, att_order,
+                                           uniform)
             kept = range(len(dec.q_values[i])) if allowed is None else [j for j, ok in enumerate(allowed[i]) if ok]
             if shield_on:
                 v, u = viol[i], unsafe[i]
@@ -753,9 +766,10 @@ class Explainer:
             if allowed is not None:
                 behaviour = BehaviourInfo(
                     threshold=float(dec.bcq_threshold),
-                    probs=np.asarray(dec.behaviour_probs[i], dtype=np.float64),
+                    probs=b_probs[i],
                     allowed=tuple(kept),
                     ctx=ctx,
+                    ratio_row=b_ratio[i],
                 )
             contrast = None
             if rest[i] >= 0:
@@ -798,15 +812,17 @@ class Explainer:
         return out
 
 
-def rule_and_attention(rules, leaves, lrp, i: int, action: int, method: str, values, ctx, att_order):
-    """The rule match and attention weights of state ``i`` of a batch (None where absent)."""
+def rule_and_attention(rules, leaves, lrp, i: int, action: int, method: str, values, ctx, att_order, uniform=None):
+    """The rule match and attention weights of state ``i`` of a batch (None where absent);
+    ``uniform``: the batch's nearly-uniform flags (None: each record computes its own)."""
     rule = None
     if leaves is not None:
         r = rules.rule(leaves[i])
         rule = RuleMatch(r, r.action == action, None if r.shown else rules.abstain_text)
     att = None
     if att_order is not None:
-        att = AttentionWeights(lrp.attention[i], method, values, ctx, att_order[i])
+        att = AttentionWeights(lrp.attention[i], method, values, ctx, att_order[i],
+                               None if uniform is None else uniform[i])
     return rule, att
 
 

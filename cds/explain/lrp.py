@@ -101,7 +101,10 @@ NETWORK_KINDS = {"AttentionQNetwork": "attention", "MLPQNetwork": "mlp", "Attent
 
 def stabilize(z, eps: float = EPSILON):
     """z + eps * sign(z), with sign(0) = +1 (as zennit's ``stabilize``)."""
-    return (np.where if _is_np(z) else _torch().where)(z >= 0, z + eps, z - eps)
+    if _is_np(z):  # z + (+eps or -eps): the same floats as np.where(z >= 0, z + eps, z - eps), one pass fewer
+        e = z.dtype.type(eps)
+        return z + np.where(z >= 0, e, -e)
+    return _torch().where(z >= 0, z + eps, z - eps)
 
 
 def _ratio(z, g, eps):

@@ -342,8 +342,9 @@ def report(
     L.append(
         "Targets: one full explanation of one state mean and P95 <= 5 ms — "
         f"**{'met' if ok_lat else 'missed'}** "
-        f"(mean {full['mean']:.2f} ms, P95 {full['p95']:.2f} ms); batched >= 5,000 states/s — "
-        f"**{'met' if ok_bat else 'missed'}** ({bat['states_per_s']:,.0f} states/s)."
+        f"(mean {full['mean']:.2f} ms, P95 {full['p95']:.2f} ms); the explainer alone, batched in one call, "
+        f">= 5,000 states/s — **{'met' if ok_bat else 'missed'}** ({bat['states_per_s']:,.0f} states/s). The issue's "
+        "batch goal is through the CLI, records written: section \"Batch recommendation\"."
     )
     L += [
         "",

@@ -48,6 +48,14 @@ KAPPA_GRID = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 KAPPA_COVERAGE = 0.95
 
 
+def mixed_rank_values(est: dict, names) -> dict:
+    """The point estimate where the default reports one, its one-sided lower bound where it is withheld."""
+    from cds.evaluate.ope import SUPPORT_MIN
+
+    return {n: est[n]["raw"]["fqe"] if est[n]["support"] >= SUPPORT_MIN else est[n]["default"]["lower_bound"]
+            for n in names}
+
+
 def covers(ci, x: float) -> bool:
     return bool(ci) and ci[0] <= x <= ci[1]
 
@@ -236,6 +244,7 @@ def main() -> None:
         chosen = ok[0][0] if ok else None
         rho_raw, rho_cor = rank({n: per[n]["fqe"] for n in names}), rank(corrected)
         rho_lb = rank({n: est[n]["default"]["lower_bound"] for n in names})
+        rho_mixed = rank(mixed_rank_values(est, names))
         mae_raw = statistics.mean(abs(per[n]["fqe"] - tv[n]) for n in names)
         mae_cor = statistics.mean(abs(corrected[n] - tv[n]) for n in names)
         rows = [f"| {n} | {tv[n]:.3f} | {per[n]['fqe']:.3f} ({per[n]['fqe'] - tv[n]:+.3f}) | "
@@ -267,7 +276,8 @@ return range, for each kappa (all {len(names)} policies count; a withheld point 
 - Point estimate, rule fixed before this run: the higher Spearman correlation with the truth here. FQE: Spearman
   {rho_raw:+.2f}, MAE {mae_raw:.3f}; FQE − bias: Spearman {rho_cor:+.2f}, MAE {mae_cor:.3f}. Not a candidate of
   the rule (looked at after this table was first printed), for information: ranking by the reported one-sided
-  lower bound at kappa = {BIAS_KAPPA:g}: Spearman {rho_lb:+.2f}.
+  lower bound at kappa = {BIAS_KAPPA:g}: Spearman {rho_lb:+.2f}; by the point estimate where it is reported and the
+  lower bound where it is withheld: Spearman {rho_mixed:+.2f} ({'below the goal of 0.9 here, so not adopted' if rho_mixed < 0.9 else 'at or above the goal of 0.9 here'}).
 - Support threshold {SUPPORT_MIN:g} (point estimate withheld below it): withheld here for
   {', '.join(n for n in names if per[n]['support'] < SUPPORT_MIN) or 'none'}; their errors:
   {', '.join(f"{per[n]['fqe'] - tv[n]:+.3f}" for n in names if per[n]['support'] < SUPPORT_MIN) or '—'}; largest error among the
@@ -364,7 +374,10 @@ The point estimate is withheld ("insufficient support") below support {SUPPORT_M
   interval `cds evaluate` reports for them ({d_cov_w}/{len(withheld)} of the withheld covered); the refit interval alone: {fit_cov}/{len(names)}.
   Median width {width:.2f} over all, {width_kept:.2f} over the {len(kept)} with a point estimate.
 - Ranking by the one-sided lower bound (pessimistic; not the rule's choice, see the second cohort's section):
-  Spearman {rank({n: dflt[n]['lower_bound'] for n in names}):+.2f}.
+  Spearman {rank({n: dflt[n]['lower_bound'] for n in names}):+.2f}. Ranking by the point estimate where it is
+  reported and by the lower bound where it is withheld (pessimism only where the data cannot pin the value down;
+  looked at after these tables were first printed, not adopted, see the second cohort's section): Spearman
+  {rank(mixed_rank_values(est, names)):+.2f}.
 - Point estimate: MAE {d_mae:.3f} and Spearman {d_rho:+.2f} over all {len(names)} (a withheld policy ranked by its unreported
   FQE value); over the {len(kept)} reported: MAE {kept_mae:.3f}, Spearman {kept_rho:+.2f}. Withheld: {', '.join(withheld) or 'none'}.
 - Constants and the cohort that chose them: kappa {BIAS_KAPPA:g} and the point estimate on the second cohort (section

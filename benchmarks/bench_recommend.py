@@ -39,6 +39,9 @@ ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-P", "-c", "from cds.cli import main; main()"]
 
 
+FIXED_ROWS = 10  # the fixed-cost row: start, imports, verified load, and almost nothing to explain
+
+
 def check_code_root(root: Path) -> None:
     """Refuse to time a checkout other than ``root`` (a stray ``cds`` on the path would be timed instead)."""
     env = {**os.environ, "PYTHONPATH": str(root)}
@@ -159,7 +162,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_recommend.") as d:
         d = Path(d)
         own = tiled_input(Path(args.timeline), args.throughput_rows, d / "own.parquet")
+        tiny = tiled_input(Path(args.timeline), FIXED_ROWS, d / "tiny.parquet")
         walls, one, before = [], [], []
+        fixed: dict[Path, list[float]] = {}
         cases = [(None, walls, ROOT), (1, one, ROOT)] + ([(None, before, Path(args.before))] if args.before else [])
         for _, _, root in cases:
             check_code_root(root)
@@ -172,6 +177,10 @@ def main() -> None:
                 into.append((wall, m.cpu, m.steal, rss))
                 print(f"throughput{' ' + ' '.join(extra) if extra else ''}{' (before)' if into is before else ''}: "
                       f"{args.throughput_rows} rows in {wall:.2f} s", flush=True)
+                if workers is None:  # the fixed cost: the same command on a few rows
+                    fixed.setdefault(root, []).append(
+                        run_cli(["recommend", "--run", args.run, "--input", str(tiny), "--out", str(d / "t.parquet")],
+                                root=root)[0])
         steady = in_process(args.run, own, d / "o2.parquet")
         mem = []
         for n in sizes:
@@ -208,6 +217,9 @@ def main() -> None:
            f"{statistics.median(w[0] for w in before):.2f} s: "
            f"{n / statistics.median(w[0] for w in before):,.0f} states/s (the default is "
            f"{statistics.median(w[0] for w in before) / med:.2f}x faster) |"] if before else []),
+        f"| fixed cost: the same command on {FIXED_ROWS} rows, median of {len(fixed[ROOT])} | "
+        f"{statistics.median(fixed[ROOT]):.2f} s"
+        + (f" (the code before: {statistics.median(fixed[Path(args.before)]):.2f} s)" if before else "") + " |",
         f"| CPU seconds per command, median (workers included) | {statistics.median(w[1] for w in walls):.2f} s |",
         f"| CLI states per CPU second (rows / median CPU seconds; what the command gets from a free core) | "
         f"{n / statistics.median(w[1] for w in walls):,.0f} states/s |",

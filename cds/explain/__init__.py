@@ -6,7 +6,7 @@ The names below load on first use (PEP 562), so that ``cds recommend`` and ``cds
 import only what they use (no torch, no training code).
 """
 
-import importlib
+from ..lazy import lazy_exports
 
 _WHERE = {
     "RECORD_KEYS": ".explanation",
@@ -57,13 +57,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_WHERE[name], __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE, __all__)

@@ -4,7 +4,7 @@ The names below load on first use (PEP 562): serving from numpy weights (``array
 imports this package without torch.
 """
 
-import importlib
+from ..lazy import lazy_exports
 
 _WHERE = {
     "PRESETS": ".config",
@@ -65,13 +65,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_WHERE[name], __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE, __all__)

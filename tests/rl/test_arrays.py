@@ -113,27 +113,29 @@ BAD_FILES = {
 }
 
 
+def _refused_alike(path) -> str:
+    """Both loaders refuse ``path``, with one message; returns it."""
+    with pytest.raises(CdsLoadError) as torch_err:
+        load_model(path)
+    with pytest.raises(CdsLoadError) as numpy_err:
+        load_arrays(path)
+    assert str(numpy_err.value) == str(torch_err.value)
+    return str(numpy_err.value)
+
+
 @pytest.mark.parametrize("what", list(BAD_FILES))
 def test_a_damaged_file_is_refused_with_load_models_message(what, tmp_path):
     cfg = LearnerConfig(network=NetworkConfig(encoder="mlp", fc_hidden=(16,)), bcq_threshold=0.3)
     path = save_model(tmp_path / "run", Learner(cfg, 8, 3), {})
     bad = _rewrite(path, tmp_path, BAD_FILES[what])
-    with pytest.raises(CdsLoadError) as torch_err:
-        load_model(bad)
-    with pytest.raises(CdsLoadError) as numpy_err:
-        load_arrays(bad)
-    assert str(numpy_err.value) == str(torch_err.value)
+    assert _refused_alike(bad).startswith(f"{bad}: ")
 
 
 def test_a_pickle_or_junk_is_refused_like_load_model(tmp_path):
     for name, data in (("pickle", b"\x80\x04\x95 junk"), ("junk", b"hello world, not a model")):
         p = tmp_path / f"{name}.safetensors"
         p.write_bytes(data)
-        with pytest.raises(CdsLoadError) as a:
-            load_arrays(p)
-        with pytest.raises(CdsLoadError) as b:
-            load_model(p)
-        assert str(a.value) == str(b.value)
+        assert _refused_alike(p).startswith(f"{p}: ")
 
 
 def test_loading_arrays_imports_no_torch(saved):

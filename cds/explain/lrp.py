@@ -56,11 +56,10 @@ MLP), each beside its derivation; the rules are checked against zennit together.
 
 from __future__ import annotations
 
-import copy
-from dataclasses import dataclass, field
-
 import contextlib
+import copy
 import sys
+from dataclasses import dataclass, field
 
 import numpy as np
 

@@ -476,11 +476,9 @@ class LRPNet:
                 b.attnlrp = attention_rule == "attnlrp"
             self.final_ln = _LayerNorm(enc.final_ln, self.dtype)
             self.n_features = self.w_tok.n.shape[0]
-        elif kind == "mlp":
+        else:  # "mlp" (_network_kind refused anything else)
             self.kind = "mlp"
             self.n_features = net.head.layers[0].in_features
-        else:
-            raise TypeError(ERR_UNSUPPORTED.format(name=type(net).__name__))
         self.head = _mlp(net.head.layers, self.dtype, "the Q head")
         self.has_attention = self.kind == "attention"
 

@@ -84,8 +84,8 @@ class StepExplanation:
 
 
 def _run_and_explainer(run) -> tuple[Path, dict, Explainer]:
-    """The run's explainer on numpy weights: torch is never imported (it takes longer to import
-    than 10,000 states take to explain)."""
+    """The run's explainer on numpy weights: torch is never imported (importing it takes about
+    as long as explaining 10,000 states)."""
     run_dir = resolve_run(run)
     manifest = read_manifest(run_dir)
     return run_dir, manifest, Explainer.from_run(run_dir, weights="numpy")

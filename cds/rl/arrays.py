@@ -4,8 +4,8 @@
 ``cds.explain.lrp``, which only needs the weights. :func:`load_arrays` reads a model file
 written by ``model_io.save_model`` into light objects that carry the same attribute names as
 the torch modules of ``networks.py`` (``encoder.blocks[i].attn.q.weight``, ``head.layers``...),
-so that ``LRPNet`` snapshots either. Importing torch takes about 2 s, longer than explaining
-10,000 states.
+so that ``LRPNet`` snapshots either. Importing torch takes about 2 s, about as long as
+explaining 10,000 states.
 
 The tensors a config's networks hold are listed by :func:`expected_tensors`, from the same
 config fields as ``networks.build_network`` and ``networks.build_bc_network``; a test checks
@@ -23,11 +23,13 @@ from typing import NamedTuple
 import numpy as np
 
 from ..explain.lrp import LRPNet
+from ..errors import CdsLoadError
 from .config import LearnerConfig
 from .model_file import check_finite, check_tensors, dtype_name, model_path, parse_metadata, read_tensors
 
 LN_EPS = 1e-5  # torch.nn.LayerNorm's default, which networks.py keeps
-ERR_CONV = "{path}: image (conv) networks load with torch (cds.rl.load_model), not as arrays"
+ERR_CONV = ("{path}: an image (conv) network; cds explain and cds recommend serve the attention and MLP "
+            "networks of the clinical domain")
 
 
 # ----------------------------------------------------------------------------- layers
@@ -255,7 +257,7 @@ def load_arrays(path) -> LoadedArrays:
                              if np.issubdtype(t.dtype, np.floating) and not np.isfinite(t).all()), None))
     config, n_features, n_actions, meta = parse_metadata(path, md)
     if config.encoder == "conv":
-        raise ValueError(ERR_CONV.format(path=path))
+        raise CdsLoadError(ERR_CONV.format(path=path))
     expected = {k: (shape, "float32") for k, shape in expected_tensors(config, n_features, n_actions).items()}
     check_tensors(path, expected, {k: (tuple(t.shape), dtype_name(t.dtype)) for k, t in tensors.items()})
     online, bc = build_networks(config, tensors)

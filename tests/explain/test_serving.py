@@ -13,10 +13,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from cds.cohort.store import load_cohort
 from cds.explain import Explainer
 from cds.explain.pipeline import split_states
 from cds.prepare import prepare
-from cds.cohort.store import load_cohort
 
 
 def _cli_without_torch(args: list[str], cwd: Path) -> subprocess.CompletedProcess:

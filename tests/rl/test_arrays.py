@@ -18,7 +18,7 @@ from safetensors.torch import save_file
 from cds.errors import CdsLoadError
 from cds.explain.lrp import LRPNet
 from cds.rl import Learner, LearnerConfig, NetworkConfig, load_model, save_model
-from cds.rl.arrays import ArrayLearner, expected_tensors, load_arrays
+from cds.rl.arrays import ERR_CONV, ArrayLearner, expected_tensors, load_arrays
 from cds.rl.learner import _tensors
 
 SMALL = dict(d_model=8, n_heads=2, d_k=4, d_ff=16, fc_hidden=(16, 12))
@@ -144,3 +144,11 @@ def test_loading_arrays_imports_no_torch(saved):
             f"m = load_arrays({str(path)!r}).learner; m.q_values(np.zeros((3, 6), np.float32)); "
             "m.behaviour_probs(np.zeros((3, 6), np.float32)); assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_an_image_network_is_refused_in_one_line(tmp_path):
+    cfg = LearnerConfig(network=NetworkConfig(encoder="conv", conv_filters=(4,), fc_hidden=(8,)))
+    path = save_model(tmp_path / "run", Learner(cfg, 16, 3), {})
+    with pytest.raises(CdsLoadError) as e:
+        load_arrays(path)
+    assert str(e.value) == ERR_CONV.format(path=path)

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .lrp import LRPNet
+from .lrp import LRPNet, dot_keys, mix_tokens, token_dot
 from .reference import MarginAttribution, median_reference
 
 # below this |z(s) - z(r)| a secant is replaced by the derivative at the midpoint (error ~ dz^2)
@@ -127,10 +127,10 @@ class _Fwd:
         v = blk.v(x).reshape(B, T, H, dk)
         if cls_only:
             q = blk.q(x[:, 0]).reshape(B, 1, H, dk)
-            s = (q * k).sum(axis=-1) * blk.scale  # (B, T, H)
+            s = dot_keys(k, q) * blk.scale  # (B, T, H)
             p = np.exp(s - s.max(axis=1, keepdims=True))
             p /= p.sum(axis=1, keepdims=True)
-            c = (p[..., None] * v).sum(axis=1).reshape(B, 1, H * dk)
+            c = mix_tokens(p, v).reshape(B, 1, H * dk)
         else:
             q = blk.q(x).reshape(B, T, H, dk).transpose(0, 2, 1, 3)  # (B, H, T, dk)
             k = k.transpose(0, 2, 1, 3)
@@ -193,9 +193,9 @@ def _attn_back(blk, m_a, s: dict, r: dict, cls_only: bool):
         T = s["k"].shape[1]
         m_c = m_c.reshape(B, 1, H, dk)
         m_v = m_c * _mid(s["p"], r["p"])[..., None]
-        m_p = (m_c * _mid(s["v"], r["v"])).sum(axis=-1)
+        m_p = dot_keys(np.broadcast_to(_mid(s["v"], r["v"]), (B, T, H, dk)), m_c)
         m_s = _softmax_back(m_p, s, r, axis=1) * sc
-        m_q = (m_s[..., None] * _mid(s["k"], r["k"])).sum(axis=1)  # (B, H, dk)
+        m_q = mix_tokens(m_s, np.broadcast_to(_mid(s["k"], r["k"]), (B, T, H, dk)))  # (B, H, dk)
         m_k = m_s[..., None] * _mid(s["q"], r["q"])
         m_x = m_v.reshape(B, T, H * dk) @ blk.v.w.n + m_k.reshape(B, T, H * dk) @ blk.k.w.n
         m_x[:, 0] += m_q.reshape(B, H * dk) @ blk.q.w.n
@@ -288,5 +288,5 @@ class CompleteAttribution:
             g_tok = g[:, net.n_prefix :]  # (B, n_tokens, d); the [CLS] token is the same in both passes
             if net.token_size > 1:
                 g_tok = np.repeat(g_tok, net.token_size, axis=1)
-            g = (g_tok * net.w_tok.n).sum(axis=-1)
+            g = token_dot(g_tok, net.w_tok.n)
         return MarginAttribution(g * (x - r), ms - mr, ms, mr)

@@ -147,6 +147,25 @@ def _rowsum(t):
     return t.reshape(t.shape[0], -1).sum(axis=1) if _is_np(t) else t.reshape(t.shape[0], -1).sum(dim=1)
 
 
+def dot_keys(k, q):
+    """(B, T, H): sum_d k[b, t, h, d] q[b, h, d], for k (B, T, H, dk) and q (B, 1, H, dk): the
+    [CLS] query against every key, as one batched matmul (3-7x a product and a sum over dk)."""
+    B, T, H, dk = k.shape
+    return _perm(_perm(k, (0, 2, 1, 3)) @ q.reshape(B, H, dk, 1), (0, 2, 1, 3))[..., 0]
+
+
+def mix_tokens(p, v):
+    """(B, H, dk): sum_t p[b, t, h] v[b, t, h, d], for p (B, T, H) and v (B, T, H, dk), as one
+    batched matmul."""
+    return (_perm(p, (0, 2, 1))[:, :, None, :] @ _perm(v, (0, 2, 1, 3)))[:, :, 0]
+
+
+def token_dot(r, w):
+    """(B, F): sum_d r[b, f, d] w[f, d], for r (B, F, d) and w (F, d): each token's vector
+    against its own weight row, as one batched matmul."""
+    return _perm(_perm(r, (1, 0, 2)) @ w[:, :, None], (1, 0, 2))[..., 0]
+
+
 def _absorb(acc, z, g, r, b):
     """Add to ``acc`` what a linear layer z = W a + b keeps of its output relevance
     sum_j z_j g_j: the bias share sum_j b_j r_j and the eps leak sum_j (z_j g_j - r_j z_j)."""
@@ -299,8 +318,8 @@ class _Block:
         if cls_only:
             zq = self.q(x[:, 0])
             q = zq.reshape(B, 1, H, dk)
-            p = _softmax((q * k).sum(axis=-1) * self.scale, 1)  # (B, T, H): softmax over the T keys
-            c = (p[..., None] * vh).sum(axis=1).reshape(B, 1, H * dk)
+            p = _softmax(dot_keys(k, q) * self.scale, 1)  # (B, T, H): softmax over the T keys
+            c = mix_tokens(p, vh).reshape(B, 1, H * dk)
         else:
             zq = self.q(x)
             q = _perm(zq.reshape(B, T, H, dk), (0, 2, 1, 3))
@@ -333,12 +352,12 @@ class _Block:
         if cls_only:  # p (B, T, H), g_c (B, 1, H dk), zq (B, H dk), k (B, T, H, dk)
             gch = g_c.reshape(B, 1, H, dk)
             g_v = (0.5 * p[..., None] * gch).reshape(B, T, H * dk)
-            r_p = 0.5 * p * (vh * gch).sum(axis=-1)  # (B, T, H)
+            r_p = 0.5 * p * dot_keys(vh, gch)  # (B, T, H)
             g_s = r_p - p * r_p.sum(axis=1, keepdims=True)  # softmax over the T keys
             q = zq.reshape(B, 1, H, dk)
             if acc is not None:  # what the softmax rule keeps: sum R_p - sum s g_s (s the scores)
-                acc.append(_rowsum(r_p) - _rowsum((q * k).sum(axis=-1) * sc * g_s))
-            g_q = (0.5 * sc * (g_s[..., None] * k).sum(axis=1)).reshape(B, H * dk)
+                acc.append(_rowsum(r_p) - _rowsum(dot_keys(k, q) * sc * g_s))
+            g_q = (0.5 * sc * mix_tokens(g_s, k)).reshape(B, H * dk)
             g_k = (0.5 * sc * g_s[..., None] * q).reshape(B, T, H * dk)
             g_x = self.v.back(v, g_v, eps, acc) + self.k.back(self._zk_of(k, B, T), g_k, eps, acc)
             g_x[:, 0] = g_x[:, 0] + self.q.back(zq, g_q, eps, acc)
@@ -580,7 +599,7 @@ class LRPNet:
             if self.n_prefix:
                 acc.append(_rowsum(g[:, : self.n_prefix] * self.cls.of(x)))  # the [CLS] token, a constant input
         if self.token_size == 1:
-            g_x = (r * self.w_tok.of(x)).sum(axis=-1)  # token i -> feature i
+            g_x = token_dot(r, self.w_tok.of(x))  # token i -> feature i
         else:  # token j -> the features of group j
             B, n, ts = x.shape[0], self.n_tokens, self.token_size
             w = self.w_tok.of(x).reshape(n, ts, -1)

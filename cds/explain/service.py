@@ -109,7 +109,8 @@ def explain_stay(run, *, stay: int, step: int | None = None) -> list[StepExplana
         if rows.size == 0:
             raise CdsInputError(ERR_NO_STEP.format(stay=stay, step=step, steps=_steps_text(steps)))
     scaled = feat.scale(clinical[rows], None if attrs is None else attrs.iloc[rows].reset_index(drop=True))
-    exps = explainer.explain(clinical[rows], scaled=scaled)
+    with serving_threads():  # as cds recommend computes
+        exps = explainer.explain(clinical[rows], scaled=scaled)
     return [StepExplanation(int(stay), int(steps[r]), e) for r, e in zip(rows, exps)]
 
 
@@ -291,8 +292,16 @@ def _explain_chunk(explainer: Explainer, states: pd.DataFrame, clinical: np.ndar
     CPU seconds per 20,000 states here) and takes their core."""
     feat = explainer.featurizer
     scaled = feat.scale(clinical, states[list(feat.sensitive)] if feat.sensitive else None)
-    with single_thread(), threadpool_limits(limits=1, user_api="blas"), gc_paused():
+    with serving_threads(), gc_paused():
         return explainer.explain(clinical, scaled=scaled)
+
+
+@contextlib.contextmanager
+def serving_threads():
+    """One torch and one BLAS thread for the block (``cds explain`` and ``cds recommend`` alike,
+    so that the two compute a state the same way; see :func:`_explain_chunk`)."""
+    with single_thread(), threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def _render(states: pd.DataFrame, exps: list[Explanation], fmt: str, *, ipc: bool = False) -> bytes | pa.Table:

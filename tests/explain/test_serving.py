@@ -77,3 +77,21 @@ def test_numpy_weights_explain_what_the_torch_weights_explain(both):
     for x, y in zip(one_a, one_b):
         np.testing.assert_array_equal(x.relevance.values, y.relevance.values)
         np.testing.assert_array_equal(x.q_values, y.q_values)
+
+
+def test_explain_and_recommend_compute_a_state_alike(run_dir, tmp_path):
+    from cds.explain import service
+
+    m = json.loads((run_dir / "manifest.json").read_text())
+    tl = pd.read_parquet(Path(m["cohort"]["path"]) / "timeline.parquet")
+    first = tl[tl["stay_id"] == tl["stay_id"].iloc[0]].sort_values("bloc").head(1)
+    first.to_parquet(tmp_path / "one.parquet")
+    (one,) = service.explain_stay(run_dir, stay=int(first["stay_id"].iloc[0]), step=int(first["bloc"].iloc[0]))
+    _, (rec,) = service.recommend_table(run_dir, tmp_path / "one.parquet")
+    a, b = one.explanation, rec
+    assert a.action == b.action
+    np.testing.assert_array_equal(a.q_values, b.q_values)
+    np.testing.assert_array_equal(a.relevance.values, b.relevance.values)
+    assert (a.contrast is None) == (b.contrast is None)
+    if a.contrast is not None:
+        np.testing.assert_array_equal(a.contrast.relevance.values, b.contrast.relevance.values)

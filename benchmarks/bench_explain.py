@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import sys
 import tempfile
@@ -61,9 +62,11 @@ def _train_run() -> Path:
 def _setup(run: Path, reexplain: bool = False):
     from cds.cohort.store import load_cohort
     from cds.explain import Explainer
+    from cds.explain.pipeline import ARTIFACTS as EXPLAIN_ARTIFACTS
     from cds.explain.pipeline import explain_run, split_states
+    from cds.io import write_json
     from cds.prepare import prepare
-    from cds.runs import load_policy
+    from cds.runs import artifact_hashes, load_policy
     from cds.train import TrainOptions
 
     manifest = json.loads((run / "manifest.json").read_text())
@@ -71,11 +74,18 @@ def _setup(run: Path, reexplain: bool = False):
     topts = TrainOptions.from_dict(manifest["config"]["train"])
     prep = prepare(cohort, seed=topts.seed, include_sensitive=topts.include_sensitive)
     if reexplain or not (run / "rules.json").exists():
+        # on a copy: the run itself keeps the artifacts (and digests) its training wrote
+        copy = Path(tempfile.mkdtemp(prefix="bench_explain.")) / run.name
+        shutil.copytree(run, copy, ignore=shutil.ignore_patterns("checkpoint", "baselines", "reports"))
+        run = copy
         policy, _ = load_policy(run)
         t = time.perf_counter()
         explain_run(run, cohort, prep, policy, topts)
-        print(f"explanation step in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+        manifest["sha256"].update(artifact_hashes(run, EXPLAIN_ARTIFACTS))  # what explain_run rewrote
+        write_json(run / "manifest.json", manifest)
+        print(f"explanation step in {time.perf_counter() - t:.0f} s (on a copy: {run})", file=sys.stderr)
     return (
+        run,
         cohort,
         prep,
         split_states(cohort, prep, "train"),
@@ -558,7 +568,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     run = Path(args.run) if args.run else _train_run()
-    cohort, prep, train, test, ex = _setup(run, args.reexplain)
+    run, cohort, prep, train, test, ex = _setup(run, args.reexplain)
     print(f"{len(train.clinical)} train / {len(test.clinical)} test states", file=sys.stderr)
     load = [open("/proc/loadavg").read().split()[0]]
     lat = latency(ex, test, args.states, args.repeats)

@@ -216,7 +216,8 @@ def main() -> None:
            f"alternating with the rows above), median of {len(before)} | "
            f"{statistics.median(w[0] for w in before):.2f} s: "
            f"{n / statistics.median(w[0] for w in before):,.0f} states/s (the default is "
-           f"{statistics.median(w[0] for w in before) / med:.2f}x faster) |"] if before else []),
+           f"{statistics.median(b[0] / w[0] for b, w in zip(before, walls)):.2f}x faster: the median of the "
+           f"{len(before)} ratios of each repeat's run to the default's run just before it) |"] if before else []),
         f"| fixed cost: the same command on {FIXED_ROWS} rows, median of {len(fixed[ROOT])} | "
         f"{statistics.median(fixed[ROOT]):.2f} s"
         + (f" (the code before: {statistics.median(fixed[Path(args.before)]):.2f} s)" if before else "") + " |",

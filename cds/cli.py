@@ -284,7 +284,9 @@ def explain_cmd(run: str, stay: int, step: int | None, as_json: bool, no_verify:
 def recommend_cmd(run: str, input_file: str, out: str | None, workers: int | None, no_verify: bool) -> None:
     """Recommend, with an explanation, for every row of a table of patient states."""
     from .explain.service import recommend_file, recommend_stdout
+    from .explain.workers import keep_heap
 
+    keep_heap()  # this process is the command's own: see keep_heap
     with _verifying(not no_verify):
         if out is None:
             recommend_stdout(run, input_file, workers=workers)

@@ -265,13 +265,23 @@ class CompleteAttribution:
         return r, _Fwd(self.net, r)
 
     def __call__(self, x, a, b) -> MarginAttribution:
-        """Attribution of m(s) - m(r) for states ``x`` (B, F, scaled), actions ``a`` and ``b`` (B,)."""
-        net = self.net
-        x = net._x(x)
+        """Attribution of m(s) - m(r) for states ``x`` (B, F, scaled), actions ``a`` and ``b`` (B,),
+        ``LRPNet.NUMPY_CHUNK`` states at a time (as the LRP passes)."""
+        x = self.net._x(x)
         B = x.shape[0]
-        rows = np.arange(B)
         a = np.asarray(a, dtype=np.int64).reshape(B)
         b = np.asarray(b, dtype=np.int64).reshape(B)
+        n = self.net.NUMPY_CHUNK
+        if B <= n:
+            return self._attribute(x, a, b)
+        parts = [self._attribute(x[i : i + n], a[i : i + n], b[i : i + n]) for i in range(0, B, n)]
+        return MarginAttribution(*(np.concatenate([getattr(p, f) for p in parts])
+                                   for f in ("relevance", "target", "margin", "reference_margin")))
+
+    def _attribute(self, x, a, b) -> MarginAttribution:
+        net = self.net
+        B = x.shape[0]
+        rows = np.arange(B)
         r, fr = self._references(x)
         fs = _Fwd(net, x)
         qs, qr = fs.q, np.broadcast_to(fr.q, fs.q.shape)

@@ -464,11 +464,16 @@ class LRPNet:
     ``cds.rl.networks`` or its numpy twin of ``cds.rl.arrays``. Of a torch network, batches of
     up to ``NUMPY_MAX_BATCH`` states run in numpy (low overhead per call), larger ones in torch
     in chunks of ``CHUNK`` (faster kernels); both give the same numbers up to float rounding.
-    Of a numpy network, every batch runs in numpy, in chunks of ``CHUNK``, and torch is never
-    imported. Take a new snapshot after the weights change."""
+    Of a numpy network, every batch runs in numpy, in chunks of ``NUMPY_CHUNK``, and torch is
+    never imported. Take a new snapshot after the weights change."""
 
     NUMPY_MAX_BATCH = 16
     CHUNK = 2048
+    # numpy passes run this many states at a time: each activation of the default network is then
+    # about 2 MB, near the size of a core's cache, where its elementwise passes run; a 2,000-state
+    # chunk of `cds recommend` is explained about a fifth faster than in one pass (the numbers differ
+    # by float rounding only, like any other split of a batch)
+    NUMPY_CHUNK = 256
 
     def __init__(self, net, *, eps: float = EPSILON, dtype=None, attention_rule: str = "constant"):
         if attention_rule not in ATTENTION_RULES:
@@ -512,8 +517,9 @@ class LRPNet:
         x = self._x(x)
         B = len(x)
         if backend == "numpy" or (backend == "auto" and (B <= self.NUMPY_MAX_BATCH or not self.torch_backend)):
-            chunks = [(x[i : i + self.CHUNK], self._forward(x[i : i + self.CHUNK]))
-                      for i in range(0, B, self.CHUNK)] if B > self.CHUNK else [(x, self._forward(x))]
+            n = self.NUMPY_CHUNK
+            chunks = [(x[i : i + n], self._forward(x[i : i + n])) for i in range(0, B, n)] if B > n else [
+                (x, self._forward(x))]
         else:
             torch = _torch()
             with torch.inference_mode():

@@ -7,10 +7,14 @@ worker starts with the run already in memory. At most ``2 * workers`` items are 
 so a long input keeps memory bounded, and the items are drawn from the iterator only as
 they are submitted, in this process: reading and validation stay here, in order. A worker
 that raises fails the map (its exception is re-raised here) and the pool is stopped.
+
+:func:`keep_heap` tunes the C allocator of a process that does this batch work (the workers,
+and the ``cds recommend`` command's own process): see its docstring.
 """
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
 from collections import deque
@@ -22,6 +26,34 @@ from ..threads import single_thread
 MAX_WORKERS = 8
 ERR_WORKERS = "--workers must be a whole number >= 1, got {value!r}"
 _SHARED: dict = {}  # what the forked workers inherit (set before the fork, never sent)
+# glibc's mallopt() parameters (<malloc.h>) and what keep_heap() sets them to
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+HEAP_SETTINGS = {_M_MMAP_THRESHOLD: 64 << 20, _M_TRIM_THRESHOLD: 256 << 20, _M_TOP_PAD: 64 << 20}
+
+
+def is_glibc() -> bool:
+    try:
+        return os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
+    except (ValueError, OSError, AttributeError):  # not a glibc system
+        return False
+
+
+def keep_heap() -> bool:
+    """Have glibc's malloc keep freed memory for reuse in this process (False where the C
+    library is not glibc: nothing is changed). Every chunk of a batch allocates the same large
+    numpy temporaries (the explainer's activations, some tens of MB) and the records' bytes. By
+    default glibc maps a block above its mmap threshold afresh and unmaps it when freed, and
+    returns the top of the heap to the system once 2x that threshold is free, so each chunk
+    faults its pages in again and the kernel zeroes them (system time, benchmarks/RESULTS.md,
+    "Batch recommendation"). Here blocks up to 64 MB come from the heap, and the heap keeps up
+    to 256 MB free (64 MB of padding per growth). Process-wide and for the rest of the process:
+    called by the workers and by the ``cds recommend`` command, not by the library."""
+    if not is_glibc():
+        return False
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is None:
+        return False
+    return all(mallopt(param, value) == 1 for param, value in HEAP_SETTINGS.items())
 
 
 def can_fork() -> bool:
@@ -59,7 +91,7 @@ def forked_map(fn: Callable, items: Iterable, *, workers: int, shared) -> Iterat
     _SHARED["obj"] = shared
     try:
         # forked before the first item is drawn: the children inherit no reader threads
-        with single_thread(), mp.get_context("fork").Pool(workers) as pool:
+        with single_thread(), mp.get_context("fork").Pool(workers, initializer=keep_heap) as pool:
             pending: deque = deque()
             for item in items:
                 pending.append(pool.apply_async(_call, (fn, item)))

@@ -66,6 +66,12 @@ def test_complete_in_float64_on_every_architecture(norm, layers):
     # not a rescaled gradient: it differs from integrated gradients where the network bends
     ig = ReferenceAttribution(net, ref, n_clinical=x.shape[1], steps=64)(x, a, b)
     assert np.abs(ig.relevance - r.relevance).max() > 1e-4
+    # a batch larger than LRPNet.NUMPY_CHUNK runs in chunks, and gives every row its own answer
+    lrp = LRPNet(net, dtype=np.float64)
+    lrp.NUMPY_CHUNK = 7
+    parts = CompleteAttribution(lrp, ref, n_clinical=x.shape[1])(x, a, b)
+    for f in ("relevance", "target", "margin", "reference_margin"):
+        np.testing.assert_allclose(getattr(parts, f), getattr(r, f), rtol=1e-12, atol=1e-12)
 
 
 def test_complete_breaks_when_one_rule_is_wrong(monkeypatch):

@@ -159,6 +159,16 @@ def test_numpy_and_torch_backends_agree(norm, layers):
     np.testing.assert_allclose(a.attention, b.attention, atol=1e-6)
     lrp.CHUNK = 7  # chunked torch passes give the same rows
     np.testing.assert_allclose(lrp(x, backend="torch").relevance, b.relevance, atol=1e-6)
+    lrp.NUMPY_CHUNK = 7  # and so do chunked numpy passes, the margin's too
+    c = lrp(x, backend="numpy")
+    np.testing.assert_allclose(c.relevance, a.relevance, atol=1e-6)
+    np.testing.assert_allclose(c.attention, a.attention, atol=1e-7)
+    fwd = lrp.forward(x, backend="numpy")
+    assert len(fwd.chunks) == 8  # 50 states, 7 at a time
+    whole = LRPNet(_net(norm, layers, dtype=torch.float32))  # the same weights, one pass
+    acts, vs = a.q_values.argmax(axis=1), a.q_values.argmin(axis=1)
+    np.testing.assert_allclose(lrp.relevance(fwd, acts, against=vs).relevance,
+                               whole.relevance(whole.forward(x, backend="numpy"), acts, against=vs).relevance, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- conservation

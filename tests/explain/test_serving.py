@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from cds.cohort.store import load_cohort
-from cds.explain import Explainer
+from cds.explain import Explainer, workers
 from cds.explain.pipeline import split_states
 from cds.prepare import prepare
 
@@ -95,3 +95,41 @@ def test_explain_and_recommend_compute_a_state_alike(run_dir, tmp_path):
     assert (a.contrast is None) == (b.contrast is None)
     if a.contrast is not None:
         np.testing.assert_array_equal(a.contrast.relevance.values, b.contrast.relevance.values)
+
+
+_FAULTS = """
+import resource, sys
+import numpy as np
+from cds.explain import workers
+faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+def per_allocation(_shared=None, _item=None):
+    a = np.ones(5_000_000)  # 40 MB, above glibc's default mmap threshold (at most 32 MB)
+    del a
+    f0 = faults()
+    for _ in range(5):
+        a = np.ones(5_000_000)
+        del a
+    return (faults() - f0) / 5
+
+if sys.argv[1] == "keep":
+    assert workers.keep_heap()
+if sys.argv[1] == "workers":  # in the forked workers of a map: their initializer keeps the heap
+    print(max(workers.forked_map(per_allocation, range(4), workers=2, shared=None)))
+else:
+    print(per_allocation())
+"""
+
+
+@pytest.mark.skipif(not workers.is_glibc(), reason="keep_heap tunes glibc's malloc")
+def test_keep_heap_reuses_freed_memory_instead_of_faulting_it_in_again():
+    """A freed 40 MB block is mapped afresh by default (its pages fault in and are zeroed again
+    at every allocation); with keep_heap the heap keeps it: nearly no page faults. Each case in
+    a fresh interpreter (the setting is process-wide)."""
+    def run(mode: str) -> float:
+        return float(subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True,
+                                    check=True).stdout)
+
+    assert run("default") > 100  # the control: the default allocator faults the block in again
+    assert run("keep") < 5
+    assert run("workers") < 5

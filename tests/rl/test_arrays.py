@@ -85,7 +85,7 @@ def test_lrp_of_the_numpy_networks_equals_lrp_of_the_torch_networks(saved):
         np.testing.assert_allclose(ra.relevance.sum(axis=1) + ra.absorbed, ra.target, rtol=1e-4, atol=1e-5)
     big = np.random.default_rng(2).normal(size=(5000, 6)).astype(np.float32)  # several numpy chunks
     net = LRPNet(arr.online)
-    assert len(net.forward(big).chunks) == 3
+    assert len(net.forward(big).chunks) == -(-5000 // LRPNet.NUMPY_CHUNK)
     np.testing.assert_allclose(net.q_values(big), learner.q_values(big), rtol=1e-5, atol=1e-5)
 
 

@@ -182,7 +182,9 @@ def main() -> None:
     W = np.random.default_rng(0).normal(size=(feat.n_features, A))
     bc = LogisticRegression(max_iter=300).fit(prep.train.obs, prep.train.action)
     unconstrained = model.learner
-    ddqn, ddqn_s = ddqn_learner(prep, A, args.ddqn_steps, Path(args.ddqn_cache) / f"steps{args.ddqn_steps}")
+    # one cached DDQN per training set and step count (another run's cohort never reuses it)
+    ddqn_dir = Path(args.ddqn_cache) / f"steps{args.ddqn_steps}-data{prep.train.sha256()[:16]}"
+    ddqn, ddqn_s = ddqn_learner(prep, A, args.ddqn_steps, ddqn_dir)
     ddqn_pol = ModelPolicy(ddqn, feat, shield=False)
     hybrid = lambda c, z: model.decide(c, z).actions  # noqa: E731
     guide = guideline(feat.features)

@@ -115,17 +115,24 @@ def run_cli(args: list[str], *, sample_memory: bool = False, root: Path = ROOT) 
     return wall, peak[0] or usage.ru_maxrss / 1024, err
 
 
-def in_process(run: str, inp: Path, out: Path) -> dict:
-    """Load the run once, then time reading, explaining and writing ``inp`` (default workers:
-    their CPU time is counted, since the pool has joined them when the call returns)."""
+def in_process(run: str, inp: Path, out: Path, repeats: int) -> dict:
+    """Load the run once, then time reading, explaining and writing ``inp`` ``repeats`` times
+    (default workers: their CPU time is counted, since the pool has joined them when the call
+    returns); medians of the repeats."""
     from cds.explain import service
 
     t = time.perf_counter()
     service._run_and_explainer(run)  # imports and the first load
     load_s = time.perf_counter() - t
-    with CpuMeter() as m:
-        service.recommend_file(run, inp, out)
-    return {"load_s": load_s, "wall": m.wall, "cpu": m.cpu, "steal": m.steal}
+    walls, cpus, steals = [], [], []
+    for _ in range(repeats):
+        with CpuMeter() as m:
+            service.recommend_file(run, inp, out)
+        walls.append(m.wall)
+        cpus.append(m.cpu)
+        steals.append(m.steal or 0.0)
+    return {"load_s": load_s, "wall": statistics.median(walls), "cpu": statistics.median(cpus),
+            "steal": statistics.median(steals), "repeats": repeats}
 
 
 def previous_memory_rows() -> list[str]:
@@ -181,7 +188,7 @@ def main() -> None:
                     fixed.setdefault(root, []).append(
                         run_cli(["recommend", "--run", args.run, "--input", str(tiny), "--out", str(d / "t.parquet")],
                                 root=root)[0])
-        steady = in_process(args.run, own, d / "o2.parquet")
+        steady = in_process(args.run, own, d / "o2.parquet", args.repeats)
         mem = []
         for n in sizes:
             inp = tiled_input(Path(args.timeline), n, d / f"in_{n}.parquet")
@@ -224,7 +231,7 @@ def main() -> None:
         f"| CPU seconds per command, median (workers included) | {statistics.median(w[1] for w in walls):.2f} s |",
         f"| CLI states per CPU second (rows / median CPU seconds; what the command gets from a free core) | "
         f"{n / statistics.median(w[1] for w in walls):,.0f} states/s |",
-        f"| `recommend_file` called in Python once the run is loaded (read, explain, write; default workers, their CPU included) | "
+        f"| `recommend_file` called in Python once the run is loaded (read, explain, write; default workers, their CPU included), median of {steady['repeats']} | "
         f"{n / steady['wall']:,.0f} states/s ({steady['wall']:.2f} s wall, {steady['cpu']:.2f} s CPU: "
         f"{n / steady['cpu']:,.0f} states per CPU second) |",
         f"| loading and verifying the run in-process (modules already imported) | {steady['load_s']:.2f} s |",

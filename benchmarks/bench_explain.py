@@ -13,6 +13,9 @@ over ``repeats``:
   rule, attention, LRP of Q and of the margin, OOD) of one state, ``states`` test states
   explained one at a time: mean and P95 per repeat;
 - batched: all test states in one ``explain`` call: states/s (and with ``to_dict``);
+- batch invariance: the serving explainer (numpy weights, as ``cds recommend``) on 2,000
+  test states in one call against the same states 7 at a time: how far the decisions and
+  the relevance of a state move with the batch it is explained in;
 - the decision layers on the test states: what the behaviour constraint and the shield
   removed, how often a runner-up is left;
 - the rules of the decision procedure (shown rate, agreement where shown, overall) from
@@ -159,6 +162,33 @@ def batched(ex, test, repeats: int) -> dict:
         "states_per_s": statistics.median(rates),
         "with_to_dict": statistics.median(rates_dict),
     }
+
+
+def batch_invariance(run: Path, test, n: int = 2000, small: int = 7) -> dict:
+    """The serving explainer on the first ``n`` test states in one call, and ``small`` at a
+    time: decisions that differ, and per state max |R(one call) - R(small)| / max |R(one call)|
+    for the relevance of Q(s, a*) and of the margin, with how often the top-3 set changes."""
+    from cds.explain import Explainer
+    from cds.explain.explanation import top_order
+
+    ex = Explainer.from_run(run, weights="numpy")
+    C, S = test.clinical[:n], test.scaled[:n]
+    whole = ex.decide_and_attribute(C, S)
+    parts = [ex.decide_and_attribute(C[i : i + small], S[i : i + small]) for i in range(0, len(C), small)]
+    act = lambda r: np.concatenate([p[0].actions for p in r]) if isinstance(r, list) else r[0].actions  # noqa: E731
+    rest = lambda r: np.concatenate([p[2] for p in r]) if isinstance(r, list) else r[2]  # noqa: E731
+    same = (act(whole) == act(parts)) & (rest(whole) == rest(parts))
+    out = {"n": int(len(C)), "small": small, "decisions_differ": int((~same).sum())}
+    for name, k in (("q", 1), ("margin", 3)):
+        a = whole[k].relevance
+        b = np.concatenate([p[k].relevance for p in parts])
+        rows = same & (rest(whole) >= 0) if name == "margin" else same
+        a, b = a[rows], b[rows]
+        rel = np.abs(a - b).max(axis=1) / np.maximum(np.abs(a).max(axis=1), 1e-30)
+        t3 = (np.sort(top_order(a, 3, by_abs=True), 1) != np.sort(top_order(b, 3, by_abs=True), 1)).any(axis=1)
+        out[name] = {"rows": int(rows.sum()), "p99": float(np.quantile(rel, 0.99)), "max": float(rel.max()),
+                     "top3_changed": int(t3.sum())}
+    return out
 
 
 def tree_figures(ex, train, test) -> dict:
@@ -323,6 +353,18 @@ def zennit_peer(batch: int = 4096, repeats: int = 5) -> dict | None:
     }
 
 
+def _invariance_line(v: dict) -> str:
+    q, m = v["q"], v["margin"]
+    return (
+        f"Batch invariance (the serving explainer, numpy weights, as `cds recommend`): {v['n']:,} test states in one call "
+        f"against the same states {v['small']} at a time: decisions differ on {v['decisions_differ']}; per state, "
+        f"max |R(one call) - R({v['small']} at a time)| / max |R| is at P99 {q['p99']:.1e} and at most {q['max']:.1e} for "
+        f"the relevance of Q(s, a*), P99 {m['p99']:.1e} and at most {m['max']:.1e} for that of the margin "
+        f"({m['rows']:,} states with a runner-up; the epsilon rule divides by pre-activations near 0, where float32 "
+        f"rounding moves the quotient); the top-3 features change on {q['top3_changed']} and {m['top3_changed']} states."
+    )
+
+
 def _best(fn) -> float:
     t = time.perf_counter()
     fn()
@@ -374,6 +416,8 @@ def report(
         "",
         f"Batched: all {bat['n']:,} test states in one call: **{bat['states_per_s']:,.0f} states/s** "
         f"({bat['with_to_dict']:,.0f} states/s including `to_dict()` of every record).",
+        "",
+        _invariance_line(bat["invariance"]),
         "",
     ]
     plain, viper = trees["plain"], trees["viper"]
@@ -575,6 +619,7 @@ def main() -> None:
     load.append(open("/proc/loadavg").read().split()[0])
     args.load = " → ".join(load)
     bat = batched(ex, test, args.repeats)
+    bat["invariance"] = batch_invariance(run, test)
     print(json.dumps({"latency": lat, "batched": bat}, indent=1), file=sys.stderr)
     trees = tree_figures(ex, train, test)
     faith = faithfulness(ex, cohort, test, args.faithfulness_states, args.reference_states)

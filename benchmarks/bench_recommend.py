@@ -10,6 +10,8 @@ through the CLI on the cohort's own timeline.
   writing). Beside it, the same work in this process once the run is loaded (the steady
   rate a long input approaches).
   Each repeat also runs ``--workers 1`` (everything in one process) for comparison.
+* **Stages**: in this process, per 2,000-row chunk of the same input, the median time of
+  reading and validating, explaining, ``to_dict``, the JSON text and the Parquet write.
 * **Memory**: the same command on 10,000, 100,000 and 1,000,000 rows (the timeline tiled
   with fresh stay ids), peak proportional set size of the command and its worker processes
   together (sampled from /proc every 0.25 s; the throughput runs are not sampled).
@@ -115,6 +117,46 @@ def run_cli(args: list[str], *, sample_memory: bool = False, root: Path = ROOT) 
     return wall, peak[0] or usage.ru_maxrss / 1024, err
 
 
+def stages(run: str, inp: Path, out: Path) -> dict:
+    """Where one process's time goes, per chunk of ``CHUNK_ROWS`` rows (median over the
+    chunks of ``inp``, explained as a worker does: one thread, the collector paused): reading
+    and validating, the explainer (its numbers and the record objects), ``to_dict`` of every
+    record, the JSON text (orjson), and the Parquet write of the chunk's flat table."""
+    import pyarrow.parquet as pq
+
+    from cds.explain import service
+    from cds.explain.table import PARQUET_OPTIONS, dumps_bytes, flat_arrow
+
+    _, _, ex = service._run_and_explainer(run)
+    names = ("read and validate", "explain", "to_dict", "JSON text", "Parquet write")
+    got: dict[str, list[float]] = {k: [] for k in names}
+    chunks = service.iter_states(inp, ex.featurizer)
+    while True:
+        t = time.perf_counter()
+        c = next(chunks, None)
+        if c is None:
+            break
+        got["read and validate"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        exps = service._explain_chunk(ex, c.states, c.clinical)
+        got["explain"].append(time.perf_counter() - t)
+        with service.gc_paused():
+            t = time.perf_counter()
+            recs = [e.to_dict() for e in exps]
+            got["to_dict"].append(time.perf_counter() - t)
+            t = time.perf_counter()
+            for r in recs:
+                dumps_bytes(r)
+            got["JSON text"].append(time.perf_counter() - t)
+            del recs
+            table = flat_arrow(c.states, exps)  # not timed: it repeats the two steps above
+        t = time.perf_counter()
+        pq.write_table(table, out, **PARQUET_OPTIONS)
+        got["Parquet write"].append(time.perf_counter() - t)
+    return {"rows": service.CHUNK_ROWS, "chunks": len(got["explain"]),
+            "ms": {k: 1e3 * statistics.median(v) for k, v in got.items()}}
+
+
 def in_process(run: str, inp: Path, out: Path, repeats: int) -> dict:
     """Load the run once, then time reading, explaining and writing ``inp`` ``repeats`` times
     (default workers: their CPU time is counted, since the pool has joined them when the call
@@ -189,6 +231,7 @@ def main() -> None:
                         run_cli(["recommend", "--run", args.run, "--input", str(tiny), "--out", str(d / "t.parquet")],
                                 root=root)[0])
         steady = in_process(args.run, own, d / "o2.parquet", args.repeats)
+        split = stages(args.run, own, d / "o3.parquet")
         mem = []
         for n in sizes:
             inp = tiled_input(Path(args.timeline), n, d / f"in_{n}.parquet")
@@ -237,6 +280,14 @@ def main() -> None:
         f"| loading and verifying the run in-process (modules already imported) | {steady['load_s']:.2f} s |",
         f"| hypervisor steal during the CLI runs, median | "
         f"{statistics.median(steal) * 100:.0f} % |" if steal else "| hypervisor steal | n/a |",
+        "",
+        f"Where the time goes in one process, per chunk of {split['rows']:,} rows (median over the {split['chunks']} "
+        "chunks of the same input, one thread, as a worker explains; building the flat table, which repeats `to_dict` "
+        "and the JSON text, is not counted):",
+        "",
+        "| stage | ms per chunk | share |",
+        "|---|---:|---:|",
+        *(f"| {k} | {v:.0f} | {100 * v / sum(split['ms'].values()):.0f} % |" for k, v in split["ms"].items()),
         "",
         "Peak memory against input size: the timeline tiled with fresh stay ids, read and explained in chunks of "
         "2,000 rows (`CHUNK_ROWS`, at most 2 per worker in flight), default `--workers`; peak memory = the "

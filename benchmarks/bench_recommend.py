@@ -130,6 +130,7 @@ def stages(run: str, inp: Path, out: Path) -> dict:
     _, _, ex = service._run_and_explainer(run)
     names = ("read and validate", "explain", "to_dict", "JSON text", "Parquet write")
     got: dict[str, list[float]] = {k: [] for k in names}
+    size: list[tuple[int, int, int]] = []  # per record: numbers, dicts, JSON bytes
     chunks = service.iter_states(inp, ex.featurizer)
     while True:
         t = time.perf_counter()
@@ -145,16 +146,28 @@ def stages(run: str, inp: Path, out: Path) -> dict:
             recs = [e.to_dict() for e in exps]
             got["to_dict"].append(time.perf_counter() - t)
             t = time.perf_counter()
-            for r in recs:
-                dumps_bytes(r)
+            texts = [dumps_bytes(r) for r in recs]
             got["JSON text"].append(time.perf_counter() - t)
-            del recs
+            size += [(*_counts(r), len(b)) for r, b in zip(recs, texts)]
+            del recs, texts
             table = flat_arrow(c.states, exps)  # not timed: it repeats the two steps above
         t = time.perf_counter()
         pq.write_table(table, out, **PARQUET_OPTIONS)
         got["Parquet write"].append(time.perf_counter() - t)
     return {"rows": service.CHUNK_ROWS, "chunks": len(got["explain"]),
-            "ms": {k: 1e3 * statistics.median(v) for k, v in got.items()}}
+            "ms": {k: 1e3 * statistics.median(v) for k, v in got.items()},
+            "record": {k: statistics.median(x[i] for x in size) for i, k in enumerate(("numbers", "dicts", "bytes"))}}
+
+
+def _counts(obj) -> tuple[int, int]:
+    """(numbers, dicts) in a JSON-ready value, nested."""
+    if isinstance(obj, dict):
+        parts = [_counts(v) for v in obj.values()]
+        return sum(p[0] for p in parts), 1 + sum(p[1] for p in parts)
+    if isinstance(obj, list):
+        parts = [_counts(v) for v in obj]
+        return sum(p[0] for p in parts), sum(p[1] for p in parts)
+    return int(isinstance(obj, (int, float)) and not isinstance(obj, bool)), 0
 
 
 def in_process(run: str, inp: Path, out: Path, repeats: int) -> dict:
@@ -288,6 +301,9 @@ def main() -> None:
         "| stage | ms per chunk | share |",
         "|---|---:|---:|",
         *(f"| {k} | {v:.0f} | {100 * v / sum(split['ms'].values()):.0f} % |" for k, v in split["ms"].items()),
+        "",
+        f"A record (median over the input's): {split['record']['numbers']:.0f} numbers in {split['record']['dicts']:.0f} "
+        f"dicts, {split['record']['bytes']:,.0f} bytes of JSON.",
         "",
         "Peak memory against input size: the timeline tiled with fresh stay ids, read and explained in chunks of "
         "2,000 rows (`CHUNK_ROWS`, at most 2 per worker in flight), default `--workers`; peak memory = the "

@@ -470,9 +470,9 @@ class LRPNet:
     NUMPY_MAX_BATCH = 16
     CHUNK = 2048
     # numpy passes run this many states at a time: each activation of the default network is then
-    # about 2 MB, near the size of a core's cache, where its elementwise passes run; a 2,000-state
-    # chunk of `cds recommend` is explained about a fifth faster than in one pass (the numbers differ
-    # by float rounding only, like any other split of a batch)
+    # about 2 MB rather than 17 MB for a 2,000-state chunk of `cds recommend`, and fewer fresh pages
+    # are faulted in and zeroed per chunk (benchmarks/RESULTS.md, "Batch recommendation"); the
+    # numbers differ by float rounding only, like any other split of a batch
     NUMPY_CHUNK = 256
 
     def __init__(self, net, *, eps: float = EPSILON, dtype=None, attention_rule: str = "constant"):

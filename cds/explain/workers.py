@@ -44,9 +44,9 @@ def keep_heap() -> bool:
     numpy temporaries (the explainer's activations, some tens of MB) and the records' bytes. By
     default glibc maps a block above its mmap threshold afresh and unmaps it when freed, and
     returns the top of the heap to the system once 2x that threshold is free, so each chunk
-    faults its pages in again and the kernel zeroes them (system time, benchmarks/RESULTS.md,
-    "Batch recommendation"). Here blocks up to 64 MB come from the heap, and the heap keeps up
-    to 256 MB free (64 MB of padding per growth). Process-wide and for the rest of the process:
+    faults its pages in again and the kernel zeroes them (tests/explain/test_serving.py counts
+    the faults). Here blocks up to 64 MB come from the heap, and the heap keeps up to 256 MB
+    free (64 MB of padding per growth). Process-wide and for the rest of the process:
     called by the workers and by the ``cds recommend`` command, not by the library."""
     if not is_glibc():
         return False

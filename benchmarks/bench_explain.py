@@ -175,14 +175,14 @@ def batch_invariance(run: Path, test, n: int = 2000, small: int = 7) -> dict:
     C, S = test.clinical[:n], test.scaled[:n]
     whole = ex.decide_and_attribute(C, S)
     parts = [ex.decide_and_attribute(C[i : i + small], S[i : i + small]) for i in range(0, len(C), small)]
-    act = lambda r: np.concatenate([p[0].actions for p in r]) if isinstance(r, list) else r[0].actions  # noqa: E731
-    rest = lambda r: np.concatenate([p[2] for p in r]) if isinstance(r, list) else r[2]  # noqa: E731
-    same = (act(whole) == act(parts)) & (rest(whole) == rest(parts))
+    rest = whole[2]  # the runner-up (-1: none)
+    same = (whole[0].actions == np.concatenate([p[0].actions for p in parts])) & (
+        rest == np.concatenate([p[2] for p in parts]))
     out = {"n": int(len(C)), "small": small, "decisions_differ": int((~same).sum())}
     for name, k in (("q", 1), ("margin", 3)):
         a = whole[k].relevance
         b = np.concatenate([p[k].relevance for p in parts])
-        rows = same & (rest(whole) >= 0) if name == "margin" else same
+        rows = same & (rest >= 0) if name == "margin" else same
         a, b = a[rows], b[rows]
         rel = np.abs(a - b).max(axis=1) / np.maximum(np.abs(a).max(axis=1), 1e-30)
         t3 = (np.sort(top_order(a, 3, by_abs=True), 1) != np.sort(top_order(b, 3, by_abs=True), 1)).any(axis=1)

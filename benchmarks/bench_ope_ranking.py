@@ -1,0 +1,151 @@
+"""How `cds evaluate` should rank policies whose point estimate it withholds: a rule chosen on fresh cohorts.
+
+    python benchmarks/bench_ope_ranking.py --run RUN3 --cohort COHORT3 --run RUN4 --cohort COHORT4 ...
+        [--n-boot 1000] [--fqe-boot 100] [--ddqn-steps 3000] [--ddqn-cache DIR]
+
+Each RUN is a hybrid trained on a cohort that no earlier benchmark has read (here
+`cds cohort generate synth_4000 --seed S --out DIR` for S = 13, 17, 19, then `cds train --cohort
+synth_4000 --steps 3000 --no-reports --eval-repeats 1`). For each, `bench_ope.py --choose-kappa
+--no-write --json-out` computes the 12 calibration policies' truth (5 simulator rollouts per test
+patient) and the default estimator's numbers; this script reads them back.
+
+The default estimator (FQE with the bias-bounded interval) withholds its point estimate where a
+policy's support is below ope.SUPPORT_MIN. Its ranking of the policies is then a rule to choose.
+The candidates, fixed with the selection rule before any of these cohorts was evaluated:
+
+- ``point``: the FQE value of every policy, withheld or not (the synth_8000 table's ranking);
+- ``lower bound``: the default's one-sided 95 % lower bound of every policy;
+- ``mixed``: the point estimate where it is reported, the lower bound where it is withheld;
+- ``supported first``: every policy with a reported point estimate, by it, above every withheld
+  policy; the withheld ones among themselves by their lower bound (a policy the data cannot
+  evaluate is never preferred to one they can).
+
+Selection rule: the candidate with the highest median Spearman correlation with the truth over
+the fresh cohorts; a candidate within 0.01 of the best that comes earlier in the list above wins
+the tie. The synth_8000 benchmark is then read with the chosen rule. The same cohorts also give
+an out-of-sample check of the bias multiplier chosen before on synth_4000 seed 7: the coverage of
+the reported 95 % interval at ope.BIAS_KAPPA, which is not re-chosen here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _results import update_section  # noqa: E402
+
+RULES = ("point", "lower bound", "mixed", "supported first")
+TIE = 0.01
+
+
+def order_key(p: dict, rule: str, support_min: float) -> tuple[float, float]:
+    """Sort key (larger = ranked better) of one policy's figures under ``rule``."""
+    supported = p["support"] >= support_min
+    if rule == "point":
+        return (0.0, p["fqe"])
+    if rule == "lower bound":
+        return (0.0, p["lower_bound"])
+    if rule == "mixed":
+        return (0.0, p["fqe"] if supported else p["lower_bound"])
+    if rule == "supported first":
+        return (1.0, p["fqe"]) if supported else (0.0, p["lower_bound"])
+    raise ValueError(f"unknown ranking rule {rule!r}; valid: {', '.join(RULES)}")
+
+
+def spearman(policies: dict, rule: str, support_min: float) -> float:
+    from scipy.stats import spearmanr
+
+    names = list(policies)
+    keys = [order_key(policies[n], rule, support_min) for n in names]
+    # a lexicographic key becomes a score by its position in the sorted order (ties share a rank)
+    distinct = sorted(set(keys))
+    score = [distinct.index(k) for k in keys]
+    return float(spearmanr([policies[n]["truth"] for n in names], score).statistic)
+
+
+def choose(rhos: dict[str, list[float]]) -> str:
+    med = {r: statistics.median(v) for r, v in rhos.items()}
+    best = max(med.values())
+    return next(r for r in RULES if r in med and med[r] >= best - TIE)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--run", action="append", required=True)
+    ap.add_argument("--cohort", action="append", required=True)
+    ap.add_argument("--n-boot", type=int, default=1000)
+    ap.add_argument("--fqe-boot", type=int, default=100)
+    ap.add_argument("--ddqn-steps", type=int, default=3000)
+    ap.add_argument("--ddqn-cache", default="/tmp/cds_bench_ope_ddqn")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args()
+    if len(args.run) != len(args.cohort):
+        ap.error(f"--run and --cohort must pair up: {len(args.run)} runs, {len(args.cohort)} cohorts")
+
+    from cds.evaluate.ope import BIAS_KAPPA, SUPPORT_MIN
+
+    fresh = []
+    with tempfile.TemporaryDirectory(prefix="cds_bench_ope_ranking_") as tmp:
+        for i, (run, cohort) in enumerate(zip(args.run, args.cohort)):
+            out = Path(tmp) / f"{i}.json"
+            subprocess.run([sys.executable, str(Path(__file__).with_name("bench_ope.py")), "--run", run,
+                            "--cohort", cohort, "--choose-kappa", "--no-write", "--json-out", str(out),
+                            "--n-boot", str(args.n_boot), "--fqe-boot", str(args.fqe_boot),
+                            "--ddqn-steps", str(args.ddqn_steps), "--ddqn-cache", args.ddqn_cache],
+                           check=True, stdout=subprocess.DEVNULL)
+            data = json.loads(out.read_text())
+            data["cohort_meta"] = json.loads((Path(cohort) / "cohort.json").read_text())
+            fresh.append(data)
+
+    rhos = {r: [spearman(d["policies"], r, SUPPORT_MIN) for d in fresh] for r in RULES}
+    chosen = choose(rhos)
+    rows, checks = [], []
+    for d in fresh:
+        pol = d["policies"]
+        seed = d["cohort_meta"]["spec"]["seed"]
+        withheld = [n for n, p in pol.items() if p["support"] < SUPPORT_MIN]
+        kept = [n for n in pol if n not in withheld]
+        cov = sum(p["default_ci"][0] <= p["truth"] <= p["default_ci"][1] for p in pol.values())
+        mae = statistics.mean(abs(pol[n]["fqe"] - pol[n]["truth"]) for n in kept)
+        i = fresh.index(d)
+        rows.append(f"| `{d['run']}` (seed {seed}) | " + " | ".join(f"{rhos[r][i]:+.3f}" for r in RULES)
+                    + f" | {len(withheld)} |")
+        checks.append(f"| seed {seed} | {cov}/{len(pol)} | {mae:.3f} ({len(kept)}) | "
+                      f"{max(abs(pol[n]['fqe'] - pol[n]['truth']) for n in kept):.3f} |")
+    med = " | ".join(f"**{statistics.median(rhos[r]):+.3f}**" for r in RULES)
+    body = f"""`python benchmarks/bench_ope_ranking.py {' '.join(f'--run RUN{i + 3} --cohort COHORT{i + 3}' for i in range(len(fresh)))} --n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps}`
+on {len(fresh)} cohorts no earlier benchmark had read (`cds cohort generate synth_4000 --seed S`, then
+`cds train --cohort synth_4000 --steps 3000 --no-reports --eval-repeats 1`; 12 policies each, those of the
+synth_8000 table; truth from 5 simulator rollouts per test patient). Spearman correlation with the truth of
+the default estimator's ranking under each candidate rule (definitions: docs/metrics.md, "Ranking"):
+
+| run | {' | '.join(RULES)} | withheld |
+|---|{'---|' * len(RULES)}---|
+{chr(10).join(rows)}
+| median | {med} | |
+
+- Rule, fixed before these cohorts were evaluated: the highest median; a candidate within {TIE} of it that comes
+  earlier in the list wins. Chosen: **{chosen}** (cds/evaluate/ope.py `RANKING` at this commit is read by
+  the synth_8000 section).
+
+Out-of-sample check of the constants chosen before (kappa {BIAS_KAPPA:g} on seed 7, support threshold {SUPPORT_MIN:g}
+on synth_8000), not re-chosen here: coverage of the reported 95 % interval (every policy), and the point
+estimate's error where it is reported:
+
+| cohort | CI covers truth | MAE (reported) | largest error (reported) |
+|---|---|---|---|
+{chr(10).join(checks)}
+"""
+    print(body)
+    if not args.no_write:
+        update_section("ope-ranking", "Ranking policies by OPE: the rule chosen on fresh cohorts", body)
+
+
+if __name__ == "__main__":
+    main()

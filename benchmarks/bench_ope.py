@@ -48,12 +48,9 @@ KAPPA_GRID = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 KAPPA_COVERAGE = 0.95
 
 
-def mixed_rank_values(est: dict, names) -> dict:
-    """The point estimate where the default reports one, its one-sided lower bound where it is withheld."""
-    from cds.evaluate.ope import SUPPORT_MIN
-
-    return {n: est[n]["raw"]["fqe"] if est[n]["support"] >= SUPPORT_MIN else est[n]["default"]["lower_bound"]
-            for n in names}
+def default_rank_values(est: dict, names) -> dict:
+    """Minus the rank the default gives each policy (cds.evaluate.ranking.RANKING): larger = better."""
+    return {n: -est[n]["default"]["rank"] for n in names}
 
 
 def covers(ci, x: float) -> bool:
@@ -164,6 +161,7 @@ def main() -> None:
     from cds.cohort.store import load_cohort
     from cds.evaluate import fqe_bias
     from cds.evaluate.ope import BIAS_KAPPA, DEFAULT_ESTIMATOR, SUPPORT_MIN, Mixture, ope_estimates
+    from cds.evaluate.ranking import RANKING
     from cds.evaluate.survival import replay
     from cds.policy import ModelPolicy
     from cds.prepare import prepare
@@ -246,7 +244,7 @@ def main() -> None:
         chosen = ok[0][0] if ok else None
         rho_raw, rho_cor = rank({n: per[n]["fqe"] for n in names}), rank(corrected)
         rho_lb = rank({n: est[n]["default"]["lower_bound"] for n in names})
-        rho_mixed = rank(mixed_rank_values(est, names))
+        rho_ranked = rank(default_rank_values(est, names))
         mae_raw = statistics.mean(abs(per[n]["fqe"] - tv[n]) for n in names)
         mae_cor = statistics.mean(abs(corrected[n] - tv[n]) for n in names)
         rows = [f"| {n} | {tv[n]:.3f} | {per[n]['fqe']:.3f} ({per[n]['fqe'] - tv[n]:+.3f}) | "
@@ -276,10 +274,10 @@ return range, for each kappa (all {len(names)} policies count; a withheld point 
   {KAPPA_COVERAGE:.0%} of the policies. Chosen: **kappa = {chosen if chosen is not None else 'none (no kappa reaches it)'}**
   (cds/evaluate/ope.py `BIAS_KAPPA` = {BIAS_KAPPA:g} at this commit).
 - Point estimate, rule fixed before this run: the higher Spearman correlation with the truth here. FQE: Spearman
-  {rho_raw:+.2f}, MAE {mae_raw:.3f}; FQE − bias: Spearman {rho_cor:+.2f}, MAE {mae_cor:.3f}. Not a candidate of
-  the rule (looked at after this table was first printed), for information: ranking by the reported one-sided
-  lower bound at kappa = {BIAS_KAPPA:g}: Spearman {rho_lb:+.2f}; by the point estimate where it is reported and the
-  lower bound where it is withheld: Spearman {rho_mixed:+.2f} ({'below the goal of 0.9 here, so not adopted' if rho_mixed < 0.9 else 'at or above the goal of 0.9 here'}).
+  {rho_raw:+.2f}, MAE {mae_raw:.3f}; FQE − bias: Spearman {rho_cor:+.2f}, MAE {mae_cor:.3f}.
+- Ranking, for information (the rule `{RANKING}` of cds/evaluate/ranking.py was chosen later, on three other
+  cohorts: section "Ranking policies by OPE"): the default's rank, Spearman {rho_ranked:+.2f}; the one-sided lower
+  bound at kappa = {BIAS_KAPPA:g} for every policy, Spearman {rho_lb:+.2f}.
 - Support threshold {SUPPORT_MIN:g} (point estimate withheld below it): withheld here for
   {', '.join(n for n in names if per[n]['support'] < SUPPORT_MIN) or 'none'}; their errors:
   {', '.join(f"{per[n]['fqe'] - tv[n]:+.3f}" for n in names if per[n]['support'] < SUPPORT_MIN) or '—'}; largest error among the
@@ -321,6 +319,7 @@ return range, for each kappa (all {len(names)} policies count; a withheld point 
     fit_cov = sum(covers(dflt[n]["ci_fit"], tv[n]) for n in names)
     d_mae = statistics.mean(abs(dflt[n]["raw"] - tv[n]) for n in names)
     d_rho = rank({n: dflt[n]["raw"] for n in names})
+    d_rank = rank(default_rank_values(est, names))
     kept_mae = statistics.mean(abs(dflt[n]["raw"] - tv[n]) for n in kept) if kept else float("nan")
     kept_rho = (float(spearmanr([tv[n] for n in kept], [dflt[n]["raw"] for n in kept]).statistic)
                 if len(kept) > 2 else float("nan"))
@@ -334,7 +333,8 @@ return range, for each kappa (all {len(names)} policies count; a withheld point 
     lb = [(n, dflt[n]["lower_bound"], est[n]["hcope_lower_bound"]) for n in names]
     lb_ok = sum(b is not None and b <= tv[n] for n, b, _ in lb)
     hc_ok = sum(h <= tv[n] for n, _, h in lb)
-    summary["default"] = {"coverage": d_cov, "coverage_fit": fit_cov, "mae": d_mae, "spearman": d_rho,
+    summary["default"] = {"coverage": d_cov, "coverage_fit": fit_cov, "mae": d_mae, "spearman": d_rank,
+                          "spearman_point": d_rho,
                           "withheld": withheld, "mae_kept": kept_mae, "spearman_kept": kept_rho,
                           "median_width": width, "median_width_kept": width_kept, "lower_bound_holds": lb_ok}
     n_ep = est[names[0]]["n_episodes"]
@@ -375,13 +375,14 @@ The point estimate is withheld ("insufficient support") below support {SUPPORT_M
 - **Coverage of the reported interval: {d_cov}/{len(names)}** policies, every policy counted, withheld ones with the
   interval `cds evaluate` reports for them ({d_cov_w}/{len(withheld)} of the withheld covered); the refit interval alone: {fit_cov}/{len(names)}.
   Median width {width:.2f} over all, {width_kept:.2f} over the {len(kept)} with a point estimate.
-- Ranking by the one-sided lower bound (pessimistic; not the rule's choice, see the second cohort's section):
-  Spearman {rank({n: dflt[n]['lower_bound'] for n in names}):+.2f}. Ranking by the point estimate where it is
-  reported and by the lower bound where it is withheld (pessimism only where the data cannot pin the value down;
-  looked at after these tables were first printed, not adopted, see the second cohort's section): Spearman
-  {rank(mixed_rank_values(est, names)):+.2f}.
-- Point estimate: MAE {d_mae:.3f} and Spearman {d_rho:+.2f} over all {len(names)} (a withheld policy ranked by its unreported
-  FQE value); over the {len(kept)} reported: MAE {kept_mae:.3f}, Spearman {kept_rho:+.2f}. Withheld: {', '.join(withheld) or 'none'}.
+- **Ranking: Spearman {d_rank:+.3f}** over all {len(names)} policies, by the rank `cds evaluate` reports
+  (`default.rank`; rule `{RANKING}` of cds/evaluate/ranking.py: the point estimate where it is reported, the one-sided
+  lower bound where it is withheld). The rule was chosen on three cohorts no benchmark had read before (section
+  "Ranking policies by OPE"), after this cohort's figure for it had been printed here for information.
+  Other rules, for comparison: every policy by its FQE value (withheld or not) {d_rho:+.2f}; every policy by its
+  lower bound {rank({n: dflt[n]['lower_bound'] for n in names}):+.2f}.
+- Point estimate: MAE {d_mae:.3f} over all {len(names)} (a withheld policy counted with its unreported FQE value);
+  over the {len(kept)} reported: MAE {kept_mae:.3f}, Spearman {kept_rho:+.2f}. Withheld: {', '.join(withheld) or 'none'}.
 - Constants and the cohort that chose them: kappa {BIAS_KAPPA:g} and the point estimate on the second cohort (section
   "Choosing the bias multiplier of the OPE interval on a second cohort"); the FQE shrinkage (0.7 n/|A|) and the
   support threshold {SUPPORT_MIN:g} were chosen on this synth_8000 benchmark before (they are read again, not re-tuned, here;

@@ -11,9 +11,10 @@ patient) and the default estimator's numbers; this script reads them back.
 
 The default estimator (FQE with the bias-bounded interval) withholds its point estimate where a
 policy's support is below ope.SUPPORT_MIN. Its ranking of the policies is then a rule to choose.
-The candidates, fixed with the selection rule before any of these cohorts was evaluated:
+The candidates, fixed with the selection rule before any of these cohorts was evaluated (this
+script defined them itself then; cds/evaluate/ranking.py now implements them):
 
-- ``point``: the FQE value of every policy, withheld or not (the synth_8000 table's ranking);
+- ``point``: the FQE value of every policy, withheld or not (the synth_8000 table's ranking then);
 - ``lower bound``: the default's one-sided 95 % lower bound of every policy;
 - ``mixed``: the point estimate where it is reported, the lower bound where it is withheld;
 - ``supported first``: every policy with a reported point estimate, by it, above every withheld
@@ -40,33 +41,18 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _results import update_section  # noqa: E402
 
-RULES = ("point", "lower bound", "mixed", "supported first")
+from cds.evaluate.ranking import RANKING, RULES, order_key, ranks  # noqa: E402
+
 TIE = 0.01
-
-
-def order_key(p: dict, rule: str, support_min: float) -> tuple[float, float]:
-    """Sort key (larger = ranked better) of one policy's figures under ``rule``."""
-    supported = p["support"] >= support_min
-    if rule == "point":
-        return (0.0, p["fqe"])
-    if rule == "lower bound":
-        return (0.0, p["lower_bound"])
-    if rule == "mixed":
-        return (0.0, p["fqe"] if supported else p["lower_bound"])
-    if rule == "supported first":
-        return (1.0, p["fqe"]) if supported else (0.0, p["lower_bound"])
-    raise ValueError(f"unknown ranking rule {rule!r}; valid: {', '.join(RULES)}")
 
 
 def spearman(policies: dict, rule: str, support_min: float) -> float:
     from scipy.stats import spearmanr
 
     names = list(policies)
-    keys = [order_key(policies[n], rule, support_min) for n in names]
-    # a lexicographic key becomes a score by its position in the sorted order (ties share a rank)
-    distinct = sorted(set(keys))
-    score = [distinct.index(k) for k in keys]
-    return float(spearmanr([policies[n]["truth"] for n in names], score).statistic)
+    rank = ranks({n: order_key(p["fqe"], p["lower_bound"], p["support"] >= support_min, rule)
+                  for n, p in policies.items()})
+    return float(spearmanr([policies[n]["truth"] for n in names], [-rank[n] for n in names]).statistic)
 
 
 def choose(rhos: dict[str, list[float]]) -> str:
@@ -114,10 +100,14 @@ def main() -> None:
         cov = sum(p["default_ci"][0] <= p["truth"] <= p["default_ci"][1] for p in pol.values())
         mae = statistics.mean(abs(pol[n]["fqe"] - pol[n]["truth"]) for n in kept)
         i = fresh.index(d)
+        true_rank = ranks({n: (0.0, p["truth"]) for n, p in pol.items()})
         rows.append(f"| `{d['run']}` (seed {seed}) | " + " | ".join(f"{rhos[r][i]:+.3f}" for r in RULES)
-                    + f" | {len(withheld)} |")
-        checks.append(f"| seed {seed} | {cov}/{len(pol)} | {mae:.3f} ({len(kept)}) | "
+                    + " | " + ", ".join(f"{n} ({true_rank[n]})" for n in withheld) + " |")
+        missed = [n for n, p in pol.items() if not p["default_ci"][0] <= p["truth"] <= p["default_ci"][1]]
+        checks.append(f"| seed {seed} | {cov}/{len(pol)} | {', '.join(missed) or '—'} | {mae:.3f} ({len(kept)}) | "
                       f"{max(abs(pol[n]['fqe'] - pol[n]['truth']) for n in kept):.3f} |")
+    total_cov = sum(p["default_ci"][0] <= p["truth"] <= p["default_ci"][1] for d in fresh for p in d["policies"].values())
+    total_n = sum(len(d["policies"]) for d in fresh)
     med = " | ".join(f"**{statistics.median(rhos[r]):+.3f}**" for r in RULES)
     body = f"""`python benchmarks/bench_ope_ranking.py {' '.join(f'--run RUN{i + 3} --cohort COHORT{i + 3}' for i in range(len(fresh)))} --n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps}`
 on {len(fresh)} cohorts no earlier benchmark had read (`cds cohort generate synth_4000 --seed S`, then
@@ -125,22 +115,29 @@ on {len(fresh)} cohorts no earlier benchmark had read (`cds cohort generate synt
 synth_8000 table; truth from 5 simulator rollouts per test patient). Spearman correlation with the truth of
 the default estimator's ranking under each candidate rule (definitions: docs/metrics.md, "Ranking"):
 
-| run | {' | '.join(RULES)} | withheld |
+| run | {' | '.join(RULES)} | withheld (true rank of {len(fresh[0]['policies'])}) |
 |---|{'---|' * len(RULES)}---|
 {chr(10).join(rows)}
 | median | {med} | |
 
 - Rule, fixed before these cohorts were evaluated: the highest median; a candidate within {TIE} of it that comes
-  earlier in the list wins. Chosen: **{chosen}** (cds/evaluate/ope.py `RANKING` at this commit is read by
-  the synth_8000 section).
+  earlier in the list wins. Chosen: **{chosen}**; cds/evaluate/ranking.py `RANKING` = `{RANKING}`
+  at this commit, the rank `cds evaluate` reports and the synth_8000 section reads.
+- Means over the cohorts: {', '.join(f"{r} {statistics.mean(rhos[r]):+.3f}" for r in RULES)}. A rule that
+  places withheld policies by their lower bound ranks them near the bottom: right where they are truly
+  poor, wrong where one is truly good (the true ranks above). The goal of 0.9: reached at the median by
+  {', '.join(r for r in RULES if statistics.median(rhos[r]) >= 0.9) or 'no rule'}.
 
 Out-of-sample check of the constants chosen before (kappa {BIAS_KAPPA:g} on seed 7, support threshold {SUPPORT_MIN:g}
 on synth_8000), not re-chosen here: coverage of the reported 95 % interval (every policy), and the point
 estimate's error where it is reported:
 
-| cohort | CI covers truth | MAE (reported) | largest error (reported) |
-|---|---|---|---|
+| cohort | CI covers truth | not covered | MAE (reported) | largest error (reported) |
+|---|---|---|---|---|
 {chr(10).join(checks)}
+
+Over the {len(fresh)} cohorts the reported interval covers the truth for {total_cov}/{total_n} policies
+({total_cov / total_n:.0%}).
 """
     print(body)
     if not args.no_write:

@@ -16,7 +16,8 @@ bound of the default estimator (bootstrap minus the bias allowance) and a high-c
 whose ESS is below :func:`ess_threshold` is reported as "insufficient overlap (ESS x < t)".
 The default's interval is the refits' interval widened by a bound on FQE's bias from its Bellman
 residual on the held-out (validation) patients (cds/evaluate/fqe_bias.py); it is reported for
-every policy, also where the point estimate is withheld for lack of support.
+every policy, also where the point estimate is withheld for lack of support. ``default.rank`` orders
+the policies by cds.evaluate.ranking.RANKING (1 = best).
 docs/metrics.md §4 defines them; benchmarks/bench_ope.py measures them against the simulator.
 
 Length: over 500 lines because :func:`ope_estimates` computes every estimator from one pass over
@@ -37,6 +38,7 @@ from threadpoolctl import threadpool_limits
 from ..progress import progress
 from . import fqe_bias as fb
 from . import fqe_linear as fl
+from .ranking import RANKING, policy_ranks
 
 EPS = 0.01
 CI_LEVEL = 95.0
@@ -528,4 +530,6 @@ def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, sp
         results[name] = res
     for r in results.values():
         r["fqe_stats_s"] = stats_s
+    for name, rank in policy_ranks(results, SUPPORT_MIN).items():
+        results[name]["default"].update(rank=rank, ranking=RANKING)
     return results

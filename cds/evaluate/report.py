@@ -197,6 +197,7 @@ def ope_rows(ev: dict) -> list[dict]:
                     **{f"{k}_err": _num((e.get("error") or {}).get(k)) for k in OPE_COLUMNS},
                     "default": (d.get("estimator") or "").upper(), "default_value": _est(d.get("value")),
                     "default_ci": _ci(d.get("ci")), "lower_bound": _num(d.get("lower_bound")),
+                    "rank": d.get("rank") if isinstance(d.get("rank"), int) else "—",
                     "ess": _num(e.get("ess"), 1), "max_w": _num(e.get("max_weight_share"), 2),
                     "step_match": _num(e.get("step_match_share"), 2), "match": _num(e.get("match_share"), 3)})
     return out
@@ -282,7 +283,7 @@ def evaluation_context(ev: dict) -> dict:
         "n_patients": (ev.get("comparison") or {}).get("n_patients"),
         "comparison_reason": (ev.get("comparison") or {}).get("reason"),
         "noise_levels": levels, "noise_rows": nrows, "noise_note": ev["noise"].get("note", ""),
-        "ope": ope_rows(ev), "ope_given": bool(ev.get("ope")), "ess_min": threshold,
+        "ope": ope_rows(ev), "ope_given": bool(ev.get("ope")), "ess_min": "—" if threshold is None else f"{threshold:g}",
         "sensitivity": sensitivity_figures(ev), "sweep": ev.get("sensitivity"),
         "figures": figures,
         "latency_notes": sorted({p["latency_ms"]["measures"] for p in pol.values() if p.get("latency_ms")}),
@@ -306,7 +307,7 @@ def offpolicy_context(ev: dict) -> dict:
     return {
         "title": f"Off-policy evaluation — run {scope['run_id']}",
         "report_id": f"cds evaluation · run {scope['run_id']} · cohort {scope['cohort']['name']}",
-        "scope": scope, "ope": ope_rows(ev), "ess_min": threshold,
+        "scope": scope, "ope": ope_rows(ev), "ess_min": "—" if threshold is None else f"{threshold:g}",
         "figures": {"support": support_figure(ev["ope"], threshold=threshold)},
         "kinds": [{"name": n, "kind": e.get("kind", "")} for n, e in ev["ope"].items()],
         "selection": sel,

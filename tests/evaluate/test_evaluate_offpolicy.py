@@ -14,7 +14,8 @@ from cds.cli import cli
 from cds.cohort.examples import aiclinician_example
 from cds.evaluate.evaluate import ERR_TUNE_IMPORTED
 from cds.evaluate.offpolicy import POLICIES, THRESHOLDS, select_on_validation
-from cds.evaluate.ope import ESTIMATORS, IS_ESTIMATORS
+from cds.evaluate.ope import ESTIMATORS, IS_ESTIMATORS, SUPPORT_MIN
+from cds.evaluate.ranking import policy_ranks
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +60,9 @@ def test_offpolicy_table_json(evaluated):
         assert 1.0 <= e["ess"] <= e["n_episodes"] and 0 < e["max_weight_share"] <= 1
         assert 0 <= e["step_match_share"] <= 1 and len(e["per_step_ess"]) >= 3
         assert e["default"]["estimator"] == "fqe" and e["kind"]
+    # ranks under the default rule; policies whose lower bounds sit at the return range's floor tie
+    ranked = {n: e["default"]["rank"] for n, e in out["ope"].items()}
+    assert ranked == policy_ranks(out["ope"], SUPPORT_MIN) and min(ranked.values()) == 1
     # the logged policy: every weight is 1, so its IS estimates are the mean logged return
     clin = out["ope"]["clinician"]
     assert clin["ess"] == pytest.approx(clin["n_episodes"])
@@ -87,7 +91,9 @@ def test_offpolicy_pdf_and_manifest(evaluated):
     pdf = run / m["artifacts"]["evaluation_pdf"]
     text = " ".join(" ".join((p.extract_text() or "") for p in PdfReader(str(pdf)).pages).split())
     assert "Off-policy evaluation" in text and "Calibration of the behaviour model" in text
-    assert "ddqn_constrained" in text and "Support of each policy" in text
+    assert "ddqn_constrained" in text and "Support of each policy" in text and "Rank (1 = best)" in text
+    ess_min = next(iter(out["ope"].values()))["ess_min"]
+    assert f"dashed line ({ess_min:g} episodes)" in text  # the threshold as a reader writes it, not 2.3000000000000003
 
 
 class _Untouchable:

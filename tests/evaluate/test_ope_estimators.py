@@ -154,6 +154,12 @@ def test_ope_estimates_on_a_small_cohort():
                                                      + b["worst_part"])
         assert sum(b["occupancy"]) == pytest.approx(np.mean([np.sum(0.99 ** np.arange((tr.stay_id == s).sum()))
                                                             for s in np.unique(tr.stay_id)]))
+    # every policy carries its rank under the default rule (cds.evaluate.ranking)
+    from cds.evaluate.ranking import RANKING, policy_ranks
+
+    assert {n: e["default"]["rank"] for n, e in est.items()} == policy_ranks(est, SUPPORT_MIN)
+    assert sorted(e["default"]["rank"] for e in est.values()) == [1, 2, 3]
+    assert all(e["default"]["ranking"] == RANKING for e in est.values())
     const = est["constant"]
     assert const["support"] == pytest.approx(const["step_match_share"])
     # the share of episodes the constant policy matches at every step, counted directly

@@ -535,11 +535,18 @@ def report(
             L.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in m["score"]) + " | "
                      + " | ".join(f"{v:.3f}" for v in m["shuffled_control"]) + " |")
         L.append("| chance | " + " | ".join(f"{v:.3f}" for v in al["chance"]) + " | | | |")
+        orc = al["oracle"]
+        L.append("| oracle (the true sensitivities; the ceiling) | " + " | ".join(f"{v:.3f}" for v in orc["score"]) + " | "
+                 + " | ".join(f"{v:.3f}" for v in orc["shuffled_control"]) + " |")
         k3 = al["k"].index(3)
         best = al["methods"]["contrast"]
         ok = best["score"][k3] >= 0.80 and best["score"][k3] - best["shuffled_control"][k3] >= 0.15
         L += ["", f"Target (contrast, k = 3): >= 0.80 and >= 0.15 above its control: **{'met' if ok else 'missed'}** "
-              f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}).", ""]
+              f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}). The oracle ranks by the true "
+              f"sensitivities the truth is built from, so no attribution can score higher: {orc['score'][k3]:.3f} at k = 3, "
+              f"{orc['score'][k3] - orc['shuffled_control'][k3]:+.3f} above its control; on "
+              f"{orc['no_truth_share']:.0%} of the states the true margin moves with no hidden variable (an empty truth, "
+              "where every ranking scores 0).", ""]
     c = faith["completeness"]
     L += [
         f"Completeness (LRP with the {c['attention_rule']} rule through the attention, the default): LRP of Q(s, a*) "

@@ -50,7 +50,10 @@ measure a sensitive hidden variable. Score: the share of the top-k features in t
 beside its chance rate |truth| / F and the **shuffled-action control**: the same top-k
 scored against the truth computed for another state's decision pair (a random
 permutation of the pairs) at this state's hidden state. A ranking that explains the
-decision, not the patient, scores clearly above its control.
+decision, not the patient, scores clearly above its control. The **oracle** ranking
+(``oracle_order``), which reads the true sensitivities themselves, gives the metric's
+ceiling and its control: a state whose true margin moves with no hidden variable has an
+empty truth, where every ranking scores 0.
 """
 
 from __future__ import annotations
@@ -262,6 +265,17 @@ def truth_sets(sensitivity: np.ndarray, measures: np.ndarray, *, share: float = 
     return (sensitive.astype(np.int64) @ measures.T.astype(np.int64)) > 0
 
 
+def oracle_order(sensitivity: np.ndarray, measures: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(N, F) the ranking of a reader who knows the true dynamics: the state's truth first, each
+    feature by the summed sensitivity (relative to the state's largest) of the hidden variables
+    it measures, then the others by the same sum; ties by feature index. The metric's ceiling:
+    no attribution of the model can score higher."""
+    top = sensitivity.max(axis=1, keepdims=True)
+    rel = np.divide(sensitivity, top, out=np.zeros_like(sensitivity, dtype=float), where=top > 0)
+    score = rel @ measures.T.astype(float) + truth * (1.0 + measures.shape[1])  # (N, F)
+    return np.argsort(-score, axis=1, kind="stable")
+
+
 def _share_in_truth(order: np.ndarray, truth: np.ndarray, k: int) -> float:
     return float(np.take_along_axis(truth, order[:, :k], axis=1).mean())
 
@@ -296,7 +310,8 @@ def alignment(
     a, b = dec.actions[keep], rest[keep]
     st, pa = truth_state.take(keep), truth_params.take(keep)
     measures = measured_by(st, pa, names)
-    truth = truth_sets(true_sensitivity(st, pa, a, b), measures)
+    sens = true_sensitivity(st, pa, a, b)
+    truth = truth_sets(sens, measures)
     rng = np.random.default_rng(seed)
     perm = rng.permutation(len(keep))
     control = truth_sets(true_sensitivity(st, pa, a[perm], b[perm]), measures)
@@ -324,6 +339,10 @@ def alignment(
             "score": [_share_in_truth(o, truth, k) for k in ks],
             "shuffled_control": [_share_in_truth(o, control, k) for k in ks],
         }
+    o = oracle_order(sens, measures, truth)
+    out["oracle"] = {"score": [_share_in_truth(o, truth, k) for k in ks],
+                     "shuffled_control": [_share_in_truth(o, control, k) for k in ks],
+                     "no_truth_share": float((~truth.any(axis=1)).mean())}
     return out
 
 

@@ -76,3 +76,18 @@ def test_margin_relevance_beats_the_baselines_on_margin_deletion(small):
     assert m["contrast"]["area_margin"] > 0
     assert abs(m["random"]["area_margin"]) < 0.25 * m["contrast"]["area_margin"]
     assert all(x <= y + 1e-12 for x, y in zip(m["contrast"]["lerf"]["margin_change"], ours))
+
+
+def test_oracle_order_by_hand():
+    from cds.explain.faithfulness import oracle_order
+
+    sens = np.array([[1.0, 0.4, 0.0], [0.2, 0.3, 0.0], [0.0, 0.0, 0.0]])
+    measures = np.array([[1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1]], bool)
+    truth = truth_sets(sens, measures, share=0.5)
+    order = oracle_order(sens, measures, truth)
+    # row 0: truth {0, 2}; feature 2 measures both hidden 0 (1.0) and 1 (0.4): 2, 0, then 1 (0.4), 3 (0)
+    # row 1: truth {0, 1, 2}; relative sensitivities 2/3 and 1: 2 (5/3), 1 (1), 0 (2/3), then 3
+    # row 2: no truth, nothing moves: feature order
+    assert order.tolist() == [[2, 0, 1, 3], [2, 1, 0, 3], [0, 1, 2, 3]]
+    # its top-k lie in the truth wherever the truth holds k features
+    assert np.take_along_axis(truth, order[:, :2], axis=1).tolist() == [[True, True], [True, True], [False, False]]

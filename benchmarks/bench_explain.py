@@ -542,9 +542,11 @@ def report(
         best = al["methods"]["contrast"]
         ok = best["score"][k3] >= 0.80 and best["score"][k3] - best["shuffled_control"][k3] >= 0.15
         L += ["", f"Target (contrast, k = 3): >= 0.80 and >= 0.15 above its control: **{'met' if ok else 'missed'}** "
-              f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}). The oracle ranks by the true "
-              f"sensitivities the truth is built from, so no attribution can score higher: {orc['score'][k3]:.3f} at k = 3, "
-              f"{orc['score'][k3] - orc['shuffled_control'][k3]:+.3f} above its control; on "
+              f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}). The oracle reads the true "
+              "sensitivities the truth is built from and puts the truth's most specific features first (those measuring "
+              f"the fewest hidden variables): no ranking can score higher; it scores {orc['score'][k3]:.3f} at k = 3, "
+              f"{orc['score'][k3] - orc['shuffled_control'][k3]:+.3f} above its control, so the goal is within the "
+              "metric's reach; on "
               f"{orc['no_truth_share']:.0%} of the states the true margin moves with no hidden variable (an empty truth, "
               "where every ranking scores 0).", ""]
     c = faith["completeness"]

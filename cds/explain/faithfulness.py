@@ -51,9 +51,10 @@ beside its chance rate |truth| / F and the **shuffled-action control**: the same
 scored against the truth computed for another state's decision pair (a random
 permutation of the pairs) at this state's hidden state. A ranking that explains the
 decision, not the patient, scores clearly above its control. The **oracle** ranking
-(``oracle_order``), which reads the true sensitivities themselves, gives the metric's
-ceiling and its control: a state whose true margin moves with no hidden variable has an
-empty truth, where every ranking scores 0.
+(``oracle_order``), which reads the true sensitivities themselves and puts the truth's most
+specific features first, gives the metric's ceiling and shows how far above its control a
+ranking can get: a state whose true margin moves with no hidden variable has an empty
+truth, where every ranking scores 0.
 """
 
 from __future__ import annotations
@@ -266,13 +267,18 @@ def truth_sets(sensitivity: np.ndarray, measures: np.ndarray, *, share: float = 
 
 
 def oracle_order(sensitivity: np.ndarray, measures: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """(N, F) the ranking of a reader who knows the true dynamics: the state's truth first, each
-    feature by the summed sensitivity (relative to the state's largest) of the hidden variables
-    it measures, then the others by the same sum; ties by feature index. The metric's ceiling:
-    no attribution of the model can score higher."""
+    """(N, F) the ranking of a reader who knows the true dynamics: the state's truth first, and
+    within it the most specific features first (those measuring the fewest hidden variables,
+    which other decision pairs' truths hold least often), then by the summed sensitivity
+    (relative to the state's largest) of the hidden variables a feature measures; ties by
+    feature index. Its score is the metric's ceiling: no ranking puts more of its top k in the
+    truth."""
     top = sensitivity.max(axis=1, keepdims=True)
     rel = np.divide(sensitivity, top, out=np.zeros_like(sensitivity, dtype=float), where=top > 0)
-    score = rel @ measures.T.astype(float) + truth * (1.0 + measures.shape[1])  # (N, F)
+    summed = rel @ measures.T.astype(float)  # (N, F), each in [0, H]
+    H = measures.shape[1]
+    specific = (H - measures.sum(axis=1))[None, :] * (H + 1.0)  # outranks any summed sensitivity
+    score = truth * (H + 1.0) ** 2 + specific + summed
     return np.argsort(-score, axis=1, kind="stable")
 
 

@@ -85,9 +85,10 @@ def test_oracle_order_by_hand():
     measures = np.array([[1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1]], bool)
     truth = truth_sets(sens, measures, share=0.5)
     order = oracle_order(sens, measures, truth)
-    # row 0: truth {0, 2}; feature 2 measures both hidden 0 (1.0) and 1 (0.4): 2, 0, then 1 (0.4), 3 (0)
-    # row 1: truth {0, 1, 2}; relative sensitivities 2/3 and 1: 2 (5/3), 1 (1), 0 (2/3), then 3
-    # row 2: no truth, nothing moves: feature order
-    assert order.tolist() == [[2, 0, 1, 3], [2, 1, 0, 3], [0, 1, 2, 3]]
+    # features 0, 1 and 3 measure one hidden variable each, feature 2 two (less specific)
+    # row 0: truth {0, 2}: 0 (specific), 2; then 1 (sensitivity 0.4), 3 (0)
+    # row 1: truth {0, 1, 2}; relative sensitivities 2/3 (hidden 0) and 1 (hidden 1): 1, 0, then 2; then 3
+    # row 2: no truth, nothing moves: the specific features in index order, then 2
+    assert order.tolist() == [[0, 2, 1, 3], [1, 0, 2, 3], [0, 1, 3, 2]]
     # its top-k lie in the truth wherever the truth holds k features
     assert np.take_along_axis(truth, order[:, :2], axis=1).tolist() == [[True, True], [True, True], [False, False]]

@@ -535,14 +535,14 @@ def report(
             L.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in m["score"]) + " | "
                      + " | ".join(f"{v:.3f}" for v in m["shuffled_control"]) + " |")
         L.append("| chance | " + " | ".join(f"{v:.3f}" for v in al["chance"]) + " | | | |")
-        orc = al["oracle"]
-        L.append("| oracle (the true sensitivities; the ceiling) | " + " | ".join(f"{v:.3f}" for v in orc["score"]) + " | "
+        orc = al["ceiling"]
+        L.append("| ceiling (a ranking that reads the true sensitivities) | " + " | ".join(f"{v:.3f}" for v in orc["score"]) + " | "
                  + " | ".join(f"{v:.3f}" for v in orc["shuffled_control"]) + " |")
         k3 = al["k"].index(3)
         best = al["methods"]["contrast"]
         ok = best["score"][k3] >= 0.80 and best["score"][k3] - best["shuffled_control"][k3] >= 0.15
         L += ["", f"Target (contrast, k = 3): >= 0.80 and >= 0.15 above its control: **{'met' if ok else 'missed'}** "
-              f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}). The oracle reads the true "
+              f"({best['score'][k3]:.3f} vs control {best['shuffled_control'][k3]:.3f}). The ceiling ranking reads the true "
               "sensitivities the truth is built from and puts the truth's most specific features first (those measuring "
               f"the fewest hidden variables): no ranking can score higher; it scores {orc['score'][k3]:.3f} at k = 3, "
               f"{orc['score'][k3] - orc['shuffled_control'][k3]:+.3f} above its control, so the goal is within the "

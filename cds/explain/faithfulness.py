@@ -50,8 +50,8 @@ measure a sensitive hidden variable. Score: the share of the top-k features in t
 beside its chance rate |truth| / F and the **shuffled-action control**: the same top-k
 scored against the truth computed for another state's decision pair (a random
 permutation of the pairs) at this state's hidden state. A ranking that explains the
-decision, not the patient, scores clearly above its control. The **oracle** ranking
-(``oracle_order``), which reads the true sensitivities themselves and puts the truth's most
+decision, not the patient, scores clearly above its control. The **ceiling** ranking
+(``ceiling_order``), which reads the true sensitivities themselves and puts the truth's most
 specific features first, gives the metric's ceiling and shows how far above its control a
 ranking can get: a state whose true margin moves with no hidden variable has an empty
 truth, where every ranking scores 0.
@@ -266,7 +266,7 @@ def truth_sets(sensitivity: np.ndarray, measures: np.ndarray, *, share: float = 
     return (sensitive.astype(np.int64) @ measures.T.astype(np.int64)) > 0
 
 
-def oracle_order(sensitivity: np.ndarray, measures: np.ndarray, truth: np.ndarray) -> np.ndarray:
+def ceiling_order(sensitivity: np.ndarray, measures: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """(N, F) the ranking of a reader who knows the true dynamics: the state's truth first, and
     within it the most specific features first (those measuring the fewest hidden variables,
     which other decision pairs' truths hold least often), then by the summed sensitivity
@@ -345,8 +345,8 @@ def alignment(
             "score": [_share_in_truth(o, truth, k) for k in ks],
             "shuffled_control": [_share_in_truth(o, control, k) for k in ks],
         }
-    o = oracle_order(sens, measures, truth)
-    out["oracle"] = {"score": [_share_in_truth(o, truth, k) for k in ks],
+    o = ceiling_order(sens, measures, truth)
+    out["ceiling"] = {"score": [_share_in_truth(o, truth, k) for k in ks],
                      "shuffled_control": [_share_in_truth(o, control, k) for k in ks],
                      "no_truth_share": float((~truth.any(axis=1)).mean())}
     return out

@@ -432,11 +432,11 @@ def test_alignment_scores_an_extra_ranking_like_the_built_in_one(ctx):
     out = alignment(ex, C, scaled=S, truth_state=truth[0], truth_params=truth[1], ks=(1, 3),
                     extra={"same": margin.relevance})
     assert out["methods"]["same"] == out["methods"]["contrast"]
-    # the oracle ranking bounds every ranking: its score is the share of states whose truth holds k features
-    assert all(0 < x <= 1 for x in out["oracle"]["score"])
+    # the ceiling ranking bounds every ranking: its score is the share of states whose truth holds k features
+    assert all(0 < x <= 1 for x in out["ceiling"]["score"])
     for i in range(len(out["k"])):
-        assert all(m["score"][i] <= out["oracle"]["score"][i] + 1e-12 for m in out["methods"].values())
-    assert out["oracle"]["score"][0] == pytest.approx(1 - out["oracle"]["no_truth_share"])
+        assert all(m["score"][i] <= out["ceiling"]["score"][i] + 1e-12 for m in out["methods"].values())
+    assert out["ceiling"]["score"][0] == pytest.approx(1 - out["ceiling"]["no_truth_share"])
 
 
 def test_text_shows_the_complete_attribution(ctx):

@@ -78,13 +78,13 @@ def test_margin_relevance_beats_the_baselines_on_margin_deletion(small):
     assert all(x <= y + 1e-12 for x, y in zip(m["contrast"]["lerf"]["margin_change"], ours))
 
 
-def test_oracle_order_by_hand():
-    from cds.explain.faithfulness import oracle_order
+def test_ceiling_order_by_hand():
+    from cds.explain.faithfulness import ceiling_order
 
     sens = np.array([[1.0, 0.4, 0.0], [0.2, 0.3, 0.0], [0.0, 0.0, 0.0]])
     measures = np.array([[1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 1]], bool)
     truth = truth_sets(sens, measures, share=0.5)
-    order = oracle_order(sens, measures, truth)
+    order = ceiling_order(sens, measures, truth)
     # features 0, 1 and 3 measure one hidden variable each, feature 2 two (less specific)
     # row 0: truth {0, 2}: 0 (specific), 2; then 1 (sensitivity 0.4), 3 (0)
     # row 1: truth {0, 1, 2}; relative sensitivities 2/3 (hidden 0) and 1 (hidden 1): 1, 0, then 2; then 3

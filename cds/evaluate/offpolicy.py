@@ -8,8 +8,8 @@ compares, on the test split,
 - ``bc``: behaviour cloning, the greedy action of the behaviour model;
 - ``ddqn``: our DDQN on the training transitions, with the run's step budget, no constraint;
 - ``ddqn_constrained``: the same with the BCQ-style behaviour constraint; its threshold and its
-  stopping point (half or all of the step budget) are chosen by OPE on the validation split
-  (:func:`select_on_validation`), never on the test split;
+  stopping point (half or all of the step budget) are chosen by the default estimator's rank on
+  the validation split (:func:`select_on_validation`), never on the test split;
 - ``hybrid``: the run's model.
 
 Every row carries the estimators of cds.evaluate.ope with intervals that resample patients and
@@ -39,11 +39,13 @@ from ..rl.model_io import load_model, save_model
 from ..runs import load_policy
 from . import ope
 from .contenders import cached_baseline
+from .ranking import RANKING
 
 POLICIES = ("clinician", "bc", "ddqn", "ddqn_constrained", "hybrid")
 THRESHOLDS = (0.1, 0.3, 0.5)  # the BCQ thresholds tried for ddqn_constrained
 SNAPSHOTS = 2  # early stopping: each is also tried after half of its step budget
 SELECTION_SPLIT = "val"
+SELECTION_FQE_BOOT = 100  # refits behind the validation lower bounds that the rank of a withheld candidate uses
 ERR_THRESHOLDS = "select_on_validation: thresholds must be numbers in (0, 1], got {value!r}"
 
 
@@ -118,19 +120,25 @@ def _train_ddqn(prep, folder: Path, *, preset_name: str, lcfg, n_actions: int, t
     return learner, {k: info[k] for k in ("train_s", "cached", "steps")}, snaps
 
 
-def select_on_validation(candidates: dict, prep, cohort, *, gamma: float, seed: int, fqe_boot: int = 0,
-                         estimator: str = ope.DEFAULT_ESTIMATOR) -> dict:
-    """The candidate with the highest ``estimator`` estimate on the validation split.
+def select_on_validation(candidates: dict, prep, cohort, *, gamma: float, seed: int,
+                         fqe_boot: int = SELECTION_FQE_BOOT) -> dict:
+    """The candidate the default estimator ranks first on the validation split.
 
-    ``candidates``: label -> fn(clinical, scaled) -> actions. Only ``prep.train`` (the FQE fit)
-    and ``prep.val`` (the estimate) are read: the test split is left for the final figures.
-    Returns the chosen label and every candidate's validation estimate.
+    ``candidates``: label -> fn(clinical, scaled) -> actions. The rank is the one `cds evaluate`
+    reports (cds.evaluate.ranking: the FQE point estimate where the candidate's support is enough,
+    its one-sided lower bound where it is not), so a candidate is never chosen on an extrapolated
+    value; ties go to the higher point estimate. Only ``prep.train`` (the FQE fit and its
+    ``fqe_boot`` refits) and ``prep.val`` (the estimate) are read: the test split is left for the
+    final figures. Returns the chosen label and every candidate's validation figures.
     """
     est = ope.ope_estimates(prep, cohort, candidates, split=SELECTION_SPLIT, gamma=gamma, n_boot=0,
                             fqe_boot=fqe_boot, seed=seed)
-    scores = {k: float(e["raw"][estimator]) for k, e in est.items()}
-    best = max(scores, key=lambda k: scores[k])
-    return {"chosen": best, "estimator": estimator, "split": SELECTION_SPLIT, "scores": scores,
+    scores = {k: float(e["raw"][ope.DEFAULT_ESTIMATOR]) for k, e in est.items()}
+    ranks = {k: int(e["default"]["rank"]) for k, e in est.items()}
+    best = min(scores, key=lambda k: (ranks[k], -scores[k]))
+    return {"chosen": best, "estimator": ope.DEFAULT_ESTIMATOR, "split": SELECTION_SPLIT, "ranking": RANKING,
+            "scores": scores, "ranks": ranks, "support": {k: e["support"] for k, e in est.items()},
+            "lower_bounds": {k: e["default"]["lower_bound"] for k, e in est.items()},
             "ess": {k: e["ess"] for k, e in est.items()}}
 
 
@@ -174,7 +182,7 @@ def offpolicy_policies(run_dir: Path, manifest: dict, cohort, prep, *, gamma: fl
     chosen_pol, chosen_info = constrained[selection["chosen"]]
     info["ddqn_constrained"] = {"kind": f"cds DDQN with the BCQ constraint, threshold {chosen_info['threshold']:g} "
                                         f"and {chosen_info['steps']} gradient steps chosen by "
-                                        f"{selection['estimator'].upper()} on the validation split",
+                                        f"the {selection['estimator'].upper()} rank on the validation split",
                                 **chosen_info, "threshold": float(chosen_info["threshold"])}
     info["hybrid"] = {"kind": "the run's model", "algo": lcfg.algo, "shield": bool(hybrid.shield)}
     ddqn_pol = ModelPolicy(ddqn, prep.featurizer, shield=False)

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from ..reports import figure_data_uri, new_figure, render_pdf
-from .ope import ESS_MIN
+from .ope import ESS_MIN, SUPPORT_MIN
 
 TEMPLATE = "evaluation.html"
 METRIC_LABELS = {"tcr": "TCR", "survival": "Survival", "ss": "SS", "er": "ER", "value": "Value"}
@@ -310,8 +310,11 @@ def offpolicy_context(ev: dict) -> dict:
         "scope": scope, "ope": ope_rows(ev), "ess_min": "—" if threshold is None else f"{threshold:g}",
         "figures": {"support": support_figure(ev["ope"], threshold=threshold)},
         "kinds": [{"name": n, "kind": e.get("kind", "")} for n, e in ev["ope"].items()],
-        "selection": sel,
+        "selection": sel, "support_min": f"{SUPPORT_MIN:g}",
         "selection_rows": [{"label": k, "score": _num(v), "ess": _num(sel["ess"][k], 1),
+                            "support": _num((sel.get("support") or {}).get(k), 2),
+                            "lower_bound": _num((sel.get("lower_bounds") or {}).get(k)),
+                            "rank": (sel.get("ranks") or {}).get(k, "—"),
                             "chosen": "yes" if k == sel["chosen"] else ""} for k, v in sel["scores"].items()],
         "behaviour_source": ("logged in the cohort" if behaviour["source"] == "logged"
                              else "estimated by a behaviour model (calibration in section 4)"),

@@ -15,7 +15,7 @@ from cds.cohort.examples import aiclinician_example
 from cds.evaluate.evaluate import ERR_TUNE_IMPORTED
 from cds.evaluate.offpolicy import POLICIES, THRESHOLDS, select_on_validation
 from cds.evaluate.ope import ESTIMATORS, IS_ESTIMATORS, SUPPORT_MIN
-from cds.evaluate.ranking import policy_ranks
+from cds.evaluate.ranking import order_key, policy_ranks, ranks
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,10 @@ def test_offpolicy_table_json(evaluated):
     cands = [k.split("@") for k in sel["scores"]]
     assert sel["split"] == "val" and {float(t) for t, _ in cands} == set(THRESHOLDS)
     assert all(0 < int(s) <= 200 for _, s in cands) and {f"{t:g}@200" for t in THRESHOLDS} <= set(sel["scores"])
-    assert sel["chosen"] == max(sel["scores"], key=sel["scores"].get)
+    # the chosen candidate is the one the default's rank puts first (ties to the higher point estimate)
+    assert sel["ranking"] == "mixed" and set(sel["ranks"]) == set(sel["scores"]) == set(sel["support"])
+    assert sel["chosen"] == min(sel["scores"], key=lambda k: (sel["ranks"][k], -sel["scores"][k]))
+    assert sel["ranks"][sel["chosen"]] == 1 and all(isinstance(v, float) for v in sel["lower_bounds"].values())
     t, s = sel["chosen"].split("@")
     assert out["ope"]["ddqn_constrained"]["threshold"] == float(t) and out["ope"]["ddqn_constrained"]["steps"] == int(s)
 
@@ -114,4 +117,12 @@ def test_selection_never_reads_the_test_split():
     a = select_on_validation(cands, blind, cohort, gamma=0.99, seed=0)
     # and the choice is the one a fresh call makes with the test split present
     assert a == select_on_validation(cands, prep, cohort, gamma=0.99, seed=0)
-    assert a["chosen"] == max(a["scores"], key=a["scores"].get) and a["split"] == "val"
+    assert a["split"] == "val"
+    # the rank: the point estimate where supported, the lower bound where not (cds.evaluate.ranking)
+    keys = {k: order_key(a["scores"][k], a["lower_bounds"][k], a["support"][k] >= SUPPORT_MIN) for k in cands}
+    assert a["ranks"] == ranks(keys)
+    assert a["chosen"] == min(cands, key=lambda k: (a["ranks"][k], -a["scores"][k]))
+    # here the constant action 3 has the highest FQE value but is below the support threshold: it is
+    # placed by its lower bound, and the supported constant 7 is chosen (the raw maximum would pick 3)
+    assert max(a["scores"], key=a["scores"].get) == "3" and a["support"]["3"] < SUPPORT_MIN
+    assert a["chosen"] == "7"

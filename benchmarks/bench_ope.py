@@ -460,7 +460,7 @@ and estimates every policy on the test split
 - `cds evaluate` took {eval_s:.0f} s wall ({meter.cpu:.0f} s CPU of its child processes and itself; hypervisor steal {steal}) on the shared
   2-core machine: baselines {ev['timings']['baselines_s']:.0f} s, OPE {ev['timings']['ope_s']:.0f} s. Exit code 0.
 - Selection on validation: threshold@steps {ev['selection']['chosen']} (FQE on the validation split, support, rank:
-  {', '.join(f"{k}: {v:.3f}, {ev['selection']['support'][k]:.2f}, {ev['selection']['ranks'][k]}" for k, v in ev['selection']['scores'].items())}).
+  {', '.join(f"{k}: {v:.3f}, {ev['selection']['support'][k]:.3g}, {ev['selection']['ranks'][k]}" for k, v in ev['selection']['scores'].items())}).
 - Behaviour model calibration (validation split): log loss {cal['log_loss']:.3f}, Brier {cal['brier']:.3f}, class-wise ECE {cal['ece']:.4f}.
 """
     print(body)

@@ -334,11 +334,21 @@ DEFAULT_FQE_BOOT = 100
 # the default (model-based) estimate is withheld when the logged action equals the policy's on fewer than
 # this share of the evaluated steps: an estimate of E_s[pi_b(pi(s) | s)], the policy's support in the data
 SUPPORT_MIN = 0.1
-UNSUPPORTED = "insufficient support (step match {support:.2f} < {threshold:.2f})"
+UNSUPPORTED = "insufficient support ({support} < {threshold:g})"
 HCOPE_CLIP = 10.0
 # the multiplier of the bias allowance (fqe_bias.half_width), chosen on a second cohort (synth_4000, seed 7;
 # benchmarks/RESULTS.md "Choosing the bias multiplier"), not on the synth_8000 benchmark that reports coverage
 BIAS_KAPPA = 2.0
+
+
+def digits_below(x: float, threshold: float) -> str:
+    """``x`` (< ``threshold``) with the fewest decimals, at least 2, that still read below the
+    threshold: 0.0996 against 0.1 is "0.0996", not "0.10"."""
+    for d in range(2, 10):
+        text = f"{x:.{d}f}"
+        if float(text) < threshold:
+            return text
+    return repr(float(x))
 
 
 def _as_mixture(p) -> Mixture:
@@ -518,7 +528,8 @@ def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, sp
         support = beta + (1 - beta) * res["step_match_share"]
         res["support"] = float(support)
         # the point estimate extrapolates where the clinicians seldom take the policy's action
-        value = (UNSUPPORTED.format(support=support, threshold=SUPPORT_MIN) if support < SUPPORT_MIN
+        value = (UNSUPPORTED.format(support=digits_below(support, SUPPORT_MIN), threshold=SUPPORT_MIN)
+                 if support < SUPPORT_MIN
                  else res["fqe"])
         res["default"] = {"estimator": DEFAULT_ESTIMATOR, "value": value, "raw": res["fqe"], "ci": ci, "ci_fit": fit_ci,
                           "lower_bound": lb, "bias_half_width": bias["half_width"]}

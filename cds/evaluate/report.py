@@ -22,6 +22,11 @@ def _num(x: Any, digits: int = 3) -> str:
     return f"{x:.{digits}f}"
 
 
+def _sig(x: Any) -> str:
+    """Three significant digits: a support of 0.0996 reads "0.0996", not "0.10" (the threshold)."""
+    return "—" if x is None else f"{x:.3g}"
+
+
 def _ci(ci: Any, digits: int = 3) -> str:
     if not ci or ci[0] is None or ci[1] is None:
         return "—"
@@ -312,7 +317,7 @@ def offpolicy_context(ev: dict) -> dict:
         "kinds": [{"name": n, "kind": e.get("kind", "")} for n, e in ev["ope"].items()],
         "selection": sel, "support_min": f"{SUPPORT_MIN:g}",
         "selection_rows": [{"label": k, "score": _num(v), "ess": _num(sel["ess"][k], 1),
-                            "support": _num((sel.get("support") or {}).get(k), 2),
+                            "support": _sig((sel.get("support") or {}).get(k)),
                             "lower_bound": _num((sel.get("lower_bounds") or {}).get(k)),
                             "rank": (sel.get("ranks") or {}).get(k, "—"),
                             "chosen": "yes" if k == sel["chosen"] else ""} for k, v in sel["scores"].items()],

@@ -135,13 +135,14 @@ def test_ope_estimates_on_a_small_cohort():
         assert clin[k] == pytest.approx(G.mean())
     # support: the behaviour part counts as matched; below SUPPORT_MIN the default (FQE) is withheld
     from cds.evaluate import fqe_bias
-    from cds.evaluate.ope import BIAS_KAPPA, SUPPORT_MIN, UNSUPPORTED
+    from cds.evaluate.ope import BIAS_KAPPA, SUPPORT_MIN, UNSUPPORTED, digits_below
 
     assert clin["support"] == 1.0 and clin["default"]["value"] == clin["fqe"]
     for e in est.values():
         d, b = e["default"], e["fqe_bias"]
         if e["support"] < SUPPORT_MIN:
-            assert d["value"] == UNSUPPORTED.format(support=e["support"], threshold=SUPPORT_MIN)
+            assert d["value"] == UNSUPPORTED.format(support=digits_below(e["support"], SUPPORT_MIN),
+                                                    threshold=SUPPORT_MIN)
             assert isinstance(e["fqe"], float)
         else:
             assert d["value"] == e["fqe"]
@@ -170,3 +171,11 @@ def test_ope_estimates_on_a_small_cohort():
                           ess_min=5.0)
     assert again["constant"]["raw"] == const["raw"]
     assert again["constant"]["fqe_ci"] == const["fqe_ci"]
+
+
+def test_support_is_printed_visibly_below_the_threshold():
+    from cds.evaluate.ope import UNSUPPORTED, digits_below
+
+    assert digits_below(0.05, 0.1) == "0.05" and digits_below(0.0996, 0.1) == "0.0996"
+    assert digits_below(0.0999999, 0.1) == "0.0999999" and digits_below(0.0, 0.1) == "0.00"
+    assert UNSUPPORTED.format(support=digits_below(0.0996, 0.1), threshold=0.1) == "insufficient support (0.0996 < 0.1)"

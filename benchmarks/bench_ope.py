@@ -404,6 +404,7 @@ The point estimate is withheld ("insufficient support") below support {SUPPORT_M
 
 def imported_main(argv) -> None:
     from cds.cohort.examples import aiclinician_example
+    from cds.evaluate.ope import SUPPORT_MIN, support_text
 
     """`python benchmarks/bench_ope.py imported --stays 8000 --steps 2000`: `cds evaluate` on an
     AI-Clinician cohort (no simulator), timed."""
@@ -449,7 +450,7 @@ def imported_main(argv) -> None:
 `cds cohort import --format aiclinician`, `cds train --steps {args.steps} --no-reports` ({train_s:.0f} s), then
 `cds evaluate --run RUN --json`, which trains ddqn and ddqn with the constraint at three thresholds with the same
 step budget, selects the threshold and the stopping point (half or all of the budget) by the rank of FQE on the validation split
-(the point estimate where support >= 0.1, the lower bound where not)
+(the point estimate where support >= {SUPPORT_MIN:g}, the lower bound where not)
 and estimates every policy on the test split
 ({ev['scope']['test_patients']} patients).
 
@@ -460,7 +461,7 @@ and estimates every policy on the test split
 - `cds evaluate` took {eval_s:.0f} s wall ({meter.cpu:.0f} s CPU of its child processes and itself; hypervisor steal {steal}) on the shared
   2-core machine: baselines {ev['timings']['baselines_s']:.0f} s, OPE {ev['timings']['ope_s']:.0f} s. Exit code 0.
 - Selection on validation: threshold@steps {ev['selection']['chosen']} (FQE on the validation split, support, rank:
-  {', '.join(f"{k}: {v:.3f}, {ev['selection']['support'][k]:.3g}, {ev['selection']['ranks'][k]}" for k, v in ev['selection']['scores'].items())}).
+  {', '.join(f"{k}: {v:.3f}, {support_text(ev['selection']['support'][k])}, {ev['selection']['ranks'][k]}" for k, v in ev['selection']['scores'].items())}).
 - Behaviour model calibration (validation split): log loss {cal['log_loss']:.3f}, Brier {cal['brier']:.3f}, class-wise ECE {cal['ece']:.4f}.
 """
     print(body)

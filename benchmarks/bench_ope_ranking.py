@@ -40,6 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _results import update_section  # noqa: E402
+from bench_ope import covers  # noqa: E402
 
 from cds.evaluate.ranking import RANKING, RULES, order_key, ranks  # noqa: E402
 
@@ -58,7 +59,7 @@ def spearman(policies: dict, rule: str, support_min: float) -> float:
 def choose(rhos: dict[str, list[float]]) -> str:
     med = {r: statistics.median(v) for r, v in rhos.items()}
     best = max(med.values())
-    return next(r for r in RULES if r in med and med[r] >= best - TIE)
+    return next(r for r in RULES if med[r] >= best - TIE)
 
 
 def main() -> None:
@@ -92,21 +93,20 @@ def main() -> None:
     rhos = {r: [spearman(d["policies"], r, SUPPORT_MIN) for d in fresh] for r in RULES}
     chosen = choose(rhos)
     rows, checks = [], []
-    for d in fresh:
+    for i, d in enumerate(fresh):
         pol = d["policies"]
         seed = d["cohort_meta"]["spec"]["seed"]
         withheld = [n for n, p in pol.items() if p["support"] < SUPPORT_MIN]
         kept = [n for n in pol if n not in withheld]
-        cov = sum(p["default_ci"][0] <= p["truth"] <= p["default_ci"][1] for p in pol.values())
+        cov = sum(covers(p["default_ci"], p["truth"]) for p in pol.values())
         mae = statistics.mean(abs(pol[n]["fqe"] - pol[n]["truth"]) for n in kept)
-        i = fresh.index(d)
         true_rank = ranks({n: (0.0, p["truth"]) for n, p in pol.items()})
         rows.append(f"| `{d['run']}` (seed {seed}) | " + " | ".join(f"{rhos[r][i]:+.3f}" for r in RULES)
                     + " | " + ", ".join(f"{n} ({true_rank[n]})" for n in withheld) + " |")
-        missed = [n for n, p in pol.items() if not p["default_ci"][0] <= p["truth"] <= p["default_ci"][1]]
+        missed = [n for n, p in pol.items() if not covers(p["default_ci"], p["truth"])]
         checks.append(f"| seed {seed} | {cov}/{len(pol)} | {', '.join(missed) or '—'} | {mae:.3f} ({len(kept)}) | "
                       f"{max(abs(pol[n]['fqe'] - pol[n]['truth']) for n in kept):.3f} |")
-    total_cov = sum(p["default_ci"][0] <= p["truth"] <= p["default_ci"][1] for d in fresh for p in d["policies"].values())
+    total_cov = sum(covers(p["default_ci"], p["truth"]) for d in fresh for p in d["policies"].values())
     total_n = sum(len(d["policies"]) for d in fresh)
     med = " | ".join(f"**{statistics.median(rhos[r]):+.3f}**" for r in RULES)
     body = f"""`python benchmarks/bench_ope_ranking.py {' '.join(f'--run RUN{i + 3} --cohort COHORT{i + 3}' for i in range(len(fresh)))} --n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps}`

@@ -351,6 +351,12 @@ def digits_below(x: float, threshold: float) -> str:
     return repr(float(x))
 
 
+def support_text(support: float) -> str:
+    """A policy's support as the reports print it: two decimals, or more below ``SUPPORT_MIN``
+    so that a withheld policy's support never reads as the threshold (:func:`digits_below`)."""
+    return digits_below(support, SUPPORT_MIN) if support < SUPPORT_MIN else f"{support:.2f}"
+
+
 def _as_mixture(p) -> Mixture:
     return p if isinstance(p, Mixture) else Mixture(p, 0.0)
 
@@ -528,7 +534,7 @@ def _ope_estimates(prep, cohort, policies: Mapping[str, Policy | Mixture], *, sp
         support = beta + (1 - beta) * res["step_match_share"]
         res["support"] = float(support)
         # the point estimate extrapolates where the clinicians seldom take the policy's action
-        value = (UNSUPPORTED.format(support=digits_below(support, SUPPORT_MIN), threshold=SUPPORT_MIN)
+        value = (UNSUPPORTED.format(support=support_text(support), threshold=SUPPORT_MIN)
                  if support < SUPPORT_MIN
                  else res["fqe"])
         res["default"] = {"estimator": DEFAULT_ESTIMATOR, "value": value, "raw": res["fqe"], "ci": ci, "ci_fit": fit_ci,

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from ..reports import figure_data_uri, new_figure, render_pdf
-from .ope import ESS_MIN, SUPPORT_MIN
+from .ope import ESS_MIN, SUPPORT_MIN, support_text
 
 TEMPLATE = "evaluation.html"
 METRIC_LABELS = {"tcr": "TCR", "survival": "Survival", "ss": "SS", "er": "ER", "value": "Value"}
@@ -22,9 +22,8 @@ def _num(x: Any, digits: int = 3) -> str:
     return f"{x:.{digits}f}"
 
 
-def _sig(x: Any) -> str:
-    """Three significant digits: a support of 0.0996 reads "0.0996", not "0.10" (the threshold)."""
-    return "—" if x is None else f"{x:.3g}"
+def _support(x: Any) -> str:
+    return "—" if x is None else support_text(x)
 
 
 def _ci(ci: Any, digits: int = 3) -> str:
@@ -317,7 +316,7 @@ def offpolicy_context(ev: dict) -> dict:
         "kinds": [{"name": n, "kind": e.get("kind", "")} for n, e in ev["ope"].items()],
         "selection": sel, "support_min": f"{SUPPORT_MIN:g}",
         "selection_rows": [{"label": k, "score": _num(v), "ess": _num(sel["ess"][k], 1),
-                            "support": _sig((sel.get("support") or {}).get(k)),
+                            "support": _support((sel.get("support") or {}).get(k)),
                             "lower_bound": _num((sel.get("lower_bounds") or {}).get(k)),
                             "rank": (sel.get("ranks") or {}).get(k, "—"),
                             "chosen": "yes" if k == sel["chosen"] else ""} for k, v in sel["scores"].items()],

@@ -179,3 +179,6 @@ def test_support_is_printed_visibly_below_the_threshold():
     assert digits_below(0.05, 0.1) == "0.05" and digits_below(0.0996, 0.1) == "0.0996"
     assert digits_below(0.0999999, 0.1) == "0.0999999" and digits_below(0.0, 0.1) == "0.00"
     assert UNSUPPORTED.format(support=digits_below(0.0996, 0.1), threshold=0.1) == "insufficient support (0.0996 < 0.1)"
+    from cds.evaluate.ope import SUPPORT_MIN, support_text
+
+    assert SUPPORT_MIN == 0.1 and support_text(0.0967) == "0.097" and support_text(0.161) == "0.16"

@@ -222,6 +222,40 @@ def tree_figures(ex, train, test) -> dict:
     return out
 
 
+def surrogate_bound(ex, cohort, prep, train, test, n_trees: int = 200, seed: int = 0) -> dict:
+    """How predictable the recommendation is from the rule's inputs at all: a random forest (not
+    a rule a reader can follow) fitted to the same inputs (state + allowed-action flags), the same
+    training states and VIPER weights as the decision tree; shown where its vote share reaches the
+    smallest threshold at which it agrees with >= 95 % of the validation states it covers."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    from cds.explain.pipeline import decision_inputs, split_states
+    from cds.explain.rules import MIN_PRECISION, allowed_viper_weights
+
+    X, tr = decision_inputs(ex, train)
+    Xv, va = decision_inputs(ex, split_states(cohort, prep, "val"))
+    Xt, te = decision_inputs(ex, test)
+    t = time.perf_counter()
+    rf = RandomForestClassifier(n_trees, min_samples_leaf=2, n_jobs=2, random_state=seed).fit(
+        X, tr.actions, sample_weight=allowed_viper_weights(tr.q_values, tr.candidates))
+    fit_s = time.perf_counter() - t
+
+    def votes(Z, y):
+        p = rf.predict_proba(Z)
+        return p.max(axis=1), rf.classes_[p.argmax(axis=1)] == y
+
+    conf_v, agree_v = votes(Xv, va.actions)
+    conf_t, agree_t = votes(Xt, te.actions)
+    grid = np.round(np.arange(0.30, 1.0001, 0.05), 2)
+    ok = [c for c in grid if (conf_v >= c).any() and agree_v[conf_v >= c].mean() >= MIN_PRECISION]
+    c = float(ok[0]) if ok else 1.0
+    shown = conf_t >= c
+    return {"n_trees": n_trees, "fit_s": fit_s, "n": int(len(Xt)), "fidelity": float(agree_t.mean()),
+            "threshold": c, "shown": float(shown.mean()),
+            "agree_shown": float(agree_t[shown].mean()) if shown.any() else float("nan"),
+            "agree_overall": float((agree_t & shown).mean())}
+
+
 def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     from cds.explain import alignment, deletion_curves
     from cds.explain.lrp import LRPNet
@@ -487,6 +521,19 @@ def report(
             L.append(f"| {d} | {v['shown']:.3f} | {v['agree_shown']:.3f} | {v['agree_overall']:.3f} | "
                      f"{v['fidelity']:.3f} | {v['n_leaves']} |")
         L.append("")
+        sb = trees.get("surrogate")
+        if sb:
+            L += [
+                f"How far any rule on these inputs can get: a random forest of {sb['n_trees']} trees (no rule a "
+                "reader can follow) fitted to the same inputs, training states and weights agrees with the "
+                f"recommendation on **{100 * sb['fidelity']:.1f} %** of the test states; shown where its vote share "
+                f"reaches {sb['threshold']:.2f} (the smallest threshold at which it agrees with >= 95 % of the "
+                f"validation states it covers), it covers {100 * sb['shown']:.1f} % at {100 * sb['agree_shown']:.1f} %, "
+                f"overall {100 * sb['agree_overall']:.1f} % (fit {sb['fit_s']:.0f} s). The recommendation is "
+                "predictable from the state and the allowed set on fewer than 90 % of states even without the "
+                "constraint that the predictor be readable.",
+                "",
+            ]
     dl = faith["deletion"]
     L += [
         f"Deletion ({dl['n_states']:,} test states, {dl['n_margin_states']:,} with a runner-up; the top-k features "
@@ -538,6 +585,10 @@ def report(
         orc = al["ceiling"]
         L.append("| ceiling (a ranking that reads the true sensitivities) | " + " | ".join(f"{v:.3f}" for v in orc["score"]) + " | "
                  + " | ".join(f"{v:.3f}" for v in orc["shuffled_control"]) + " |")
+        own = al["model_sensitivity"]
+        L.append(f"| the model's own sensitivity (absolute margin change per SD, each feature moved +-{own['step_sd']:g} SD) | "
+                 + " | ".join(f"{v:.3f}" for v in own["score"]) + " | "
+                 + " | ".join(f"{v:.3f}" for v in own["shuffled_control"]) + " |")
         k3 = al["k"].index(3)
         best = al["methods"]["contrast"]
         ok = best["score"][k3] >= 0.80 and best["score"][k3] - best["shuffled_control"][k3] >= 0.15
@@ -548,7 +599,12 @@ def report(
               f"{orc['score'][k3] - orc['shuffled_control'][k3]:+.3f} above its control, so the goal is within the "
               "metric's reach; on "
               f"{orc['no_truth_share']:.0%} of the states the true margin moves with no hidden variable (an empty truth, "
-              "where every ranking scores 0).", ""]
+              "where every ranking scores 0). The model's own sensitivity ranks the features by how much the "
+              "model's margin moves when each is moved alone, which is what an attribution faithful to this model ranks "
+              f"by locally: it scores {own['score'][k3]:.3f} at k = 3 against its control {own['shuffled_control'][k3]:.3f}"
+              + (": the model's margin itself moves little more with the true drivers of its decision than with "
+                 "another pair's, so the gap lies in what the model responds to, not in how it is explained."
+                 if own["score"][k3] - own["shuffled_control"][k3] < 0.15 else "."), ""]
     c = faith["completeness"]
     L += [
         f"Completeness (LRP with the {c['attention_rule']} rule through the attention, the default): LRP of Q(s, a*) "
@@ -631,6 +687,8 @@ def main() -> None:
     bat["invariance"] = batch_invariance(run, test)
     print(json.dumps({"latency": lat, "batched": bat}, indent=1), file=sys.stderr)
     trees = tree_figures(ex, train, test)
+    trees["surrogate"] = surrogate_bound(ex, cohort, prep, train, test)
+    print(json.dumps(trees["surrogate"]), file=sys.stderr)
     faith = faithfulness(ex, cohort, test, args.faithfulness_states, args.reference_states)
     peer = zennit_peer(repeats=args.repeats)
     metrics = json.loads((run / "explanation.json").read_text())["explanation"]

@@ -54,12 +54,24 @@ class Decision:
 
     @property
     def candidates(self) -> np.ndarray:
-        """(N, A) the actions the Q-network chose among: behaviour-allowed and (if any is) safe."""
+        """(N, A) the actions the Q-network chose among (:func:`candidate_mask`)."""
         allowed = np.ones_like(self.unsafe, dtype=bool) if self.allowed is None else self.allowed
-        ok = allowed & ~self.unsafe
-        none = ~ok.any(axis=1)
-        ok[none] = allowed[none]  # every allowed action unsafe: the shield stands aside
-        return ok
+        return candidate_mask(allowed, self.unsafe)
+
+
+def candidate_mask(allowed: np.ndarray, unsafe: np.ndarray) -> np.ndarray:
+    """(N, A) the actions the recommendation is the best of: those the behaviour constraint kept
+    (``allowed``) and the shield did not mask (``unsafe``). The shield outranks the behaviour
+    constraint: where every kept action is unsafe, the safe actions; only where every action is
+    unsafe does the shield stand aside (the kept actions)."""
+    allowed = np.asarray(allowed, dtype=bool)
+    unsafe = np.asarray(unsafe, dtype=bool)
+    ok = allowed & ~unsafe
+    none = ~ok.any(axis=1)
+    ok[none] = ~unsafe[none]
+    none = ~ok.any(axis=1)
+    ok[none] = allowed[none]
+    return ok
 
 
 def shield_applies(features, n_actions: int) -> bool:
@@ -123,12 +135,7 @@ class ModelPolicy:
             every = np.broadcast_to(np.arange(self.n_actions), (n, self.n_actions))
             unsafe_rules = violations({k: np.asarray(x, dtype=float)[:, None] for k, x in vals.items()}, every)
             unsafe = unsafe_rules.any(axis=-1)
-            ok = allowed & ~unsafe
-            none = ~ok.any(axis=1)  # every allowed action is unsafe: the shield outranks the behaviour constraint
-            ok[none] = ~unsafe[none]
-            none = ~ok.any(axis=1)  # every action is unsafe: no shield for that state
-            ok[none] = allowed[none]
-            actions = np.where(ok, q, -np.inf).argmax(axis=1)
+            actions = np.where(candidate_mask(allowed, unsafe), q, -np.inf).argmax(axis=1)
             viol = unsafe_rules[np.arange(n), greedy]
         else:
             unsafe = np.zeros_like(allowed)

@@ -358,6 +358,9 @@ class ShieldInfo:
     # step 2: the actions the behaviour constraint had kept and the shield removed, with the rules
     # each breaks (the shield's other masked actions were already gone)
     removed: tuple[tuple[int, str, tuple[str, ...]], ...] = ()
+    # the shield removed every action the behaviour constraint kept: the recommendation is the best of
+    # the safe actions the constraint had removed (the shield outranks it; cds.policy.candidate_mask)
+    beyond_behaviour: bool = False
 
     def to_dict(self) -> dict:
         texts = _RULE_TEXT if self.rule_texts is None else self.rule_texts
@@ -372,6 +375,7 @@ class ShieldInfo:
                 {"action": a, "label": label, "rules": [{"rule": r, "text": texts.get(r, r)} for r in rules]}
                 for a, label, rules in self.removed
             ],
+            "beyond_behaviour": self.beyond_behaviour,
         }
 
 
@@ -518,7 +522,13 @@ def decision_sentence(e: "Explanation", *, n_features: int = 2) -> str:
         )
     if e.shield.enabled and e.shield.removed:
         removed = [f"“{label}” ({', '.join(rules)})" for _, label, rules in e.shield.removed]
-        parts.append(f"the safety shield removed {_join(removed)}")
+        if e.shield.beyond_behaviour:
+            n = e.n_candidates
+            among = f"the {n} safe actions" if n and n > 1 else "the safe actions"
+            parts.append(f"the safety shield removed {'it' if len(removed) == 1 else 'all of them'}: "
+                         f"{_join(removed)}, so the choice was among {among} the behaviour constraint had removed")
+        else:
+            parts.append(f"the safety shield removed {_join(removed)}")
     elif e.shield.enabled:
         parts.append("the safety shield removed none of them")
     if e.contrast is not None:
@@ -751,7 +761,9 @@ class Explainer:
                     overridden=overridden[i],
                     violations=tuple(RULE_NAMES[j] for j in range(len(v)) if v[j]),
                     masked_actions=tuple(j for j in range(len(u)) if u[j]),
-                    removed=removed if len(removed) < len(kept) else (),  # all unsafe: the shield stood aside
+                    # every action unsafe: the shield stood aside; every kept one: it outranked the constraint
+                    removed=removed if not all(u) else (),
+                    beyond_behaviour=bool(removed) and len(removed) == len(kept) and not all(u),
                 )
             else:
                 shield = ShieldInfo(

@@ -55,6 +55,12 @@ decision, not the patient, scores clearly above its control. The **ceiling** ran
 specific features first, gives the metric's ceiling and shows how far above its control a
 ranking can get: a state whose true margin moves with no hidden variable has an empty
 truth, where every ranking scores 0.
+The **model's own sensitivity** (``margin_sensitivity``: the central difference of the
+model's margin Q(s, a*) - Q(s, a2) when one scaled feature at a time moves by
++-``MODEL_STEP`` SD, every other input held) is what an attribution faithful to this model
+ranks by, locally. Its alignment tells whether a low score lies in the explanation or in
+the model: a model whose margin does not move with the true drivers cannot be explained as
+moving with them.
 """
 
 from __future__ import annotations
@@ -74,6 +80,7 @@ SENSITIVE_SHARE = 0.5
 # own SD (weaker couplings, e.g. sodium with volume, would make every variable measure everything)
 MEASURE_MIN = 0.3
 NUDGE = 0.1  # hidden-variable nudge, in SDs across the scored states
+MODEL_STEP = 0.1  # the model's own sensitivity: each scaled feature moved by +-0.1 SD
 BASELINES = ("random", "constant", "abs_z")
 
 
@@ -282,6 +289,25 @@ def ceiling_order(sensitivity: np.ndarray, measures: np.ndarray, truth: np.ndarr
     return np.argsort(-score, axis=1, kind="stable")
 
 
+def margin_sensitivity(q_values, scaled: np.ndarray, a: np.ndarray, b: np.ndarray, n_features: int,
+                       *, step: float = MODEL_STEP) -> np.ndarray:
+    """(B, n_features) the model's own sensitivity of its margin: |m(z + step e_j) - m(z - step e_j)|
+    / (2 step) for each of the first ``n_features`` scaled inputs j, with m(z) = Q(z, a) - Q(z, b)
+    and ``q_values`` (B, F) -> (B, A) the model's Q-values (two calls per feature)."""
+    z = np.asarray(scaled)
+    rows = np.arange(len(z))
+    out = np.zeros((len(z), n_features))
+    for j in range(n_features):
+        m = []
+        for sign in (1.0, -1.0):
+            moved = z.copy()
+            moved[:, j] += sign * step
+            q = np.asarray(q_values(moved), dtype=np.float64)
+            m.append(q[rows, a] - q[rows, b])
+        out[:, j] = np.abs(m[0] - m[1]) / (2 * step)
+    return out
+
+
 def _share_in_truth(order: np.ndarray, truth: np.ndarray, k: int) -> float:
     return float(np.take_along_axis(truth, order[:, :k], axis=1).mean())
 
@@ -345,6 +371,12 @@ def alignment(
             "score": [_share_in_truth(o, truth, k) for k in ks],
             "shuffled_control": [_share_in_truth(o, control, k) for k in ks],
         }
+    own = margin_sensitivity(lambda z: explainer.lrp.forward(z.astype(scaled.dtype)).q_values,
+                             scaled[keep], a, b, nc)
+    o = _order(own)
+    out["model_sensitivity"] = {"score": [_share_in_truth(o, truth, k) for k in ks],
+                                "shuffled_control": [_share_in_truth(o, control, k) for k in ks],
+                                "step_sd": MODEL_STEP}
     o = ceiling_order(sens, measures, truth)
     out["ceiling"] = {"score": [_share_in_truth(o, truth, k) for k in ks],
                      "shuffled_control": [_share_in_truth(o, control, k) for k in ks],

@@ -105,6 +105,9 @@ def test_three_layer_decision_matches_the_policy_and_its_filters(ctx, run_dir):
         assert all(r["ratio"] < thr for r in b["removed"])
         np.testing.assert_allclose(b["probs"], probs[i], rtol=1e-5)
         left = [a for a in kept if a not in {r["action"] for r in d["shield"]["removed"]}]
+        if d["shield"]["beyond_behaviour"]:  # every kept action unsafe: the best of the safe ones
+            assert left == []
+            left = [a for a in range(15) if a not in d["shield"]["masked_actions"]]
         for r in d["shield"]["removed"]:
             n_removed += 1
             broken = violations({k: x[i : i + 1] for k, x in vals.items()}, np.array([r["action"]]))[0]
@@ -130,6 +133,47 @@ def test_three_layer_decision_matches_the_policy_and_its_filters(ctx, run_dir):
         if top[0]["relevance"] > 0:
             assert "mainly because of " + top[0]["feature"] in d["summary"]
     assert n_contrast > 0
+
+
+def test_candidate_mask_by_hand():
+    from cds.policy import candidate_mask
+
+    allowed = np.array([[1, 1, 0, 0], [1, 1, 0, 0], [1, 0, 0, 0]], bool)
+    unsafe = np.array([[1, 0, 0, 1], [1, 1, 0, 1], [1, 1, 1, 1]], bool)
+    # row 0: a kept action is safe: kept and safe; row 1: every kept action unsafe: the safe ones
+    # (the shield outranks the behaviour constraint); row 2: every action unsafe: the kept ones
+    assert candidate_mask(allowed, unsafe).astype(int).tolist() == [[0, 1, 0, 0], [0, 0, 1, 0], [1, 0, 0, 0]]
+
+
+def test_shield_outranking_the_behaviour_constraint_is_explained_as_such(ctx, run_dir):
+    """Where every action the behaviour constraint keeps is unsafe, the recommendation is the
+    best safe action; the explanation's actions left, runner-up and sentence say so."""
+    ex = Explainer.from_run(run_dir)
+    test = ctx["test"]
+    dec = ex.decide(test.clinical, test.scaled)
+    i = int(np.flatnonzero(dec.unsafe.sum(axis=1) >= 2)[0])  # a state where the shield masks some actions
+    unsafe = dec.unsafe[i]
+    if unsafe.all():
+        pytest.skip("every action unsafe in the first such state")
+    j = int(np.flatnonzero(unsafe)[0])
+    p = np.full(15, 0.1 / 14)
+    p[j] = 0.9  # the constraint keeps only j (the others' ratio 0.008 is below any threshold)
+    ex.behaviour_probs = lambda scaled: np.tile(p, (len(scaled), 1))
+    C, S = test.clinical[i : i + 1], test.scaled[i : i + 1]
+    d = ex.decide(C, S)
+    safe = np.flatnonzero(~unsafe)
+    q = d.q_values[0]
+    assert d.allowed[0].tolist() == [a == j for a in range(15)]
+    assert d.actions[0] == safe[np.argmax(q[safe])] and d.overridden[0]
+    assert np.flatnonzero(d.candidates[0]).tolist() == safe.tolist()
+    e = ex.explain(C, scaled=S)[0]
+    assert e.action == d.actions[0] and e.n_candidates == len(safe)
+    assert e.shield.beyond_behaviour and [r[0] for r in e.shield.removed] == [j]
+    assert e.to_dict()["shield"]["beyond_behaviour"] is True
+    assert f"so the choice was among the {len(safe)} safe actions the behaviour constraint had removed" in e.summary()
+    if len(safe) > 1:
+        others = [a for a in safe if a != e.action]
+        assert e.contrast.runner_up == others[int(np.argmax(q[others]))]
 
 
 def test_margin_relevance_is_the_difference_of_the_two_relevances(ctx):
@@ -437,6 +481,10 @@ def test_alignment_scores_an_extra_ranking_like_the_built_in_one(ctx):
     for i in range(len(out["k"])):
         assert all(m["score"][i] <= out["ceiling"]["score"][i] + 1e-12 for m in out["methods"].values())
     assert out["ceiling"]["score"][0] == pytest.approx(1 - out["ceiling"]["no_truth_share"])
+    # the model's own sensitivity of its margin is scored like any ranking, under the same ceiling
+    own = out["model_sensitivity"]
+    assert set(own) == {"score", "shuffled_control", "step_sd"}
+    assert all(0 <= x <= c + 1e-12 for x, c in zip(own["score"], out["ceiling"]["score"]))
 
 
 def test_text_shows_the_complete_attribution(ctx):

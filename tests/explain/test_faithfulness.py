@@ -92,3 +92,18 @@ def test_ceiling_order_by_hand():
     assert order.tolist() == [[0, 2, 1, 3], [1, 0, 2, 3], [0, 1, 3, 2]]
     # its top-k lie in the truth wherever the truth holds k features
     assert np.take_along_axis(truth, order[:, :2], axis=1).tolist() == [[True, True], [True, True], [False, False]]
+
+
+def test_margin_sensitivity_of_a_linear_and_a_quadratic_model_by_hand():
+    from cds.explain.faithfulness import margin_sensitivity
+
+    # Q(z, a) = z @ W[:, a]: the margin's slope in feature j is W[j, a] - W[j, b], at any step
+    W = np.array([[1.0, -2.0, 0.5], [0.0, 3.0, 3.0], [4.0, 0.0, -1.0]])
+    z = np.array([[0.2, -1.0, 0.7], [1.5, 0.3, -0.4]])
+    a, b = np.array([0, 1]), np.array([1, 2])
+    sens = margin_sensitivity(lambda x: x @ W, z, a, b, 2, step=0.25)
+    # row 0 (a=0, b=1): |1 - (-2)| = 3, |0 - 3| = 3; row 1 (a=1, b=2): |-2 - 0.5| = 2.5, |3 - 3| = 0
+    assert sens == pytest.approx(np.array([[3.0, 3.0], [2.5, 0.0]]))
+    # Q(z, a) = (a + 1) z_0^2: the central difference is exact, |2 (a - b) z_0|
+    sq = margin_sensitivity(lambda x: (x[:, :1] ** 2) * np.array([[1.0, 2.0, 3.0]]), z, a, b, 1)
+    assert sq[:, 0] == pytest.approx([abs(2 * (0 - 1) * 0.2), abs(2 * (1 - 2) * 1.5)])

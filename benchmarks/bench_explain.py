@@ -222,6 +222,9 @@ def tree_figures(ex, train, test) -> dict:
     return out
 
 
+MARGIN_BINS = ((0.0, 0.01), (0.01, 0.02), (0.02, 0.05), (0.05, 0.1), (0.1, np.inf), (np.inf, np.inf))
+
+
 def surrogate_bound(ex, cohort, prep, train, test, n_trees: int = 200, seed: int = 0) -> dict:
     """How predictable the recommendation is from the rule's inputs at all: a random forest (not
     a rule a reader can follow) fitted to the same inputs (state + allowed-action flags), the same
@@ -244,13 +247,28 @@ def surrogate_bound(ex, cohort, prep, train, test, n_trees: int = 200, seed: int
         p = rf.predict_proba(Z)
         return p.max(axis=1), rf.classes_[p.argmax(axis=1)] == y
 
+    # the run's own tree by the network's margin over the runner-up: where is the decision hard to follow?
+    from cds.explain.explanation import runner_up
+
+    rules = ex.rules
+    leaves = rules.apply(Xt)
+    t_agree, t_shown = rules._leaf_action[leaves] == te.actions, rules.shown_leaves()[leaves]
+    rest = runner_up(te.q_values, te.candidates, te.actions)
+    rows = np.arange(len(rest))
+    margin = np.where(rest >= 0, te.q_values[rows, te.actions] - te.q_values[rows, np.maximum(rest, 0)], np.inf)
+    by_margin = []
+    for lo, hi in MARGIN_BINS:
+        m = (margin >= lo) & (margin < hi) if np.isfinite(lo) else ~np.isfinite(margin)
+        by_margin.append({"lo": lo, "hi": hi, "share": float(m.mean()), "shown": float(t_shown[m].mean()),
+                          "agree_shown": float(t_agree[m & t_shown].mean()) if (m & t_shown).any() else float("nan"),
+                          "fidelity": float(t_agree[m].mean())})
     conf_v, agree_v = votes(Xv, va.actions)
     conf_t, agree_t = votes(Xt, te.actions)
     grid = np.round(np.arange(0.30, 1.0001, 0.05), 2)
     ok = [c for c in grid if (conf_v >= c).any() and agree_v[conf_v >= c].mean() >= MIN_PRECISION]
     c = float(ok[0]) if ok else 1.0
     shown = conf_t >= c
-    return {"n_trees": n_trees, "fit_s": fit_s, "n": int(len(Xt)), "fidelity": float(agree_t.mean()),
+    return {"by_margin": by_margin, "n_trees": n_trees, "fit_s": fit_s, "n": int(len(Xt)), "fidelity": float(agree_t.mean()),
             "threshold": c, "shown": float(shown.mean()),
             "agree_shown": float(agree_t[shown].mean()) if shown.any() else float("nan"),
             "agree_overall": float((agree_t & shown).mean())}
@@ -514,12 +532,13 @@ def report(
             f"fidelity of every leaf {100 * ra['fidelity']:.1f} %. Targets >= 95 % / >= 80 % / >= 90 %: "
             f"**{'met' if ok else 'missed'}**.",
             "",
-            "| depth (validation) | shown | agree where shown | overall | fidelity | leaves |",
-            "|---:|---:|---:|---:|---:|---:|",
+            "| depth (validation) | shown | agree where shown | overall | fidelity | leaves | conditions of a shown rule (median) |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for d, v in (r.get("depth_selection") or {}).items():
+            c = v.get("conditions_median")
             L.append(f"| {d} | {v['shown']:.3f} | {v['agree_shown']:.3f} | {v['agree_overall']:.3f} | "
-                     f"{v['fidelity']:.3f} | {v['n_leaves']} |")
+                     f"{v['fidelity']:.3f} | {v['n_leaves']} | {'—' if c is None else f'{c:g}'} |")
         L.append("")
         sb = trees.get("surrogate")
         if sb:
@@ -533,7 +552,16 @@ def report(
                 "predictable from the state and the allowed set on fewer than 90 % of states even without the "
                 "constraint that the predictor be readable.",
                 "",
+                "The run's tree on the test states by the network's margin over the runner-up, Q(s, a*) - Q(s, a2):",
+                "",
+                "| margin | share of states | rule shown | agreement where shown | fidelity |",
+                "|---|---:|---:|---:|---:|",
             ]
+            for b in sb["by_margin"]:
+                name = ("one action left" if not np.isfinite(b["lo"])
+                        else f">= {b['lo']:g}" if not np.isfinite(b["hi"]) else f"[{b['lo']:g}, {b['hi']:g})")
+                L.append(f"| {name} | {b['share']:.3f} | {b['shown']:.3f} | {b['agree_shown']:.3f} | {b['fidelity']:.3f} |")
+            L.append("")
     dl = faith["deletion"]
     L += [
         f"Deletion ({dl['n_states']:,} test states, {dl['n_margin_states']:,} with a runner-up; the top-k features "

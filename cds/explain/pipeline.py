@@ -64,8 +64,9 @@ class ExplainOptions:
     min_samples_split: int = MIN_SAMPLES_SPLIT
     depths: tuple[int, ...] = tuple(range(3, MAX_DEPTH + 1))  # a plain tree's fidelity against depth
     # depths of the decision tree tried on the validation split (each is one fit on the training
-    # states; on synth_8000 depths 11-12 covered the most validation states, 6 and below the fewest)
-    rule_depths: tuple[int, ...] = (6, 8, 10, 12)
+    # states). The paper's depth 12 is one of them; deeper trees cover more states with longer rules,
+    # and the grid stops at 16 for the reader (figures: benchmarks/RESULTS.md, "Explanations")
+    rule_depths: tuple[int, ...] = (6, 8, 10, 12, 14, 16)
     min_precision: float = MIN_PRECISION  # a rule is shown at this held-out precision
     ood_quantile: float = QUANTILE
     latency_states: int = 200  # explained one at a time for the latency figures

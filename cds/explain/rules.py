@@ -522,6 +522,17 @@ def decision_agreement(rules: "RuleSet", X: np.ndarray, y: np.ndarray) -> dict:
     }
 
 
+def _shown_conditions_median(rules: "RuleSet", X: np.ndarray) -> float | None:
+    """The median number of conditions of the shown rule of the states ``X`` (None: none shown)."""
+    leaves = rules.apply(X)
+    leaves = leaves[rules.shown_leaves()[leaves]]
+    if not len(leaves):
+        return None
+    uniq, count = np.unique(leaves, return_counts=True)
+    n = np.array([len(rules.rule(int(leaf)).conditions) for leaf in uniq])
+    return float(np.median(np.repeat(n, count)))
+
+
 def fit_decision_rules(
     train_states: np.ndarray,
     train_actions: np.ndarray,
@@ -572,7 +583,8 @@ def fit_decision_rules(
             n_held_out=int(len(val_actions)),
         )
         score = decision_agreement(rs, val_states, val_actions)
-        table[str(int(d))] = {**score, "n_leaves": rs.n_leaves}
+        table[str(int(d))] = {**score, "n_leaves": rs.n_leaves,
+                              "conditions_median": _shown_conditions_median(rs, val_states)}
         if best is None or score["agree_overall"] > best[0] + 1e-12:
             best = (score["agree_overall"], rs)
     rs = best[1]

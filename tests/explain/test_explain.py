@@ -232,7 +232,7 @@ def test_explain_run_writes_rules_ood_and_figures(ctx, run_dir):
     X = ex.rule_inputs(test.clinical, test.scaled, dec.candidates)
     assert rules.uses_allowed_flags and X.shape[1] == len(rules.feature_names) == 32 + 15
     assert m["fidelity"] == pytest.approx(float((rules.predict(X) == dec.actions).mean()))
-    assert set(m["rules"]["depth_selection"]) == {"6", "8", "10", "12"}
+    assert set(m["rules"]["depth_selection"]) == {"6", "8", "10", "12", "14", "16"}
     exps = ex.explain(test.clinical, scaled=test.scaled)
     rec = [e.to_dict()["rule"] for e in exps]
     shown = np.array([r["shown"] for r in rec])

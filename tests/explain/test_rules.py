@@ -238,6 +238,11 @@ def test_decision_rules_read_the_allowed_flags_and_choose_depth_on_validation():
     )
     sel = rs.meta["depth_selection"]
     assert sel["1"]["agree_overall"] < sel["2"]["agree_overall"] and rs.meta["selected_depth"] == 2
+    # most validation states (MeanBP > 65: about 70 %) reach a rule of one condition ("MeanBP > 65 -> a0"
+    # or "a2 not allowed -> a0"); the rest have two (MeanBP and the flag)
+    assert sel["2"]["conditions_median"] == 1.0
+    n_cond = [len(r.conditions) for r in rs.rules(Xv) if r.shown]
+    assert sorted(set(n_cond)) == [1, 2] and np.median(n_cond) == 1.0
     a = decision_agreement(rs, Xt, yt)
     assert a["shown"] > 0.99 and a["agree_shown"] > 0.99  # a test state may fall between the split and 65
     texts = {r.text for r in rs.rules(Xt)}

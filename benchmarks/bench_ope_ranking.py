@@ -9,6 +9,9 @@ synth_4000 --steps 3000 --no-reports --eval-repeats 1`). For each, `bench_ope.py
 --no-write --json-out` computes the 12 calibration policies' truth (5 simulator rollouts per test
 patient) and the default estimator's numbers; this script reads them back.
 
+With ``--check`` the cohorts are ones generated after the rule was chosen (here S = 23, 29, 31): the
+script reports the chosen rule (``RANKING``) on them, chooses nothing, and writes its own section.
+
 The default estimator (FQE with the bias-bounded interval) withholds its point estimate where a
 policy's support is below ope.SUPPORT_MIN. Its ranking of the policies is then a rule to choose.
 The candidates, fixed with the selection rule before any of these cohorts was evaluated (this
@@ -71,6 +74,9 @@ def main() -> None:
     ap.add_argument("--ddqn-steps", type=int, default=3000)
     ap.add_argument("--ddqn-cache", default="/tmp/cds_bench_ope_ddqn")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--check", action="store_true",
+                    help="cohorts generated after the rule was chosen: report the chosen rule (RANKING) on them and "
+                         "choose nothing (section ope-ranking-check)")
     args = ap.parse_args()
     if len(args.run) != len(args.cohort):
         ap.error(f"--run and --cohort must pair up: {len(args.run)} runs, {len(args.cohort)} cohorts")
@@ -91,7 +97,7 @@ def main() -> None:
             fresh.append(data)
 
     rhos = {r: [spearman(d["policies"], r, SUPPORT_MIN) for d in fresh] for r in RULES}
-    chosen = choose(rhos)
+    chosen = RANKING if args.check else choose(rhos)
     rows, checks = [], []
     for i, d in enumerate(fresh):
         pol = d["policies"]
@@ -109,7 +115,30 @@ def main() -> None:
     total_cov = sum(covers(p["default_ci"], p["truth"]) for d in fresh for p in d["policies"].values())
     total_n = sum(len(d["policies"]) for d in fresh)
     med = " | ".join(f"**{statistics.median(rhos[r]):+.3f}**" for r in RULES)
-    body = f"""`python benchmarks/bench_ope_ranking.py {' '.join(f'--run RUN{i + 3} --cohort COHORT{i + 3}' for i in range(len(fresh)))} --n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps}`
+    seeds = ", ".join(str(d["cohort_meta"]["spec"]["seed"]) for d in fresh)
+    first = 6 if args.check else 3
+    command = (f"python benchmarks/bench_ope_ranking.py "
+               f"{' '.join(f'--run RUN{i + first} --cohort COHORT{i + first}' for i in range(len(fresh)))} "
+               f"--n-boot {args.n_boot} --fqe-boot {args.fqe_boot} --ddqn-steps {args.ddqn_steps}"
+               + (" --check" if args.check else ""))
+    if args.check:
+        rho = rhos[chosen]
+        verdict = (f"- The rule under check: **{chosen}** (cds/evaluate/ranking.py `RANKING`), chosen in the section "
+                   "\"Ranking policies by OPE: the rule chosen on fresh cohorts\" before these cohorts were generated "
+                   f"(seeds {seeds}); nothing is chosen here. Its Spearman: "
+                   + ", ".join(f"{r:+.3f}" for r in rho)
+                   + f"; median **{statistics.median(rho):+.3f}**, mean {statistics.mean(rho):+.3f}. The goal of 0.9 at "
+                   f"the median: **{'met' if statistics.median(rho) >= 0.9 else 'missed'}** on these cohorts. The other "
+                   "candidates are shown for information only.")
+    else:
+        verdict = f"""- Rule, fixed before these cohorts were evaluated: the highest median; a candidate within {TIE} of it that comes
+  earlier in the list wins. Chosen: **{chosen}**; cds/evaluate/ranking.py `RANKING` = `{RANKING}`
+  at this commit, the rank `cds evaluate` reports and the synth_8000 section reads.
+- Means over the cohorts: {', '.join(f"{r} {statistics.mean(rhos[r]):+.3f}" for r in RULES)}. A rule that
+  places withheld policies by their lower bound ranks them near the bottom: right where they are truly
+  poor, wrong where one is truly good (the true ranks above). The goal of 0.9: reached at the median by
+  {', '.join(r for r in RULES if statistics.median(rhos[r]) >= 0.9) or 'no rule'}."""
+    body = f"""`{command}`
 on {len(fresh)} cohorts no earlier benchmark had read (`cds cohort generate synth_4000 --seed S`, then
 `cds train --cohort synth_4000 --steps 3000 --no-reports --eval-repeats 1`; 12 policies each, those of the
 synth_8000 table; truth from 5 simulator rollouts per test patient). Spearman correlation with the truth of
@@ -120,13 +149,7 @@ the default estimator's ranking under each candidate rule (definitions: docs/met
 {chr(10).join(rows)}
 | median | {med} | |
 
-- Rule, fixed before these cohorts were evaluated: the highest median; a candidate within {TIE} of it that comes
-  earlier in the list wins. Chosen: **{chosen}**; cds/evaluate/ranking.py `RANKING` = `{RANKING}`
-  at this commit, the rank `cds evaluate` reports and the synth_8000 section reads.
-- Means over the cohorts: {', '.join(f"{r} {statistics.mean(rhos[r]):+.3f}" for r in RULES)}. A rule that
-  places withheld policies by their lower bound ranks them near the bottom: right where they are truly
-  poor, wrong where one is truly good (the true ranks above). The goal of 0.9: reached at the median by
-  {', '.join(r for r in RULES if statistics.median(rhos[r]) >= 0.9) or 'no rule'}.
+{verdict}
 
 Out-of-sample check of the constants chosen before (kappa {BIAS_KAPPA:g} on seed 7, support threshold {SUPPORT_MIN:g}
 on synth_8000), not re-chosen here: coverage of the reported 95 % interval (every policy), and the point
@@ -140,7 +163,11 @@ Over the {len(fresh)} cohorts the reported interval covers the truth for {total_
 ({total_cov / total_n:.0%}).
 """
     print(body)
-    if not args.no_write:
+    if args.no_write:
+        return
+    if args.check:
+        update_section("ope-ranking-check", "Ranking policies by OPE: the chosen rule on more fresh cohorts", body)
+    else:
         update_section("ope-ranking", "Ranking policies by OPE: the rule chosen on fresh cohorts", body)
 
 

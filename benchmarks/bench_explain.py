@@ -247,31 +247,37 @@ def surrogate_bound(ex, cohort, prep, train, test, n_trees: int = 200, seed: int
         p = rf.predict_proba(Z)
         return p.max(axis=1), rf.classes_[p.argmax(axis=1)] == y
 
-    # the run's own tree by the network's margin over the runner-up: where is the decision hard to follow?
-    from cds.explain.explanation import runner_up
-
-    rules = ex.rules
-    leaves = rules.apply(Xt)
-    t_agree, t_shown = rules._leaf_action[leaves] == te.actions, rules.shown_leaves()[leaves]
-    rest = runner_up(te.q_values, te.candidates, te.actions)
-    rows = np.arange(len(rest))
-    margin = np.where(rest >= 0, te.q_values[rows, te.actions] - te.q_values[rows, np.maximum(rest, 0)], np.inf)
-    by_margin = []
-    for lo, hi in MARGIN_BINS:
-        m = (margin >= lo) & (margin < hi) if np.isfinite(lo) else ~np.isfinite(margin)
-        by_margin.append({"lo": lo, "hi": hi, "share": float(m.mean()), "shown": float(t_shown[m].mean()),
-                          "agree_shown": float(t_agree[m & t_shown].mean()) if (m & t_shown).any() else float("nan"),
-                          "fidelity": float(t_agree[m].mean())})
     conf_v, agree_v = votes(Xv, va.actions)
     conf_t, agree_t = votes(Xt, te.actions)
     grid = np.round(np.arange(0.30, 1.0001, 0.05), 2)
     ok = [c for c in grid if (conf_v >= c).any() and agree_v[conf_v >= c].mean() >= MIN_PRECISION]
     c = float(ok[0]) if ok else 1.0
     shown = conf_t >= c
-    return {"by_margin": by_margin, "n_trees": n_trees, "fit_s": fit_s, "n": int(len(Xt)), "fidelity": float(agree_t.mean()),
+    return {"n_trees": n_trees, "fit_s": fit_s, "n": int(len(Xt)), "fidelity": float(agree_t.mean()),
             "threshold": c, "shown": float(shown.mean()),
             "agree_shown": float(agree_t[shown].mean()) if shown.any() else float("nan"),
             "agree_overall": float((agree_t & shown).mean())}
+
+
+def agreement_by_margin(ex, test) -> list[dict]:
+    """The run's tree on the test states, by the network's margin over the runner-up
+    (``MARGIN_BINS``; one action left: no runner-up): where is the decision hard to follow?"""
+    from cds.explain.explanation import runner_up
+    from cds.explain.pipeline import decision_inputs
+
+    Xt, te = decision_inputs(ex, test)
+    agree = ex.rules.predict(Xt) == te.actions
+    shown = ex.rules.shown_leaves()[ex.rules.apply(Xt)]
+    rest = runner_up(te.q_values, te.candidates, te.actions)
+    rows = np.arange(len(rest))
+    margin = np.where(rest >= 0, te.q_values[rows, te.actions] - te.q_values[rows, np.maximum(rest, 0)], np.inf)
+    out = []
+    for lo, hi in MARGIN_BINS:
+        m = (margin >= lo) & (margin < hi) if np.isfinite(lo) else ~np.isfinite(margin)
+        out.append({"lo": lo, "hi": hi, "share": float(m.mean()), "shown": float(shown[m].mean()),
+                    "agree_shown": float(agree[m & shown].mean()) if (m & shown).any() else float("nan"),
+                    "fidelity": float(agree[m].mean())})
+    return out
 
 
 def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
@@ -548,16 +554,16 @@ def report(
                 f"recommendation on **{100 * sb['fidelity']:.1f} %** of the test states; shown where its vote share "
                 f"reaches {sb['threshold']:.2f} (the smallest threshold at which it agrees with >= 95 % of the "
                 f"validation states it covers), it covers {100 * sb['shown']:.1f} % at {100 * sb['agree_shown']:.1f} %, "
-                f"overall {100 * sb['agree_overall']:.1f} % (fit {sb['fit_s']:.0f} s). The recommendation is "
-                "predictable from the state and the allowed set on fewer than 90 % of states even without the "
-                "constraint that the predictor be readable.",
+                f"overall {100 * sb['agree_overall']:.1f} % (fit {sb['fit_s']:.0f} s)."
+                + (" The recommendation is predictable from the state and the allowed set on fewer than 90 % of "
+                   "states even without the constraint that the predictor be readable." if sb["fidelity"] < 0.9 else ""),
                 "",
                 "The run's tree on the test states by the network's margin over the runner-up, Q(s, a*) - Q(s, a2):",
                 "",
                 "| margin | share of states | rule shown | agreement where shown | fidelity |",
                 "|---|---:|---:|---:|---:|",
             ]
-            for b in sb["by_margin"]:
+            for b in trees["by_margin"]:
                 name = ("one action left" if not np.isfinite(b["lo"])
                         else f">= {b['lo']:g}" if not np.isfinite(b["hi"]) else f"[{b['lo']:g}, {b['hi']:g})")
                 L.append(f"| {name} | {b['share']:.3f} | {b['shown']:.3f} | {b['agree_shown']:.3f} | {b['fidelity']:.3f} |")
@@ -716,6 +722,7 @@ def main() -> None:
     print(json.dumps({"latency": lat, "batched": bat}, indent=1), file=sys.stderr)
     trees = tree_figures(ex, train, test)
     trees["surrogate"] = surrogate_bound(ex, cohort, prep, train, test)
+    trees["by_margin"] = agreement_by_margin(ex, test)
     print(json.dumps(trees["surrogate"]), file=sys.stderr)
     faith = faithfulness(ex, cohort, test, args.faithfulness_states, args.reference_states)
     peer = zennit_peer(repeats=args.repeats)

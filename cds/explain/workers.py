@@ -19,6 +19,7 @@ import multiprocessing as mp
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 
 from ..errors import CdsInputError
 from ..threads import single_thread
@@ -84,20 +85,36 @@ def _call(fn: Callable, item):
     return fn(_SHARED["obj"], item)
 
 
+def _ready() -> None:
+    """A no-op task: submitting it starts the workers (all forked at once, see forked_map)."""
+
+
 def forked_map(fn: Callable, items: Iterable, *, workers: int, shared) -> Iterator:
     """``fn(shared, item)`` for every item, in ``workers`` forked processes, in input order.
     ``fn`` must be a module-level function (it is sent by name). Torch is set to one thread
-    before the fork, so the workers start with one."""
+    before the fork, so the workers start with one.
+
+    A ``ProcessPoolExecutor``, not a ``multiprocessing.Pool``: ``Pool.terminate()``, which
+    leaving a ``with Pool`` block calls, can hang for good when it stops workers while its
+    task thread is feeding them (it did, once, when the input failed validation mid-file).
+    The executor is shut down with its queued items cancelled and the running ones awaited
+    (at most ``workers``), on success and on error alike."""
     _SHARED["obj"] = shared
     try:
-        # forked before the first item is drawn: the children inherit no reader threads
-        with single_thread(), mp.get_context("fork").Pool(workers, initializer=keep_heap) as pool:
-            pending: deque = deque()
-            for item in items:
-                pending.append(pool.apply_async(_call, (fn, item)))
-                if len(pending) >= 2 * workers:
-                    yield pending.popleft().get()
-            while pending:
-                yield pending.popleft().get()
+        with single_thread():
+            pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=keep_heap)
+            try:
+                # with fork every worker starts on the first submit: before the first item is
+                # drawn, so the children inherit no reader threads
+                pool.submit(_ready).result()
+                pending: deque = deque()
+                for item in items:
+                    pending.append(pool.submit(_call, fn, item))
+                    if len(pending) >= 2 * workers:
+                        yield pending.popleft().result()
+                while pending:
+                    yield pending.popleft().result()
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
     finally:
         _SHARED.clear()

@@ -5,6 +5,7 @@ Every refusal: one exact line on stderr, exit code 2, nothing on stdout, nothing
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -337,6 +338,27 @@ def test_a_failing_worker_fails_the_command_and_writes_nothing(run_dir, timeline
     out = tmp_path / "out.parquet"
     with pytest.raises(RuntimeError, match="worker failed"):
         service.recommend_file(run_dir, f, out, workers=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.parquet"]
+
+
+def test_a_worker_that_dies_fails_the_command_and_writes_nothing(run_dir, timeline, tmp_path, monkeypatch):
+    """A worker process that dies (not an exception: the process exits) stops the map with an
+    error instead of waiting for its result for good."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    monkeypatch.setattr(service, "CHUNK_ROWS", 50)
+    f = tmp_path / "in.parquet"
+    pd.read_parquet(timeline).head(300).to_parquet(f)
+    real = service._explain_chunk
+
+    def dying(explainer, states, clinical):
+        if states.index[0] == 200:
+            os._exit(3)
+        return real(explainer, states, clinical)
+
+    monkeypatch.setattr(service, "_explain_chunk", dying)
+    with pytest.raises(BrokenProcessPool):
+        service.recommend_file(run_dir, f, tmp_path / "out.parquet", workers=2)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.parquet"]
 
 

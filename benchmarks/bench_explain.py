@@ -280,6 +280,65 @@ def agreement_by_margin(ex, test) -> list[dict]:
     return out
 
 
+def tree_as_policy(ex, cohort, prep, train, test, *, repeats: int = 5, seed: int = 43) -> dict:
+    """The trees used as the policy, replayed from the test admissions beside the network
+    (the same admissions, ``repeats`` rollouts each, one simulator seed: the run's own
+    evaluation, ``cds.evaluate.survival``), with patient-bootstrap intervals and the paired
+    difference in survival from the network. A state-only tree (no allowed-action flags),
+    its depth chosen on validation fidelity among ``ExplainOptions.rule_depths``, stands for
+    a policy that needs no network at all; random candidates and the clinicians are the controls."""
+    from cds.evaluate.stats import cluster_totals, paired_cluster_bootstrap
+    from cds.evaluate.survival import replay
+    from cds.explain.pipeline import ExplainOptions, decision_inputs, split_states
+    from cds.explain.rules import fit_rules
+    from cds.explain.tree_policy import RandomCandidatePolicy, TreePolicy
+    from cds.policy import SimulatorPolicy
+    from cds.simulator.admissions import admissions
+    from cds.simulator.policies import ClinicianPolicy
+
+    val = split_states(cohort, prep, "val")
+    tr, va = ex.decide(train.clinical, train.scaled), ex.decide(val.clinical, val.scaled)
+    Xtr, Xva = ex.rule_inputs(train.clinical, train.scaled), ex.rule_inputs(val.clinical, val.scaled)
+    by_depth = {}
+    for d in ExplainOptions().rule_depths:
+        rs = fit_rules(Xtr, tr.actions, feature_names=ex.ctx.names, q_values=tr.q_values, viper=True, max_depth=d)
+        by_depth[d] = (float((rs.predict(Xva) == va.actions).mean()), rs)
+    depth = max(by_depth, key=lambda d: (by_depth[d][0], -d))  # ties: the shallower tree
+    state_tree = by_depth[depth][1]
+    Xt, te = decision_inputs(ex, test)
+    fidelity = {"tree among the candidates": None, "tree's own action": float((ex.rules.predict(Xt) == te.actions).mean()),
+                "state-only tree": float((state_tree.predict(ex.rule_inputs(test.clinical, test.scaled)) == te.actions).mean())}
+    pols = {
+        "network (the run's policy)": SimulatorPolicy(ex.policy),
+        "tree among the candidates": TreePolicy(ex),
+        "tree's own action": TreePolicy(ex, within_candidates=False),
+        "state-only tree": TreePolicy(ex, state_tree, within_candidates=False),
+        "random candidate (control)": RandomCandidatePolicy(ex.policy),
+        "clinicians (control)": ClinicianPolicy(),
+    }
+    tp = TreePolicy(ex)
+    fidelity["tree among the candidates"] = float((tp.decide(test.clinical, test.scaled) == te.actions).mean())
+    adm = admissions(cohort, prep.split.test)
+    patient = np.tile(np.arange(len(adm)), repeats)
+    totals = {m: {} for m in ("survival", "tcr", "ss")}
+    secs = {}
+    for name, p in pols.items():
+        t = time.perf_counter()
+        r = replay(p, adm, repeats=repeats, seed=seed)
+        secs[name] = time.perf_counter() - t
+        ones = np.ones(len(r.died))
+        in_icu = r.in_icu.sum(axis=1)
+        for m, (num, den) in {"survival": (r.survived.astype(float), ones), "tcr": (r.discharged.astype(float), ones),
+                              "ss": (in_icu - (r.unsafe & r.in_icu).sum(axis=1), in_icu)}.items():
+            totals[m][name] = cluster_totals(num, den, patient, len(adm))
+    ref = next(iter(pols))
+    stats = {m: paired_cluster_bootstrap(t, reference=ref, n_boot=1000, seed=0) for m, t in totals.items()}
+    return {"patients": int(len(adm)), "repeats": repeats, "seed": seed, "state_tree_depth": int(depth),
+            "state_tree_leaves": state_tree.n_leaves, "state_tree_val_fidelity": by_depth[depth][0],
+            "rules_depth": int(ex.rules.depth), "rules_leaves": ex.rules.n_leaves, "fidelity": fidelity,
+            "seconds": secs, "stats": stats, "reference": ref}
+
+
 def faithfulness(ex, cohort, test, n: int, n_reference: int) -> dict:
     from cds.explain import alignment, deletion_curves
     from cds.explain.lrp import LRPNet
@@ -409,6 +468,57 @@ def zennit_peer(batch: int = 4096, repeats: int = 5) -> dict | None:
         "zennit_one_ms": t_z1,
         "max_abs_diff": err,
     }
+
+
+def _pct_ci(v: dict) -> str:
+    lo, hi = v["ci"]
+    return f"{v['value']:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def tree_policy_lines(tp: dict) -> list[str]:
+    """The "tree used as the policy" table of :func:`tree_as_policy`."""
+    st, ref = tp["stats"], tp["reference"]
+    L = [
+        f"The tree used as the policy, replayed in the simulator beside the network: the {tp['patients']:,} test "
+        f"patients x {tp['repeats']} rollouts, the same admissions and simulator seed for every policy (the run's own "
+        "evaluation); 95 % intervals resample patients (1,000 replicates); Δ survival is paired, patient by patient. "
+        "'Among the candidates': the behaviour constraint and the shield leave the actions exactly as for the "
+        "network, and the run's tree (`rules.json`, depth "
+        f"{tp['rules_depth']}, {tp['rules_leaves']:,} leaves) picks among them instead of argmax Q (its leaf's most "
+        "weighted candidate; ties to the action clinicians choose most often). 'Own action': the same tree's leaf "
+        "majority, unchecked. 'State-only tree': a tree on the state alone (no allowed-action flags), VIPER weights, "
+        f"depth {tp['state_tree_depth']} chosen on validation fidelity ({tp['state_tree_val_fidelity']:.3f}), "
+        f"{tp['state_tree_leaves']:,} leaves: it needs no network, behaviour model or shield. Fidelity: agreement with "
+        "the network's recommendation on the test states of the logged data.",
+        "",
+        "| policy | survival [95% CI] | Δ survival vs network [95% CI] | TCR [95% CI] | SS [95% CI] | fidelity |",
+        "|---|---|---|---|---|---:|",
+    ]
+    for name, v in st["survival"]["policies"].items():
+        if name == ref:
+            delta = "—"
+        else:
+            d = st["survival"]["rows"][name]
+            delta = f"{d['delta']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}]"
+        fid = tp["fidelity"].get(name)
+        L.append(f"| {name} | {_pct_ci(v)} | {delta} | {_pct_ci(st['tcr']['policies'][name])} | "
+                 f"{_pct_ci(st['ss']['policies'][name])} | {'—' if fid is None else f'{fid:.3f}'} |")
+    rows = st["survival"]["rows"]
+
+    def verdict(name: str) -> str:
+        d = rows[name]
+        ci = f"{d['delta']:+.3f} [{d['ci'][0]:+.3f}, {d['ci'][1]:+.3f}]"
+        return (f"below the network's ({ci})" if d["ci"][1] < 0 else f"above the network's ({ci})" if d["ci"][0] > 0
+                else f"no difference from the network's that the data can show ({ci})")
+
+    rnd = rows["random candidate (control)"]
+    L += ["", f"Survival of the run's tree in place of argmax Q: {verdict('tree among the candidates')}; of the "
+          f"state-only tree, which needs no network: {verdict('state-only tree')}. The control that keeps the "
+          f"candidates but picks among them at random: {verdict('random candidate (control)')}"
+          + ("; so the candidates alone do not make the policy, and the tree's preference among them recovers "
+             "what random choice loses." if rnd["ci"][1] < 0 and rows["tree among the candidates"]["ci"][1] >= 0
+             else "."), ""]
+    return L
 
 
 def _invariance_line(v: dict) -> str:
@@ -568,6 +678,8 @@ def report(
                         else f">= {b['lo']:g}" if not np.isfinite(b["hi"]) else f"[{b['lo']:g}, {b['hi']:g})")
                 L.append(f"| {name} | {b['share']:.3f} | {b['shown']:.3f} | {b['agree_shown']:.3f} | {b['fidelity']:.3f} |")
             L.append("")
+    if trees.get("as_policy"):
+        L += tree_policy_lines(trees["as_policy"])
     dl = faith["deletion"]
     L += [
         f"Deletion ({dl['n_states']:,} test states, {dl['n_margin_states']:,} with a runner-up; the top-k features "
@@ -723,6 +835,7 @@ def main() -> None:
     trees = tree_figures(ex, train, test)
     trees["surrogate"] = surrogate_bound(ex, cohort, prep, train, test)
     trees["by_margin"] = agreement_by_margin(ex, test)
+    trees["as_policy"] = tree_as_policy(ex, cohort, prep, train, test)
     print(json.dumps(trees["surrogate"]), file=sys.stderr)
     faith = faithfulness(ex, cohort, test, args.faithfulness_states, args.reference_states)
     peer = zennit_peer(repeats=args.repeats)

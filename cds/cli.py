@@ -13,7 +13,7 @@ import sys
 import click
 
 from . import __version__
-from .errors import CdsInputError
+from .errors import CdsInputError, CdsRuntimeError
 
 
 def _one_line(exc: BaseException) -> str:
@@ -21,7 +21,8 @@ def _one_line(exc: BaseException) -> str:
 
 
 def handle_errors(fn):
-    """Bad input -> one line on stderr and exit code 2; nothing else is caught."""
+    """Bad input -> one line on stderr and exit code 2; a failure of the machinery that cds
+    names (:class:`cds.errors.CdsRuntimeError`) -> one line and exit code 1; nothing else is caught."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -30,6 +31,9 @@ def handle_errors(fn):
         except CdsInputError as exc:
             click.echo(f"error: {_one_line(exc)}", err=True)
             sys.exit(2)
+        except CdsRuntimeError as exc:
+            click.echo(f"error: {_one_line(exc)}", err=True)
+            sys.exit(1)
 
     return wrapper
 

@@ -1,4 +1,4 @@
-"""Errors that the CLI turns into one clear line and exit code 2."""
+"""Errors that the CLI turns into one clear line: exit code 2 for bad input, 1 for the rest."""
 
 from __future__ import annotations
 
@@ -9,3 +9,7 @@ class CdsInputError(ValueError):
 
 class CdsLoadError(CdsInputError):
     """An artifact that cds refuses to load (pickle, unknown file, shape mismatch)."""
+
+
+class CdsRuntimeError(RuntimeError):
+    """The command failed for a reason other than its input (a worker process died). Exit code 1."""

@@ -268,6 +268,10 @@ class RuleSet:
         """The tree's action for each state: int64 (N,)."""
         return self._leaf_action[self.apply(X)]
 
+    def leaf_actions(self, leaves) -> np.ndarray:
+        """The majority action of each leaf (as :meth:`apply` gives them): int64 (N,)."""
+        return self._leaf_action[np.asarray(leaves, dtype=np.int64)]
+
     def rules(self, X) -> list[Rule]:
         return [self.rule(int(leaf)) for leaf in self.apply(X)]
 

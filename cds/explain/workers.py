@@ -6,7 +6,9 @@ processes forked from this one, and yields the results in input order. ``shared`
 worker starts with the run already in memory. At most ``2 * workers`` items are in flight,
 so a long input keeps memory bounded, and the items are drawn from the iterator only as
 they are submitted, in this process: reading and validation stay here, in order. A worker
-that raises fails the map (its exception is re-raised here) and the pool is stopped.
+that raises fails the map (its exception is re-raised here) and the pool is stopped; a worker
+that dies (killed, or out of memory) fails it with :class:`cds.errors.CdsRuntimeError`, one
+line that says how it died.
 
 :func:`keep_heap` tunes the C allocator of a process that does this batch work (the workers,
 and the ``cds recommend`` command's own process): see its docstring.
@@ -17,15 +19,21 @@ from __future__ import annotations
 import ctypes
 import multiprocessing as mp
 import os
+import signal
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
-from ..errors import CdsInputError
+from ..errors import CdsInputError, CdsRuntimeError
 from ..threads import single_thread
 
 MAX_WORKERS = 8
 ERR_WORKERS = "--workers must be a whole number >= 1, got {value!r}"
+ERR_WORKER_DIED = (
+    "a worker process died ({how}) before it finished its part of the input, so nothing was written; "
+    "rerun with --workers 1 to do the work in this process"
+)
 _SHARED: dict = {}  # what the forked workers inherit (set before the fork, never sent)
 # glibc's mallopt() parameters (<malloc.h>) and what keep_heap() sets them to
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
@@ -89,6 +97,26 @@ def _ready() -> None:
     """A no-op task: submitting it starts the workers (all forked at once, see forked_map)."""
 
 
+def _how_they_died(pool: ProcessPoolExecutor) -> str:
+    """The exit status of the pool's dead workers, in words ("killed by signal 9 (SIGKILL), as
+    by the out-of-memory killer"; "exit code 3"); "no exit status" where none is known."""
+    codes = sorted({p.exitcode for p in (getattr(pool, "_processes", None) or {}).values()
+                    if p.exitcode not in (None, 0)})
+    if len(codes) > 1:  # the pool itself sends SIGTERM to the workers left once one died
+        codes = [c for c in codes if c != -signal.SIGTERM] or codes
+    words = []
+    for c in codes:
+        if c < 0:
+            try:
+                name = signal.Signals(-c).name
+            except ValueError:
+                name = "an unknown signal"
+            words.append(f"killed by signal {-c} ({name})" + (", as by the out-of-memory killer" if -c == 9 else ""))
+        else:
+            words.append(f"exit code {c}")
+    return "; ".join(words) or "no exit status"
+
+
 def forked_map(fn: Callable, items: Iterable, *, workers: int, shared) -> Iterator:
     """``fn(shared, item)`` for every item, in ``workers`` forked processes, in input order.
     ``fn`` must be a module-level function (it is sent by name). Torch is set to one thread
@@ -108,12 +136,15 @@ def forked_map(fn: Callable, items: Iterable, *, workers: int, shared) -> Iterat
                 # drawn, so the children inherit no reader threads
                 pool.submit(_ready).result()
                 pending: deque = deque()
-                for item in items:
-                    pending.append(pool.submit(_call, fn, item))
-                    if len(pending) >= 2 * workers:
+                try:
+                    for item in items:
+                        pending.append(pool.submit(_call, fn, item))
+                        if len(pending) >= 2 * workers:
+                            yield pending.popleft().result()
+                    while pending:
                         yield pending.popleft().result()
-                while pending:
-                    yield pending.popleft().result()
+                except BrokenProcessPool as exc:
+                    raise CdsRuntimeError(ERR_WORKER_DIED.format(how=_how_they_died(pool))) from exc
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
     finally:

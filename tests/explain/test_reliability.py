@@ -344,7 +344,7 @@ def test_a_failing_worker_fails_the_command_and_writes_nothing(run_dir, timeline
 def test_a_worker_that_dies_fails_the_command_and_writes_nothing(run_dir, timeline, tmp_path, monkeypatch):
     """A worker process that dies (not an exception: the process exits) stops the map with an
     error instead of waiting for its result for good."""
-    from concurrent.futures.process import BrokenProcessPool
+    from cds.errors import CdsRuntimeError
 
     monkeypatch.setattr(service, "CHUNK_ROWS", 50)
     f = tmp_path / "in.parquet"
@@ -357,8 +357,16 @@ def test_a_worker_that_dies_fails_the_command_and_writes_nothing(run_dir, timeli
         return real(explainer, states, clinical)
 
     monkeypatch.setattr(service, "_explain_chunk", dying)
-    with pytest.raises(BrokenProcessPool):
+    with pytest.raises(CdsRuntimeError, match=r"a worker process died \(exit code 3\).*nothing was written"):
         service.recommend_file(run_dir, f, tmp_path / "out.parquet", workers=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.parquet"]
+    # through the CLI: one line on stderr, exit code 1 (not bad input), nothing written
+    r = CliRunner().invoke(cli, ["recommend", "--run", str(run_dir), "--input", str(f), "--out",
+                                 str(tmp_path / "out.parquet"), "--workers", "2"])
+    assert r.exit_code == 1, r.output
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: a worker process died (exit code 3)"), r.stderr
+    assert "--workers 1" in lines[0] and "Traceback" not in r.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.parquet"]
 
 

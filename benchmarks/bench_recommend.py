@@ -272,7 +272,8 @@ def main() -> None:
         "|---|---|",
         f"| CLI wall time, median of {len(walls)} (whole command: start, imports, verified load, read, explain, "
         f"write), default `--workers` ({nw} here) | {med:.2f} s |",
-        f"| CLI throughput (rows / median wall) | **{n / med:,.0f} states/s** |",
+        f"| CLI throughput (rows / median wall); goal >= 5,000 states/s on 20,000 rows | **{n / med:,.0f} states/s** "
+        f"({'met' if n / med >= 5000 else 'missed'}) |",
         f"| the same with `--workers 1` (all in one process), median of {len(one)} | {med1:.2f} s: "
         f"{n / med1:,.0f} states/s ({med1 / med:.2f}x the default's wall time) |",
         *([f"| the code before this change (commit {args.before_commit or '?'}, the same command and input, "
@@ -321,7 +322,8 @@ def main() -> None:
     before_arg = f" --before OLD --before-commit {args.before_commit}" if args.before else ""
     lines += ["", f"Reproduce: `python benchmarks/bench_recommend.py --run RUN --timeline "
                   f"COHORT/timeline.parquet --rows '{args.rows}' --repeats {args.repeats}{before_arg}` (RUN: a default "
-                  "`cds train --cohort synth_8000` run; OLD: `git worktree add OLD COMMIT`)."]
+                  "`cds train --cohort synth_8000` run" + ("; OLD: `git worktree add OLD COMMIT`)." if args.before
+                                                          else ").")]
     update_section("recommend", "Batch recommendation", "\n".join(lines))
 
 

@@ -97,11 +97,13 @@ def _ready() -> None:
     """A no-op task: submitting it starts the workers (all forked at once, see forked_map)."""
 
 
-def _how_they_died(pool: ProcessPoolExecutor) -> str:
-    """The exit status of the pool's dead workers, in words ("killed by signal 9 (SIGKILL), as
-    by the out-of-memory killer"; "exit code 3"); "no exit status" where none is known."""
-    codes = sorted({p.exitcode for p in (getattr(pool, "_processes", None) or {}).values()
-                    if p.exitcode not in (None, 0)})
+def _how_they_died(processes) -> str:
+    """The exit status of a pool's dead worker ``processes`` (joined), in words ("killed by
+    signal 9 (SIGKILL), as by the out-of-memory killer"; "exit code 3"); "no exit status"
+    where none is known."""
+    for p in processes:
+        p.join(timeout=5)
+    codes = sorted({p.exitcode for p in processes if p.exitcode not in (None, 0)})
     if len(codes) > 1:  # the pool itself sends SIGTERM to the workers left once one died
         codes = [c for c in codes if c != -signal.SIGTERM] or codes
     words = []
@@ -144,7 +146,10 @@ def forked_map(fn: Callable, items: Iterable, *, workers: int, shared) -> Iterat
                     while pending:
                         yield pending.popleft().result()
                 except BrokenProcessPool as exc:
-                    raise CdsRuntimeError(ERR_WORKER_DIED.format(how=_how_they_died(pool))) from exc
+                    # the future fails before the pool has reaped its workers: wait for it, then read
+                    workers_seen = list((getattr(pool, "_processes", None) or {}).values())
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise CdsRuntimeError(ERR_WORKER_DIED.format(how=_how_they_died(workers_seen))) from exc
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
     finally:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -427,3 +428,29 @@ def test_audit_and_reports_refuse_changed_tables(run):
     msg = refused(["report", "--run", str(run), "--stay", str(stay), "--out", str(run.parent / "pdfs")])
     assert msg == runs.ERR_ARTIFACT_HASH.format(run=rid(run), file=split)
     assert not (run.parent / "pdfs").exists()
+
+
+def _exit_later(seconds: float, code: int) -> None:
+    time.sleep(seconds)
+    os._exit(code)
+
+
+def test_how_a_worker_died_is_read_once_it_is_reaped():
+    """The pool fails the future before it reaps its workers: the message waits for their exit
+    status instead of reading none; the SIGTERM the pool sends to the survivors is left out."""
+    import multiprocessing as mp
+    import signal
+
+    from cds.explain.workers import _how_they_died
+
+    ctx = mp.get_context("fork")
+    dying = ctx.Process(target=_exit_later, args=(0.5, 3))  # still running when the message is built
+    survivor = ctx.Process(target=time.sleep, args=(60,))
+    dying.start(), survivor.start()
+    survivor.terminate()
+    assert dying.exitcode is None
+    assert _how_they_died([dying, survivor]) == "exit code 3"
+    killed = ctx.Process(target=time.sleep, args=(60,))
+    killed.start()
+    os.kill(killed.pid, signal.SIGKILL)
+    assert _how_they_died([killed]) == "killed by signal 9 (SIGKILL), as by the out-of-memory killer"

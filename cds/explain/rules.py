@@ -266,7 +266,7 @@ class RuleSet:
 
     def predict(self, X) -> np.ndarray:
         """The tree's action for each state: int64 (N,)."""
-        return self._leaf_action[self.apply(X)]
+        return self.leaf_actions(self.apply(X))
 
     def leaf_actions(self, leaves) -> np.ndarray:
         """The majority action of each leaf (as :meth:`apply` gives them): int64 (N,)."""

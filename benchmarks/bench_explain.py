@@ -289,7 +289,7 @@ def tree_as_policy(ex, cohort, prep, train, test, *, repeats: int = 5, seed: int
     a policy that needs no network at all; random candidates and the clinicians are the controls."""
     from cds.evaluate.stats import cluster_totals, paired_cluster_bootstrap
     from cds.evaluate.survival import replay
-    from cds.explain.pipeline import ExplainOptions, decision_inputs, split_states
+    from cds.explain.pipeline import ExplainOptions, split_states
     from cds.explain.rules import fit_rules
     from cds.explain.tree_policy import RandomCandidatePolicy, TreePolicy
     from cds.policy import SimulatorPolicy
@@ -305,9 +305,6 @@ def tree_as_policy(ex, cohort, prep, train, test, *, repeats: int = 5, seed: int
         by_depth[d] = (float((rs.predict(Xva) == va.actions).mean()), rs)
     depth = max(by_depth, key=lambda d: (by_depth[d][0], -d))  # ties: the shallower tree
     state_tree = by_depth[depth][1]
-    Xt, te = decision_inputs(ex, test)
-    fidelity = {"tree among the candidates": None, "tree's own action": float((ex.rules.predict(Xt) == te.actions).mean()),
-                "state-only tree": float((state_tree.predict(ex.rule_inputs(test.clinical, test.scaled)) == te.actions).mean())}
     pols = {
         "network (the run's policy)": SimulatorPolicy(ex.policy),
         "tree among the candidates": TreePolicy(ex),
@@ -316,8 +313,9 @@ def tree_as_policy(ex, cohort, prep, train, test, *, repeats: int = 5, seed: int
         "random candidate (control)": RandomCandidatePolicy(ex.policy),
         "clinicians (control)": ClinicianPolicy(),
     }
-    tp = TreePolicy(ex)
-    fidelity["tree among the candidates"] = float((tp.decide(test.clinical, test.scaled) == te.actions).mean())
+    te = ex.decide(test.clinical, test.scaled)
+    fidelity = {name: float((pols[name].decide(test.clinical, test.scaled) == te.actions).mean())
+                for name in ("tree among the candidates", "tree's own action", "state-only tree")}
     adm = admissions(cohort, prep.split.test)
     patient = np.tile(np.arange(len(adm)), repeats)
     totals = {m: {} for m in ("survival", "tcr", "ss")}

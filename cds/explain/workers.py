@@ -134,11 +134,11 @@ def forked_map(fn: Callable, items: Iterable, *, workers: int, shared) -> Iterat
         with single_thread():
             pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=keep_heap)
             try:
-                # with fork every worker starts on the first submit: before the first item is
-                # drawn, so the children inherit no reader threads
-                pool.submit(_ready).result()
                 pending: deque = deque()
                 try:
+                    # with fork every worker starts on the first submit: before the first item
+                    # is drawn, so the children inherit no reader threads
+                    pool.submit(_ready).result()
                     for item in items:
                         pending.append(pool.submit(_call, fn, item))
                         if len(pending) >= 2 * workers:
